@@ -1,0 +1,51 @@
+"""Model configuration (owned by ``mobilevla.model``): backbone, encoders, projectors, decoder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class LoRAConfig:
+    enabled: bool = False  # the tiny preset trains its small backbone fully
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.05
+    target_modules: list[str] = field(
+        default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+    )
+
+
+@dataclass
+class DecoderConfig:
+    variant: str = "dual_query"  # dual_query | mean_pool_mlp | single_query | shared_query_dual_head
+    conditioning: str = "obs+reasoning"  # obs+reasoning | obs | reasoning
+    num_heads: int = 8  # the paper: one cross-attention layer, 8 heads, width = backbone hidden size
+    num_layers: int = 1
+    head_hidden: int = 0  # 0: width of the backbone
+
+
+@dataclass
+class ModelConfig:
+    # Backbone: "tiny-llama" builds a LlamaForCausalLM from the fields below; anything else is a
+    # local Hugging Face directory (NaVILA layout llm/, vision_tower/, mm_projector/ or a plain LM).
+    backbone: str = "tiny-llama"
+    hidden_size: int = 256
+    num_layers: int = 4
+    num_heads: int = 4
+    intermediate_size: int = 688
+    vocab_size: int = 2048
+    max_seq_len: int = 512
+    rgb_encoder: str = "tiny_cnn"  # tiny_cnn | siglip
+    depth_encoder: str = "tiny_cnn"  # tiny_cnn | depth_anything_v2
+    point_encoder: str = "tiny_point"  # tiny_point | point_transformer | ptv3
+    freeze_encoders: bool = False  # the full preset freezes them, as the paper does
+    rgb_frames: int = 2  # RGB history frames
+    rgb_tokens: int = 16  # token budgets per modality (after pooling / projection)
+    depth_tokens: int = 8
+    point_tokens: int = 8
+    image_size: int = 64
+    num_points: int = 512
+    torch_dtype: str = "float32"  # float32 | bfloat16
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)

@@ -1,16 +1,97 @@
-"""Data-engine configuration (owned by ``mobilevla.data``)."""
+"""Data-engine configuration (owned by ``mobilevla.data``).
+
+``DataConfig`` is the ``data`` section of ``MobileVLAConfig``; ``DATA_PRESETS`` holds the
+``mobilevla data generate --preset`` sizes. Units: metres, seconds, radians.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..types import VelocityLimits
+
+GRANULARITY_ORDER = ("episode", "step", "nav")
+
+
+@dataclass
+class TeacherConfig:
+    """Which teacher writes the reasoning, and how the OpenAI-compatible one is reached."""
+
+    kind: str = "template"  # template | openai
+    base_url: str = "http://127.0.0.1:8000/v1"  # Gemini: https://generativelanguage.googleapis.com/v1beta/openai/
+    model: str = "gemini-2.5-flash"
+    api_key_env: str = "MOBILEVLA_TEACHER_API_KEY"  # the key is read from this environment variable
+    concurrency: int = 4  # requests in flight at once
+    timeout_s: float = 60.0  # per request
+    max_retries: int = 4  # on 429, 5xx, timeouts and connection errors
+    backoff_s: float = 0.5  # first retry delay; doubles each retry (with jitter), Retry-After honoured
+    max_backoff_s: float = 20.0
+    temperature: float = 0.2
+    max_tokens: int = 512
+    max_images: int = 4  # frames sent per request (the latest ones)
+    cache: str = ""  # sqlite file; "" = <out>/work/teacher_cache.sqlite, "off" = no cache
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("template", "openai"):
+            raise ValueError(f"teacher.kind must be template or openai, got {self.kind!r}")
+        if self.concurrency < 1:
+            raise ValueError(f"teacher.concurrency must be >= 1, got {self.concurrency}")
+        if self.max_retries < 0:
+            raise ValueError(f"teacher.max_retries must be >= 0, got {self.max_retries}")
+
+
+@dataclass
+class QCConfig:
+    """Thresholds of the four quality-control stages (Appendix B)."""
+
+    # Action validation: the commandable range per embodiment, [lo, hi] for vx, vy, omega.
+    go2_limits: list[float] = field(default_factory=lambda: [-1.0, 1.5, -0.6, 0.6, -2.0, 2.0])
+    g1_limits: list[float] = field(default_factory=lambda: [-0.6, 1.0, -0.4, 0.4, -1.5, 1.5])
+    # Safety: planar speed above this is unsafe indoors (m/s).
+    max_safe_speed: float = 1.2
+    # Safety: a forward command must stop within the free distance ahead:
+    # vx * horizon_s + margin_m <= obstacle_ahead_m.
+    horizon_s: float = 0.5
+    margin_m: float = 0.15
+    # Manual stage: the automatic verifier (reasoning-action consistency, agreement with the expert).
+    auto_verify: bool = True
+    velocity_tolerance: float = 0.15  # |answer - expert| per component (m/s or rad/s)
+
+    def limits(self, embodiment: str) -> VelocityLimits:
+        v = {"go2": self.go2_limits, "g1": self.g1_limits}.get(embodiment)
+        if v is None:
+            raise ValueError(f"no velocity limits for embodiment {embodiment!r} (expected go2 or g1)")
+        if len(v) != 6:
+            raise ValueError(f"{embodiment}_limits must hold 6 numbers [vx_lo, vx_hi, vy_lo, vy_hi, w_lo, w_hi]")
+        return VelocityLimits((v[0], v[1]), (v[2], v[3]), (v[4], v[5]))
+
 
 @dataclass
 class DataConfig:
-    teacher: str = "template"  # template | openai
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    qc: QCConfig = field(default_factory=QCConfig)
     # Granularity mix, the paper's 18K episode : 78K step : 38K navigation.
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 18.0, "step": 78.0, "nav": 38.0})
     episodes: int = 40  # simulator expert episodes to annotate (train split only)
-    concurrency: int = 4
+    suites: list[str] = field(default_factory=lambda: ["r2r", "rxr", "quard"])
     prompt_version: str = "v1"
+    history_steps: int = 4  # state-action pairs shown with step and nav samples
+    history_frames: int = 2  # extra past RGB frames with step and nav samples
+    episode_frames: int = 6  # RGB frames sampled across the episode for episode samples
+    nav_max_cm: float = 300.0  # a nav sample merges identical primitives up to this much
+    nav_max_deg: float = 90.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        bad = sorted(set(self.mix) - set(GRANULARITY_ORDER))
+        if bad:
+            raise ValueError(f"data.mix has unknown granularities {bad}; expected {list(GRANULARITY_ORDER)}")
+        if any(float(v) < 0 for v in self.mix.values()) or not any(float(v) > 0 for v in self.mix.values()):
+            raise ValueError(f"data.mix weights must be >= 0 with at least one > 0, got {self.mix}")
+
+
+# `mobilevla data generate --preset NAME`: simulator episodes per suite and the sim image size.
+DATA_PRESETS: dict[str, dict] = {
+    "smoke": {"episodes": 3, "suites": ["r2r", "quard"], "image_size": 64, "max_steps": 40},
+    "quick": {"episodes": 12, "suites": ["r2r", "rxr", "quard"], "image_size": 96, "max_steps": 120},
+}

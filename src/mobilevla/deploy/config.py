@@ -7,16 +7,42 @@ from dataclasses import dataclass
 
 @dataclass
 class ServerConfig:
-    host: str = "127.0.0.1"
-    port: int = 8765
-    max_batch: int = 8
-    batch_window_ms: float = 5.0
-    max_frame_bytes: int = 16 * 1024 * 1024
+    host: str = "127.0.0.1"  # loopback by default: expose on a LAN only on purpose (--host 0.0.0.0)
+    port: int = 8765  # 0: pick a free port (tests)
+    max_batch: int = 8  # requests from several robots answered by one act_batch call
+    batch_window_ms: float = 5.0  # how long a partial batch waits for more robots
+    max_frame_bytes: int = 16 * 1024 * 1024  # a larger frame closes that connection with 1009
+    control_rate_hz: float = 4.0  # advertised in the metadata (the paper's ~4 Hz decisions)
+    open_timeout_s: float = 10.0  # a client that does not finish the handshake in time is dropped
+    ping_interval_s: float = 20.0  # websocket keepalive pings; 0: off
+    ping_timeout_s: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError("max_batch must be >= 1")
+        if self.batch_window_ms < 0:
+            raise ValueError("batch_window_ms must be >= 0")
+        if self.max_frame_bytes < 1024:
+            raise ValueError("max_frame_bytes must be >= 1024")
 
 
 @dataclass
 class RuntimeConfig:
     watchdog_s: float = 0.75  # stop the robot when no fresh command arrives within this deadline
-    control_rate_hz: float = 4.0
-    reconnect_initial_s: float = 0.2
+    control_rate_hz: float = 4.0  # decisions per second the runtime asks for (0: as fast as possible)
+    reconnect_initial_s: float = 0.2  # first backoff after a lost connection, doubled each failure
     reconnect_max_s: float = 5.0
+    request_timeout_s: float = 5.0  # a reply slower than this counts as a lost connection
+    open_timeout_s: float = 5.0
+    give_up_after_s: float = 0.0  # end the run when the server stays unreachable this long (0: keep trying)
+    max_steps: int = 0  # 0: until the controller reports done (or Ctrl-C)
+    max_duration_s: float = 0.0  # 0: no limit
+    stop_on_stop_behavior: bool = False  # end the episode when the policy says "stop"
+    num_points: int = 0  # 0: what the server's metadata asks for
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.watchdog_s <= 0:
+            raise ValueError("watchdog_s must be > 0")
+        if self.reconnect_initial_s <= 0 or self.reconnect_max_s < self.reconnect_initial_s:
+            raise ValueError("need 0 < reconnect_initial_s <= reconnect_max_s")

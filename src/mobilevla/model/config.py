@@ -1,4 +1,7 @@
-"""Model configuration (owned by ``mobilevla.model``): backbone, encoders, projectors, decoder."""
+"""Model configuration (owned by ``mobilevla.model``): backbone, encoders, projectors, decoder.
+
+Only dataclasses here (no torch import), so config parsing and ``--help`` stay fast.
+"""
 
 from __future__ import annotations
 
@@ -18,11 +21,13 @@ class LoRAConfig:
 
 @dataclass
 class DecoderConfig:
-    variant: str = "dual_query"  # dual_query | mean_pool_mlp | single_query | shared_query_dual_head
+    # dual_query (the paper) | mean_pool_mlp | single_query | shared_query_dual_head
+    variant: str = "dual_query"
     conditioning: str = "obs+reasoning"  # obs+reasoning | obs | reasoning
     num_heads: int = 8  # the paper: one cross-attention layer, 8 heads, width = backbone hidden size
     num_layers: int = 1
     head_hidden: int = 0  # 0: width of the backbone
+    dropout: float = 0.0
 
 
 @dataclass
@@ -30,22 +35,36 @@ class ModelConfig:
     # Backbone: "tiny-llama" builds a LlamaForCausalLM from the fields below; anything else is a
     # local Hugging Face directory (NaVILA layout llm/, vision_tower/, mm_projector/ or a plain LM).
     backbone: str = "tiny-llama"
+    tokenizer: str = ""  # "" = the backbone's own (llm/ for NaVILA); tiny: trained on the corpus
     hidden_size: int = 256
     num_layers: int = 4
     num_heads: int = 4
+    num_kv_heads: int = 0  # 0: = num_heads (tiny preset only; a local backbone brings its own)
     intermediate_size: int = 688
     vocab_size: int = 2048
     max_seq_len: int = 512
     rgb_encoder: str = "tiny_cnn"  # tiny_cnn | siglip
     depth_encoder: str = "tiny_cnn"  # tiny_cnn | depth_anything_v2
     point_encoder: str = "tiny_point"  # tiny_point | point_transformer | ptv3
+    # Local directories of pretrained encoders ("" = NaVILA's vision_tower/ for siglip when the
+    # backbone is a NaVILA directory; otherwise required by siglip / depth_anything_v2).
+    rgb_encoder_path: str = ""
+    depth_encoder_path: str = ""
+    point_encoder_path: str = ""
+    rgb_projector: str = "mlp"  # mlp | navila_downsample (NaVILA's 2x2 downsample + MLP)
     freeze_encoders: bool = False  # the full preset freezes them, as the paper does
-    rgb_frames: int = 2  # RGB history frames
-    rgb_tokens: int = 16  # token budgets per modality (after pooling / projection)
+    rgb_frames: int = 2  # RGB history frames (current frame last)
+    rgb_tokens: int = 16  # token budgets per modality (after pooling / projection); rgb is per frame
     depth_tokens: int = 8
     point_tokens: int = 8
     image_size: int = 64
     num_points: int = 512
+    point_channels: int = 3  # xyz only by default; 6 = xyz + rgb
+    depth_max_m: float = 10.0  # depth normalisation: clip to [0, depth_max_m] then divide
     torch_dtype: str = "float32"  # float32 | bfloat16
+    # Inference
+    action_interface: str = "decoder"  # decoder | parsing (the paper's deterministic baseline)
+    max_new_tokens: int = 96
+    nav_period_s: float = 1.0  # parsing: 'move forward N cm' -> vx = N/100/nav_period_s m/s
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)

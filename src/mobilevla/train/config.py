@@ -1,6 +1,7 @@
 """Training configuration (owned by ``mobilevla.train``): both SFT stages and offline GRPO.
 
-Defaults are the paper's (Implementation details, SFT and GRPO sections).
+Defaults are the paper's (Implementation details, SFT and GRPO sections); fields the paper
+does not fix say so and keep common values.
 """
 
 from __future__ import annotations
@@ -13,17 +14,22 @@ class SFTConfig:
     lr: float = 2e-4
     weight_decay: float = 0.01
     warmup_ratio: float = 0.03
-    scheduler: str = "cosine"
+    scheduler: str = "cosine"  # cosine | linear | constant
     epochs: int = 3
-    batch_size: int = 8
+    max_steps: int = 0  # optimizer steps; 0 = run the epochs
+    batch_size: int = 8  # per process, per micro-batch
     grad_accum: int = 1
     lambda_omega: float = 0.5  # L_loc = |v - v*|_1 + lambda_omega * |w - w*|
     lambda_loc: float = 1.0
     lambda_beh: float = 1.0
-    bf16: bool = False
-    max_grad_norm: float = 1.0
-    log_every: int = 10
-    save_every: int = 0  # steps; 0 = end of each epoch
+    bf16: bool = False  # bf16 autocast (CPU with AVX-512 BF16/AMX, or GPU)
+    max_grad_norm: float = 1.0  # 0 = no clipping
+    log_every: int = 10  # optimizer steps
+    save_every: int = 0  # optimizer steps; 0 = end of each epoch
+    keep_last: int = 2  # periodic checkpoints kept (0 = all)
+    shuffle: bool = True
+    tensorboard: bool = True
+    progress: bool = True
 
 
 @dataclass
@@ -32,18 +38,39 @@ class GRPOConfig:
     inputs_per_update: int = 5
     steps: int = 1000
     lr: float = 1e-6
+    weight_decay: float = 0.0  # not given by the paper
+    warmup_ratio: float = 0.0
+    scheduler: str = "constant"  # not given by the paper
     beta: float = 0.04  # KL to the frozen reference (k3 estimator)
     clip_eps: float = 0.2
-    epochs_per_batch: int = 1  # >1 lets the clipped ratio act
+    epochs_per_batch: int = 1  # optimisation epochs per rollout batch; >1 lets the clipped ratio act
     lambda_mov: float = 1.0
     lambda_beh: float = 1.0
     lambda_fmt: float = 0.2
+    use_mov: bool = True  # reward-component ablation switches
+    use_beh: bool = True
+    use_fmt: bool = True
     s_v: float = 1.0
     s_omega: float = 1.0
     adv_eps: float = 1e-4
+    action_source: str = "decoder"  # decoder (the frozen decoder on H_rea) | parsing (the answer text)
+    batched_sampling: bool = True  # False: candidates one after another, as the authors' code does
     temperature: float = 1.0
     top_p: float = 1.0
     max_new_tokens: int = 64
     objective: str = "grpo"  # grpo | ppo | reward_sft
+    # PPO baseline (value head on the policy's hidden states)
+    ppo_gamma: float = 1.0
+    ppo_lam: float = 0.95
+    vf_coef: float = 0.5
+    value_clip: float = 0.2
+    value_lr: float = 1e-4
+    # Reward-weighted SFT baseline: w = M * softmax(r / tau) over one greedy output per input
+    reward_sft_temperature: float = 1.0
     bf16: bool = False
+    max_grad_norm: float = 1.0
     log_every: int = 1
+    save_every: int = 100  # steps; 0 = only at the end
+    keep_last: int = 2
+    tensorboard: bool = True
+    progress: bool = True

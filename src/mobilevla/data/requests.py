@@ -1,0 +1,372 @@
+"""Trajectories -> annotation requests, one per sample, at the three granularities.
+
+* episode: the whole episode (outcome, salient observations, strategy); answer = the nav plan.
+* step: one step's observation and state-action history; answer = ``(Vx, Vy, omega, behavior)``.
+* nav: the long-horizon decision at the start of a run of identical nav primitives; answer =
+  the merged command in the strict grammar (``move forward 75 cm``).
+
+``plan_requests`` picks samples so the granularity counts follow the configured mix exactly
+(the largest set the trajectories allow), seeded and independent of run order, so a rerun
+plans the same ids. Only train-split trajectories are accepted (``SplitError`` otherwise).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import random
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterable
+
+from ..trajectory import Trajectory, frame_paths
+from ..types import NavCommand
+from .config import GRANULARITY_ORDER, DataConfig
+from .lexicon import Lexicon, canonical
+
+
+class SplitError(ValueError):
+    """A trajectory from a validation or test split was given to the engine."""
+
+
+@dataclass
+class SourceTrajectory:
+    """A trajectory folder and its loaded labels. ``key`` is unique in a dataset."""
+
+    folder: Path
+    traj: Trajectory
+    key: str
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "SourceTrajectory":
+        folder = Path(folder)
+        t = Trajectory.load(folder)
+        key = _slug(f"{t.suite}-{t.episode_id}")
+        return cls(folder, t, key)
+
+
+@dataclass
+class AnnotationRequest:
+    """Everything a teacher may see for one sample, plus what QC needs to judge the reply."""
+
+    id: str
+    granularity: str
+    traj_key: str
+    folder: str  # the trajectory folder (absolute)
+    episode_id: str
+    split: str
+    embodiment: str
+    suite: str
+    scene_id: str
+    instruction: str
+    step_index: int | None
+    history: list[dict[str, Any]]
+    frames: dict[str, list[str]]  # modality -> paths relative to ``folder``; the last is current
+    facts: dict[str, Any]  # what the simulator knows about this sample (grounding)
+    expert_answer: str  # the expert's answer payload (step JSON, nav command, or plan)
+    expert_action: dict[str, Any] | None = None
+    scene_objects: list[str] = field(default_factory=list)
+    scene_rooms: list[str] = field(default_factory=list)
+    targets: list[str] = field(default_factory=list)  # the instruction's objects/rooms
+    scene_colors: dict[str, list[str]] = field(default_factory=dict)  # category -> colours in the scene
+    source: str = "sim-expert"
+
+    def frame_files(self) -> dict[str, list[Path]]:
+        return {m: [Path(self.folder) / p for p in ps] for m, ps in self.frames.items()}
+
+    def content_hash(self) -> str:
+        """sha256 over the inputs a teacher sees (text fields and frame bytes)."""
+        h = hashlib.sha256()
+        for part in (self.granularity, self.instruction, repr(self.history), repr(sorted(self.facts.items())), self.expert_answer):
+            h.update(part.encode("utf-8"))
+            h.update(b"\0")
+        for mod in sorted(self.frames):
+            for p in self.frame_files()[mod]:
+                h.update(mod.encode())
+                h.update(p.read_bytes() if p.exists() else b"<missing>")
+        return h.hexdigest()
+
+
+def _slug(s: str) -> str:
+    out = "".join(c if c.isalnum() or c in "-_." else "_" for c in s)
+    return out.strip("_") or "traj"
+
+
+def check_split(trajs: Iterable[SourceTrajectory]) -> None:
+    """Refuse every trajectory not from the train split (Appendix B, data split integrity)."""
+    bad = [f"{s.folder}: split {s.traj.split!r} (episode {s.traj.episode_id})" for s in trajs if s.traj.split != "train"]
+    if bad:
+        raise SplitError(
+            "the data engine annotates training episodes only; refusing "
+            f"{len(bad)} trajectory(ies) from other splits:\n  " + "\n  ".join(bad[:20])
+        )
+
+
+# --------------------------------------------------------------------------------------
+# Per-trajectory facts
+# --------------------------------------------------------------------------------------
+
+
+def scene_vocabulary(t: Trajectory) -> tuple[list[str], list[str]]:
+    """Object categories and rooms in the scene's semantic map (plus everything seen)."""
+    objs: set[str] = set()
+    rooms: set[str] = set()
+    for key in ("semantic_map", "scene_objects"):
+        for o in t.extras.get(key, []) or []:
+            if isinstance(o, str):
+                objs.add(canonical(o))
+            elif isinstance(o, dict):
+                if o.get("category"):
+                    objs.add(canonical(str(o["category"])))
+                if o.get("room"):
+                    rooms.add(str(o["room"]).lower().replace("_", " "))
+    for r in t.extras.get("rooms", []) or []:
+        rooms.add(str(r.get("type", r) if isinstance(r, dict) else r).lower().replace("_", " "))
+    for s in t.steps:
+        if s.room:
+            rooms.add(s.room.lower().replace("_", " "))
+        for o in s.objects_in_view:
+            objs.add(canonical(o.category))
+            if o.room:
+                rooms.add(o.room.lower().replace("_", " "))
+    return sorted(objs), sorted(rooms)
+
+
+def scene_colors(t: Trajectory) -> dict[str, list[str]]:
+    out: dict[str, set[str]] = {}
+    items = [o for key in ("semantic_map", "scene_objects") for o in (t.extras.get(key, []) or []) if isinstance(o, dict)]
+    items += [{"category": o.category, "color": o.color} for s in t.steps for o in s.objects_in_view]
+    for o in items:
+        if o.get("category") and o.get("color"):
+            out.setdefault(canonical(str(o["category"])), set()).add(str(o["color"]).lower())
+    return {k: sorted(v) for k, v in sorted(out.items())}
+
+
+def lexicon_for(objects: Iterable[str], rooms: Iterable[str]) -> Lexicon:
+    return _lexicon_cached(tuple(sorted(objects)), tuple(sorted(rooms)))
+
+
+@lru_cache(maxsize=256)
+def _lexicon_cached(objects: tuple[str, ...], rooms: tuple[str, ...]) -> Lexicon:
+    return _BASE_LEXICON.extended(objects, rooms)
+
+
+_BASE_LEXICON = Lexicon()
+
+
+def _r(x: float | None, n: int = 2) -> float | None:
+    return None if x is None else round(float(x), n) + 0.0
+
+
+def _step_facts(t: Trajectory, i: int) -> dict[str, Any]:
+    s = t.steps[i]
+    objs = sorted(s.objects_in_view, key=lambda o: o.distance_m)
+    return {
+        "room": s.room,
+        "progress": _r(s.progress),
+        "distance_to_goal_m": _r(s.distance_to_goal_m),
+        "next_turn": s.next_turn,
+        "next_turn_distance_m": _r(s.next_turn_distance_m),
+        "obstacle_ahead_m": _r(s.obstacle_ahead_m),
+        "objects": [
+            {"category": o.category, "color": o.color, "room": o.room,
+             "bearing_deg": round(math.degrees(o.bearing_rad)), "distance_m": _r(o.distance_m, 1)}
+            for o in objs[:6]
+        ],
+        "action": {"vx": _r(s.action.vx), "vy": _r(s.action.vy), "omega": _r(s.action.omega), "behavior": s.action.behavior},
+        "skill": s.skill,
+        "goal": t.goal_description,
+        "embodiment": t.embodiment,
+    }
+
+
+def _history(t: Trajectory, i: int, n: int) -> list[dict[str, Any]]:
+    out = []
+    for s in t.steps[max(0, i - n) : i]:
+        h: dict[str, Any] = {"step": s.step_index, "pose": [_r(v) for v in s.pose.to_list()], "action": s.action.to_dict()}
+        h["action"]["velocity"] = [_r(v) for v in h["action"]["velocity"]]
+        if s.nav_action:
+            h["nav_action"] = s.nav_action
+        out.append(h)
+    return out
+
+
+def _existing(folder: Path, paths: list[str]) -> list[str]:
+    return [p for p in paths if (folder / p).exists()]
+
+
+def _step_frames(folder: Path, t: Trajectory, i: int, history_frames: int) -> dict[str, list[str]]:
+    idx = [t.steps[j].step_index for j in range(max(0, i - history_frames), i + 1)]
+    frames: dict[str, list[str]] = {}
+    rgb = _existing(folder, [frame_paths(k)["rgb"] for k in idx])
+    if rgb and rgb[-1] == frame_paths(t.steps[i].step_index)["rgb"]:
+        frames["rgb"] = rgb
+    for mod in ("depth", "point"):
+        cur = _existing(folder, [frame_paths(t.steps[i].step_index)[mod]])
+        if cur:
+            frames[mod] = cur
+    return frames
+
+
+def nav_segments(t: Trajectory, max_cm: float, max_deg: float) -> list[tuple[int, NavCommand]]:
+    """Runs of identical nav primitives as ``(start position in steps, merged command)``."""
+    segs: list[tuple[int, NavCommand]] = []
+    i = 0
+    n = len(t.steps)
+    while i < n:
+        text = t.steps[i].nav_action
+        if not text:
+            i += 1
+            continue
+        try:
+            cmd = NavCommand.parse(text)
+        except ValueError as e:
+            raise ValueError(f"trajectory {t.episode_id} step {t.steps[i].step_index}: nav_action: {e}") from None
+        if cmd.kind == "stop":
+            segs.append((i, cmd))
+            i += 1
+            continue
+        cap = max_cm if cmd.kind == "forward" else max_deg
+        total, j = cmd.amount, i + 1
+        while j < n and t.steps[j].nav_action:
+            nxt = NavCommand.parse(t.steps[j].nav_action)
+            if nxt.kind != cmd.kind or total + nxt.amount > cap + 1e-9:
+                break
+            total += nxt.amount
+            j += 1
+        segs.append((i, NavCommand(cmd.kind, round(total, 1))))
+        i = j
+    return segs
+
+
+def nav_plan(t: Trajectory, max_cm: float = 1e9, max_deg: float = 1e9) -> str:
+    """The whole episode as merged nav commands joined by ``; `` (the episode answer)."""
+    cmds = [c.text() for _, c in nav_segments(t, max_cm, max_deg)]
+    if not cmds:  # no nav labels (e.g. a QUARD log): describe the behaviors instead
+        seq: list[str] = []
+        for s in t.steps:
+            if not seq or seq[-1] != s.action.behavior:
+                seq.append(s.action.behavior)
+        return "; ".join(seq) or "stop"
+    if cmds[-1] != "stop" and t.success:
+        cmds.append("stop")
+    return "; ".join(cmds)
+
+
+def _episode_facts(t: Trajectory, max_cm: float, max_deg: float) -> dict[str, Any]:
+    rooms: list[str] = []
+    seen: dict[str, dict[str, Any]] = {}
+    for s in t.steps:
+        if s.room and (not rooms or rooms[-1] != s.room):
+            rooms.append(s.room)
+        for o in s.objects_in_view:
+            d = seen.setdefault(o.object_id, {"category": o.category, "color": o.color, "room": o.room, "seen": 0, "closest_m": o.distance_m})
+            d["seen"] += 1
+            d["closest_m"] = min(d["closest_m"], o.distance_m)
+    salient = sorted(seen.values(), key=lambda d: (-d["seen"], d["closest_m"]))[:4]
+    for d in salient:
+        d["closest_m"] = _r(d["closest_m"], 1)
+    segs = nav_segments(t, max_cm, max_deg)
+    forward_m = sum(c.amount for _, c in segs if c.kind == "forward") / 100.0
+    turns = [f"{c.kind} {c.amount:g}" for _, c in segs if c.kind in ("left", "right")]
+    behaviors = sorted({s.action.behavior for s in t.steps} - {"locomotion", "stop"})
+    last = t.steps[-1] if t.steps else None
+    return {
+        "success": t.success,
+        "steps": len(t.steps),
+        "rooms": rooms,
+        "salient_objects": salient,
+        "forward_m": round(forward_m, 2),
+        "turns": turns,
+        "behaviors": behaviors,
+        "final_distance_to_goal_m": _r(last.distance_to_goal_m) if last else None,
+        "goal": t.goal_description,
+        "embodiment": t.embodiment,
+        "suite": t.suite,
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Planning
+# --------------------------------------------------------------------------------------
+
+
+def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[AnnotationRequest]]:
+    from ..schema import format_step_answer
+
+    t, folder = src.traj, src.folder.resolve()
+    objs, rooms = scene_vocabulary(t)
+    lex = lexicon_for(objs, rooms)
+    targets = lex.mentions(t.instruction) or lex.mentions(t.goal_description)
+    common = dict(
+        traj_key=src.key, folder=str(folder), episode_id=t.episode_id, split=t.split, embodiment=t.embodiment,
+        suite=t.suite, scene_id=t.scene_id, instruction=t.instruction, scene_objects=objs, scene_rooms=rooms,
+        targets=targets, source=t.source, scene_colors=scene_colors(t),
+    )
+    out: dict[str, list[AnnotationRequest]] = {g: [] for g in GRANULARITY_ORDER}
+    if not t.steps:
+        return out
+    # episode
+    k = max(1, cfg.episode_frames)
+    picks = sorted({round(j * (len(t.steps) - 1) / max(1, k - 1)) for j in range(k)})
+    ep_frames = {"rgb": _existing(folder, [frame_paths(t.steps[j].step_index)["rgb"] for j in picks])}
+    out["episode"].append(AnnotationRequest(
+        id=f"{src.key}-episode", granularity="episode", step_index=None,
+        history=_history(t, len(t.steps), cfg.history_steps * 4), frames={m: v for m, v in ep_frames.items() if v},
+        facts=_episode_facts(t, cfg.nav_max_cm, cfg.nav_max_deg), expert_answer=nav_plan(t, cfg.nav_max_cm, cfg.nav_max_deg), **common,
+    ))
+    # step
+    for i, s in enumerate(t.steps):
+        out["step"].append(AnnotationRequest(
+            id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
+            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
+            facts=_step_facts(t, i), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
+        ))
+    # nav
+    for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg):
+        s = t.steps[i]
+        facts = _step_facts(t, i)
+        facts["nav_command"] = cmd.text()
+        out["nav"].append(AnnotationRequest(
+            id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,
+            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
+            facts=facts, expert_answer=cmd.text(), **common,
+        ))
+    for g in out:  # a sample needs at least one observation
+        out[g] = [r for r in out[g] if r.frames]
+    return out
+
+
+def mix_counts(available: dict[str, int], mix: dict[str, float]) -> dict[str, int]:
+    """The largest counts with ``count[g] / count[h] == mix[g] / mix[h]`` that fit ``available``.
+
+    A granularity with weight 0, or with no candidates at all, gets 0 (and leaves the others).
+    """
+    w = {g: float(mix.get(g, 0.0)) for g in GRANULARITY_ORDER}
+    active = [g for g in GRANULARITY_ORDER if w[g] > 0 and available.get(g, 0) > 0]
+    if not active:
+        return {g: 0 for g in GRANULARITY_ORDER}
+    scale = min(available[g] / w[g] for g in active)
+    return {g: (min(available[g], int(math.floor(scale * w[g] + 1e-9))) if g in active else 0) for g in GRANULARITY_ORDER}
+
+
+def plan_requests(sources: list[SourceTrajectory], cfg: DataConfig) -> list[AnnotationRequest]:
+    """All requests of a run, in a fixed order (by granularity, then trajectory, then step)."""
+    check_split(sources)
+    keys = [s.key for s in sources]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise ValueError(f"two trajectories share the key(s) {dup} (suite + episode_id must be unique)")
+    pools: dict[str, list[AnnotationRequest]] = {g: [] for g in GRANULARITY_ORDER}
+    for src in sorted(sources, key=lambda s: s.key):
+        for g, reqs in _candidates(src, cfg).items():
+            pools[g].extend(reqs)
+    counts = mix_counts({g: len(v) for g, v in pools.items()}, cfg.mix)
+    out: list[AnnotationRequest] = []
+    for g in GRANULARITY_ORDER:
+        pool = pools[g]
+        rng = random.Random(f"{cfg.seed}-{g}")
+        chosen = set(rng.sample(range(len(pool)), counts[g])) if counts[g] < len(pool) else set(range(len(pool)))
+        out.extend(r for j, r in enumerate(pool) if j in chosen)
+    return out

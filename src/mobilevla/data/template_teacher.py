@@ -1,0 +1,174 @@
+"""The offline, deterministic template teacher (the paper's "Template-CoT" source).
+
+Its reasoning is built only from what the simulator labelled (objects in view with bearing and
+distance, progress, the next turn, the free distance ahead, the executed action), with phrasing
+varied by a generator seeded from the sample id: the same sample always gets the same text.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import random
+from typing import Any
+
+from ..schema import format_output
+
+TEMPLATE_VERSION = "template-v1"
+
+
+def _rng(key: str) -> random.Random:
+    return random.Random(int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big"))
+
+
+def _direction(bearing_deg: float) -> str:
+    b = bearing_deg
+    if abs(b) <= 10:
+        return "straight ahead"
+    side = "left" if b > 0 else "right"
+    if abs(b) <= 35:
+        return f"ahead to the {side}"
+    if abs(b) <= 100:
+        return f"on my {side}"
+    return f"behind me to the {side}"
+
+
+def _obj(o: dict[str, Any]) -> str:
+    color = f"{o['color']} " if o.get("color") else ""
+    return f"the {color}{o['category']} {o['distance_m']:g} m {_direction(o['bearing_deg'])}"
+
+
+def _goal_sentence(rng: random.Random, targets: list[str], instruction: str) -> str:
+    if targets:
+        t = targets[-1] if len(targets) > 1 else targets[0]
+        via = f" by way of the {targets[0]}" if len(targets) > 1 and targets[0] != t else ""
+        return rng.choice([
+            f"The instruction asks me to get to the {t}{via}.",
+            f"My target is the {t}{via}, as the instruction says.",
+            f"Following the instruction, I am heading for the {t}{via}.",
+        ])
+    short = instruction.strip().rstrip(".")
+    return rng.choice([f'The instruction is: "{short}".', f'I am carrying out "{short}".'])
+
+
+def _where(rng: random.Random, f: dict[str, Any]) -> str:
+    parts = []
+    if f.get("room"):
+        parts.append(rng.choice([f"I am in the {f['room']}", f"I am currently in the {f['room']}"]))
+    if f.get("progress") is not None:
+        pct = round(100 * float(f["progress"]))
+        parts.append(rng.choice([f"about {pct}% of the route is behind me", f"I have covered roughly {pct}% of the path"]))
+    if f.get("distance_to_goal_m") is not None:
+        parts.append(f"the goal is {f['distance_to_goal_m']:g} m away")
+    if not parts:
+        return ""
+    s = ", ".join(parts)
+    return s[0].upper() + s[1:] + "."
+
+
+def _seen(rng: random.Random, objects: list[dict[str, Any]]) -> str:
+    if not objects:
+        return rng.choice(["No labelled object is in view right now.", "Nothing notable is in view."])
+    names = [_obj(o) for o in objects[:3]]
+    listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+    return rng.choice([f"I can see {listed}.", f"In view: {listed}.", f"The camera shows {listed}."])
+
+
+def _clearance(rng: random.Random, f: dict[str, Any]) -> str:
+    d = f.get("obstacle_ahead_m")
+    out = []
+    if d is not None:
+        if d < 0.6:
+            out.append(rng.choice([f"An obstacle is only {d:g} m in front of me.", f"Something blocks the way {d:g} m ahead."]))
+        else:
+            out.append(rng.choice([f"The way ahead is clear for {d:g} m.", f"There is {d:g} m of free space in front."]))
+    if f.get("next_turn") and f.get("next_turn_distance_m") is not None:
+        out.append(rng.choice([
+            f"The route bends {f['next_turn']} in {f['next_turn_distance_m']:g} m.",
+            f"The path has its next bend, to the {f['next_turn']}, {f['next_turn_distance_m']:g} m on.",
+        ]))
+    return " ".join(out)
+
+
+_BEHAVIOR_PHRASES = {
+    "crawl": "lower my body and crawl under it",
+    "unload": "unload what I carry",
+    "reach": "reach toward the object",
+    "grasp": "grasp the object",
+    "lift": "lift the object",
+    "transport": "carry the object toward its destination",
+    "place": "place the object down",
+    "stand": "stand still and steady",
+    "sit": "sit down",
+}
+
+
+def _decision(rng: random.Random, a: dict[str, Any]) -> str:
+    vx, vy, w, beh = a["vx"], a["vy"], a["omega"], a["behavior"]
+    if beh == "stop" or (beh == "locomotion" and abs(vx) < 0.03 and abs(vy) < 0.03 and abs(w) < 0.03):
+        return rng.choice(["I have reached the goal, so I stop.", "The goal is reached; I stop here."])
+    if beh in _BEHAVIOR_PHRASES:
+        return f"So I {_BEHAVIOR_PHRASES[beh]}."
+    side = "left" if w > 0 else "right"
+    if abs(vx) < 0.05 and abs(w) >= 0.05:
+        return rng.choice([f"So I rotate in place to the {side}.", f"So I turn {side} on the spot."])
+    if vx >= 0.05 and abs(w) >= 0.15:
+        return rng.choice([f"So I walk forward while turning {side}.", f"So I keep moving and curve to the {side}."])
+    if vx >= 0.05:
+        return rng.choice([f"So I move forward at {vx:g} m/s.", f"So I go straight ahead at {vx:g} m/s."])
+    if vx <= -0.05:
+        return "So I back up slowly."
+    return f"So I sidestep to the {'left' if vy > 0 else 'right'}."
+
+
+class TemplateTeacher:
+    """Offline teacher; deterministic; grounded only in the request's labelled facts."""
+
+    name = "template"
+    version = TEMPLATE_VERSION
+    concurrency = 1
+
+    def annotate(self, request) -> "TeacherReply":
+        from .teachers import TeacherReply
+
+        rng = _rng(request.id)
+        f = request.facts
+        g = request.granularity
+        if g == "episode":
+            reasoning = self._episode(rng, request)
+        else:
+            parts = [_goal_sentence(rng, request.targets, request.instruction), _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
+            if g == "step":
+                parts.append(_decision(rng, f["action"]))
+            else:
+                cmd = f["nav_command"]
+                parts.append(rng.choice([f"So the next decision is to {cmd}.", f"Therefore I {cmd}.", f"The next move is: {cmd}."])
+                             if cmd != "stop" else rng.choice(["The goal is here, so I stop.", "I have arrived, so the decision is to stop."]))
+            reasoning = " ".join(p for p in parts if p)
+        return TeacherReply(format_output(reasoning, request.expert_answer), {"teacher": self.name, "version": self.version})
+
+    def _episode(self, rng: random.Random, request) -> str:
+        f = request.facts
+        parts = [_goal_sentence(rng, request.targets, request.instruction)]
+        d = f.get("final_distance_to_goal_m")
+        where = f" {d:g} m from the goal" if d is not None else ""
+        if f.get("success"):
+            parts.append(rng.choice([f"The episode succeeded after {f['steps']} steps, ending{where}.", f"Outcome: success in {f['steps']} steps, stopping{where}."]))
+        else:
+            parts.append(rng.choice([f"The episode failed after {f['steps']} steps, ending{where}.", f"Outcome: failure after {f['steps']} steps, ending{where}."]))
+        if f.get("rooms"):
+            parts.append("The route passed through the " + " then the ".join(f["rooms"]) + ".")
+        sal = f.get("salient_objects") or []
+        if sal:
+            names = [f"the {o.get('color', '') + ' ' if o.get('color') else ''}{o['category']}" for o in sal[:3]]
+            parts.append(rng.choice(["Salient landmarks were ", "The most useful landmarks were "]) + ", ".join(names) + ".")
+        strat = []
+        if f.get("forward_m"):
+            strat.append(f"walk about {f['forward_m']:g} m in total")
+        if f.get("turns"):
+            strat.append("turn " + ", ".join(t.replace(" ", " by ") + " degrees" for t in f["turns"][:4]))
+        if f.get("behaviors"):
+            strat.append("use the " + ", ".join(f["behaviors"]) + " skill(s)")
+        if strat:
+            parts.append(rng.choice(["The strategy was to ", "The executed plan was to "]) + "; ".join(strat) + ".")
+        return " ".join(parts)
+

@@ -1,0 +1,138 @@
+"""Policies the server can serve.
+
+* ``MobileVLABackend``: a ``mobilevla.model.MobileVLAPolicy`` checkpoint (``serve --checkpoint``).
+* ``ScriptedBackend``: a fixed sequence of task-level commands, no model (``serve --scripted``),
+  for robot bring-up: check the network, the safety limits and the controller with commands
+  you know before a model drives the robot.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from typing import Any, Sequence
+
+from ..types import DEFAULT_BEHAVIORS, Observation, PolicyOutput, TaskAction
+
+
+def observation_spec(rgb_frames: int | None, image_size: int | None, num_points: int | None, point_channels: int = 3,
+                     depth: bool = True, points: bool = True) -> dict[str, Any]:
+    spec: dict[str, Any] = {"rgb": {"dtype": "uint8", "shape": [rgb_frames, image_size, image_size, 3], "required": True}}
+    if depth:
+        spec["depth"] = {"dtype": "float32", "shape": [rgb_frames, image_size, image_size], "required": False}
+    if points:
+        spec["points"] = {"dtype": "float32", "shape": [num_points, point_channels], "required": False}
+    return spec
+
+
+class ScriptedBackend:
+    """Answers every request with the next command of ``script`` (cycled)."""
+
+    def __init__(self, script: Sequence[TaskAction], behaviors: Sequence[str] = DEFAULT_BEHAVIORS,
+                 image_size: int = 64, rgb_frames: int = 1, num_points: int = 256, delay_s: float = 0.0,
+                 limits: dict | None = None):
+        if not script:
+            raise ValueError("ScriptedBackend needs at least one command")
+        self._cycle = itertools.cycle(list(script))
+        self._lock = threading.Lock()
+        self.behaviors = list(behaviors)
+        self.image_size, self.rgb_frames, self.num_points = image_size, rgb_frames, num_points
+        self.delay_s = delay_s
+        self.limits = limits or {"vx": [-1.0, 1.5], "vy": [-0.6, 0.6], "omega": [-2.0, 2.0]}
+        self.calls: list[int] = []  # batch sizes seen
+
+    @classmethod
+    def parse(cls, text: str, **kw) -> "ScriptedBackend":
+        """``"0.3,0,0.1,locomotion;0,0,0,stop"``: commands separated by ';'."""
+        cmds = []
+        for part in text.split(";"):
+            f = [x.strip() for x in part.split(",")]
+            if len(f) not in (3, 4):
+                raise ValueError(f"scripted command {part!r} must be 'vx,vy,omega[,behavior]'")
+            cmds.append(TaskAction(float(f[0]), float(f[1]), float(f[2]), f[3] if len(f) == 4 else "locomotion"))
+        return cls(cmds, **kw)
+
+    def metadata(self) -> dict[str, Any]:
+        return {
+            "model_id": "scripted",
+            "behaviors": self.behaviors,
+            "action_limits": self.limits,
+            "observation_spec": observation_spec(self.rgb_frames, self.image_size, self.num_points),
+        }
+
+    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories) -> list[PolicyOutput]:
+        self.calls.append(len(observations))
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        out = []
+        for _ in observations:
+            with self._lock:
+                a = next(self._cycle)
+            out.append(PolicyOutput(reasoning="scripted", answer=a.behavior, action=a, timing_ms={"decode": 0.0}))
+        return out
+
+
+class MobileVLABackend:
+    """Serves a ``MobileVLAPolicy`` with one ``act_batch`` call per batch."""
+
+    def __init__(self, policy: Any, model_id: str = "mobilevla", control_rate_hz: float = 4.0):
+        self.policy = policy
+        self.model_id = model_id
+        self.control_rate_hz = control_rate_hz
+
+    @classmethod
+    def from_checkpoint(cls, path: str, device: str | None = None, **kw) -> "MobileVLABackend":
+        from ..model.policy import MobileVLAPolicy
+
+        import os
+
+        policy = MobileVLAPolicy.from_pretrained(path, map_location=device or "cpu")
+
+        return cls(policy, model_id=kw.pop("model_id", os.path.basename(os.path.normpath(str(path)))), **kw)
+
+    def _model_cfg(self):
+        p = self.policy
+        for name in ("model_config", "cfg", "config"):
+            c = getattr(p, name, None)
+            if c is None:
+                continue
+            if hasattr(c, "image_size"):
+                return c
+            if hasattr(c, "model") and hasattr(c.model, "image_size"):
+                return c.model
+        return None
+
+    def _behaviors(self) -> list[str]:
+        v = getattr(self.policy, "vocab", None) or getattr(self.policy, "behavior_vocab", None)
+        if v is not None:
+            return list(v.names) if hasattr(v, "names") else list(v)
+        return list(DEFAULT_BEHAVIORS)
+
+    def metadata(self) -> dict[str, Any]:
+        c = self._model_cfg()
+        spec = observation_spec(
+            getattr(c, "rgb_frames", None), getattr(c, "image_size", None), getattr(c, "num_points", None),
+            getattr(c, "point_channels", 3),
+        )
+        limits = None
+        robot = getattr(getattr(getattr(self.policy, "cfg", None), "sim", None), "robot", None)
+        if robot is not None:  # the embodiment the checkpoint was trained for
+            from ..sim.robots import get_robot
+
+            limits = get_robot(robot).limits.to_dict()
+        return {
+            "model_id": self.model_id,
+            "behaviors": self._behaviors(),
+            "action_limits": limits,
+            "observation_spec": spec,
+            "control_rate_hz": self.control_rate_hz,
+        }
+
+    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories) -> list[PolicyOutput]:
+        import torch
+
+        with torch.inference_mode():
+            if hasattr(self.policy, "act_batch"):
+                return list(self.policy.act_batch(list(observations), list(instructions), list(histories)))
+            return [self.policy.act(o, i, h) for o, i, h in zip(observations, instructions, histories)]

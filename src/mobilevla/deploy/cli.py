@@ -1,0 +1,163 @@
+"""``mobilevla serve`` and ``mobilevla robot`` (argparse only at import; heavy imports in handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
+    if name == "serve":
+        _add_serve(subparsers)
+    elif name == "robot":
+        _add_robot(subparsers)
+    else:
+        raise ValueError(f"mobilevla.deploy.cli has no command {name!r}")
+
+
+# ---------------------------------------------------------------------- serve
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="the remote policy server (WebSocket + msgpack, docs/protocol.md)",
+                       description="Serve a checkpoint to robots over WebSocket (binary msgpack frames, no pickle).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="a MobileVLAPolicy checkpoint directory (save_pretrained)")
+    src.add_argument("--scripted", metavar="CMDS",
+                     help="no model: answer with 'vx,vy,omega[,behavior];...' in turn (robot bring-up)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback; 0.0.0.0 for the LAN)")
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument("--api-key", default=None, help="require 'X-API-Key: KEY' (or env MOBILEVLA_API_KEY)")
+    p.add_argument("--device", default=None, help="torch device for the model (cpu, cuda, cuda:1)")
+    p.add_argument("--max-batch", type=int, default=8)
+    p.add_argument("--batch-window-ms", type=float, default=5.0)
+    p.add_argument("--max-frame-mb", type=float, default=16.0)
+    p.add_argument("--control-rate-hz", type=float, default=4.0)
+    p.add_argument("-v", "--verbose", action="store_true")
+    p.set_defaults(func=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import os
+
+    from .config import ServerConfig
+    from .server import PolicyServer
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg = ServerConfig(host=args.host, port=args.port, max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
+                       max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), control_rate_hz=args.control_rate_hz)
+    if args.checkpoint:
+        if not os.path.isdir(args.checkpoint):
+            raise FileNotFoundError(f"checkpoint directory not found: {args.checkpoint}")
+        from .backends import MobileVLABackend
+
+        backend = MobileVLABackend.from_checkpoint(args.checkpoint, device=args.device, control_rate_hz=args.control_rate_hz)
+    else:
+        from .backends import ScriptedBackend
+
+        backend = ScriptedBackend.parse(args.scripted)
+    api_key = args.api_key or os.environ.get("MOBILEVLA_API_KEY") or None
+    server = PolicyServer(backend, cfg, api_key=api_key)
+    meta = server.metadata
+    print(f"serving {meta.get('model_id')} on ws://{cfg.host}:{cfg.port} (protocol v{meta['protocol_version']}, "
+          f"GET /healthz, API key {'required' if api_key else 'off'})", flush=True)
+    try:
+        asyncio.run(server.serve())
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+# ---------------------------------------------------------------------- robot
+def _add_robot(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("robot", help="the robot-side runtime (sim, Go2, G1) and the SDK twin")
+    rs = p.add_subparsers(dest="robot_command", metavar="SUBCOMMAND")
+    r = rs.add_parser("run", help="sense -> server -> safety -> controller, until stopped",
+                      description="Run the robot-side loop against a policy server.")
+    r.add_argument("--server", required=True, help="ws://HOST:PORT of 'mobilevla serve'")
+    r.add_argument("--robot", choices=["sim", "go2", "g1"], required=True)
+    r.add_argument("--instruction", required=True)
+    r.add_argument("--api-key", default=None, help="or env MOBILEVLA_API_KEY")
+    r.add_argument("--interface", default="eth0", help="go2/g1: the network interface wired to the robot (lo for the twin)")
+    r.add_argument("--domain", type=int, default=0, help="go2/g1: DDS domain id (real robots: 0)")
+    r.add_argument("--sim-backend", choices=["kinematic", "mujoco"], default="kinematic",
+                   help="sim: numpy twin or the MuJoCo simulator")
+    r.add_argument("--camera", choices=["realsense", "twin"], default="realsense",
+                   help="go2/g1: RGB-D source (twin: render the simulated room from the robot's odometry)")
+    r.add_argument("--rate", type=float, default=4.0, help="decisions per second (0: as fast as possible)")
+    r.add_argument("--watchdog", type=float, default=0.75, help="stop when no fresh command within this many seconds")
+    r.add_argument("--steps", type=int, default=0, help="stop after N decisions (0: no limit)")
+    r.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: no limit)")
+    r.add_argument("--give-up-after", type=float, default=0.0, help="end when the server is unreachable this long (0: never)")
+    r.add_argument("--stop-on-stop", action="store_true", help="end when the policy says 'stop'")
+    r.add_argument("--latency-out", default=None, help="write the latency summary (JSON) here")
+    r.add_argument("-v", "--verbose", action="store_true")
+    r.set_defaults(func=_run_robot)
+    t = rs.add_parser("twin", help="the simulated Go2/G1 answering the Unitree SDK's RPC services over DDS")
+    t.add_argument("--robot", choices=["go2", "g1"], default="go2")
+    t.add_argument("--domain", type=int, default=1)
+    t.add_argument("--interface", default="lo")
+    t.add_argument("--log", default=None)
+    t.add_argument("--duration", type=float, default=0.0)
+    t.set_defaults(func=_run_twin)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _run_twin(args: argparse.Namespace) -> int:
+    from .dds_twin import main
+
+    argv = ["--robot", args.robot, "--domain", str(args.domain), "--interface", args.interface, "--duration", str(args.duration)]
+    if args.log:
+        argv += ["--log", args.log]
+    return main(argv)
+
+
+def _run_robot(args: argparse.Namespace) -> int:
+    import os
+    import signal
+
+    from .client import AuthError, PolicyClient
+    from .config import RuntimeConfig
+    from .robots import make_controller
+    from .runtime import RobotRuntime
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.robot == "sim":
+        ctl = make_controller("sim", backend=args.sim_backend)
+    else:
+        camera = None
+        if args.camera == "realsense":
+            from .robots.cameras import RealSenseCamera
+
+            camera = RealSenseCamera()
+        ctl = make_controller(args.robot, network_interface=args.interface, domain_id=args.domain, camera=camera)
+    cfg = RuntimeConfig(watchdog_s=args.watchdog, control_rate_hz=args.rate, max_steps=args.steps,
+                        max_duration_s=args.duration, give_up_after_s=args.give_up_after,
+                        stop_on_stop_behavior=args.stop_on_stop)
+    client = PolicyClient(args.server, api_key=args.api_key or os.environ.get("MOBILEVLA_API_KEY"),
+                          request_timeout_s=cfg.request_timeout_s, open_timeout_s=cfg.open_timeout_s)
+
+    def show(step) -> None:
+        a = step.action
+        print(f"step {step.step:4d}  vx={a.vx:+.2f} vy={a.vy:+.2f} w={a.omega:+.2f} {a.behavior:<10s} "
+              f"{step.latency.total:6.1f} ms {','.join(step.safety)}", flush=True)
+
+    rt = RobotRuntime(ctl, client, args.instruction, cfg, on_step=show)
+    signal.signal(signal.SIGTERM, lambda *_: rt.request_stop())
+    try:
+        res = rt.run()
+    except AuthError as e:
+        print(f"mobilevla robot run: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        rt.request_stop()
+        return 130
+    print(f"\nended by: {res.ended_by}; decisions {res.steps}; reconnects {res.reconnects}; "
+          f"watchdog stops {res.watchdog_trips}; safety {res.safety_counts}")
+    if res.steps:
+        print(res.latency.table(f"{args.robot} ({args.server})"))
+    if args.latency_out:
+        with open(args.latency_out, "w", encoding="utf-8") as fh:
+            json.dump({"robot": args.robot, "decisions": res.steps, "summary": res.latency.summary()}, fh, indent=2)
+    return 0 if res.steps else 1

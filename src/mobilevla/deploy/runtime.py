@@ -1,0 +1,202 @@
+"""The robot-side loop: sense -> preprocess -> serialise -> send -> receive -> safety -> controller.
+
+    controller = make_controller("go2", network_interface="eth0")
+    client = PolicyClient("ws://gpu-box:8765", api_key=KEY)
+    result = RobotRuntime(controller, client, "walk to the door", RuntimeConfig()).run()
+    print(result.latency.table("Go2"))
+
+Safety holds whatever the network does: every command goes through ``SafetyFilter``; the
+``Watchdog`` thread calls ``controller.stop()`` when no fresh command reached the controller
+within ``watchdog_s``; an error reply or a lost connection stops the robot at once, and the
+runtime reconnects with exponential backoff. numpy, msgpack and websockets only.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from ..types import TaskAction
+from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
+from .config import RuntimeConfig
+from .latency import LatencyRecord, LatencyStats
+from .preprocess import Preprocessor
+from .robots.base import Controller
+from .safety import Backoff, SafetyFilter, Watchdog, intersect_limits, limits_from_dict
+
+log = logging.getLogger("mobilevla.deploy.runtime")
+
+
+@dataclass
+class StepRecord:
+    step: int
+    action: TaskAction  # what the controller received
+    raw: TaskAction  # what the server sent
+    reasoning: str
+    safety: list[str]
+    latency: LatencyRecord
+
+
+@dataclass
+class RunResult:
+    steps: int = 0
+    latency: LatencyStats = field(default_factory=LatencyStats)
+    records: list[StepRecord] = field(default_factory=list)
+    reconnects: int = 0
+    connection_failures: int = 0
+    server_errors: list[str] = field(default_factory=list)
+    watchdog_trips: int = 0
+    safety_counts: dict[str, int] = field(default_factory=dict)
+    ended_by: str = ""
+    metadata: dict | None = None
+
+
+class RobotRuntime:
+    def __init__(
+        self,
+        controller: Controller,
+        client: PolicyClient,
+        instruction: str,
+        config: RuntimeConfig | None = None,
+        on_step: Callable[[StepRecord], None] | None = None,
+        keep_records: int = 10_000,
+    ):
+        self.controller = controller
+        self.client = client
+        self.instruction = instruction
+        self.config = config or RuntimeConfig()
+        self.on_step = on_step
+        self.keep_records = keep_records
+        self._stop = threading.Event()
+        self.watchdog: Watchdog | None = None
+        self.safety: SafetyFilter | None = None
+        self.preprocessor: Preprocessor | None = None
+
+    def request_stop(self) -> None:
+        """Ask the loop to end after the current step (thread-safe)."""
+        self._stop.set()
+
+    # ------------------------------------------------------------------ set-up
+    def _configure(self, meta: dict) -> None:
+        server_limits = limits_from_dict(meta.get("action_limits"))
+        limits = intersect_limits(self.controller.limits, server_limits)
+        behaviors = frozenset(self.controller.behaviors)
+        if meta.get("behaviors"):
+            behaviors = (behaviors & frozenset(meta["behaviors"])) if behaviors else frozenset(meta["behaviors"])
+        self.safety = SafetyFilter(limits, behaviors, self.safety.counts if self.safety else {})
+        if self.preprocessor is None:
+            self.preprocessor = Preprocessor(
+                meta.get("observation_spec", {}), self.controller.robot_T_camera, self.config.seed, self.config.num_points
+            )
+
+    def _connect(self, result: RunResult, deadline: float) -> bool:
+        """Connect with backoff until it works, the run is stopped, or the give-up time passes."""
+        backoff = Backoff(self.config.reconnect_initial_s, self.config.reconnect_max_s)
+        first = result.metadata is None
+        lost_since = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                meta = self.client.connect()
+            except AuthError:
+                raise
+            except ConnectionLost as e:
+                result.connection_failures += 1
+                give_up = self.config.give_up_after_s
+                if give_up and time.monotonic() - lost_since > give_up:
+                    result.ended_by = f"server unreachable for {give_up:.1f} s: {e}"
+                    return False
+                delay = backoff.next()
+                if time.monotonic() + delay > deadline:
+                    result.ended_by = f"time limit while reconnecting: {e}"
+                    return False
+                log.warning("%s; retrying in %.2f s", e, delay)
+                self._stop.wait(delay)
+                continue
+            if not first:
+                result.reconnects += 1
+            result.metadata = meta
+            self._configure(meta)
+            return True
+        result.ended_by = result.ended_by or "stopped"
+        return False
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> RunResult:
+        cfg = self.config
+        result = RunResult()
+        t_start = time.monotonic()
+        deadline = t_start + cfg.max_duration_s if cfg.max_duration_s > 0 else float("inf")
+        period = 1.0 / cfg.control_rate_hz if cfg.control_rate_hz > 0 else 0.0
+        history: list[dict] = []
+        self.controller.connect()
+        self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()
+        try:
+            if not self._connect(result, deadline):
+                return result
+            while not self._stop.is_set():
+                if cfg.max_steps and result.steps >= cfg.max_steps:
+                    result.ended_by = "max_steps"
+                    break
+                if time.monotonic() >= deadline:
+                    result.ended_by = "max_duration"
+                    break
+                if self.controller.done:
+                    result.ended_by = "episode_done"
+                    break
+                t_period = time.monotonic()
+                obs = self.controller.get_observation()
+                t_acq = time.perf_counter()  # observation acquired: the latency clock starts
+                wire = self.preprocessor(obs)
+                t_pre = time.perf_counter()
+                try:
+                    reply: InferReply = self.client.infer(wire, self.instruction, history[-8:] or None)
+                except ServerError as e:
+                    self.controller.stop()
+                    result.server_errors.append(str(e))
+                    log.error("server error: %s (robot stopped)", e)
+                    self._stop.wait(max(period, 0.05))
+                    continue
+                except ConnectionLost as e:
+                    self.controller.stop()
+                    log.warning("lost the server (%s): robot stopped, reconnecting", e)
+                    if not self._connect(result, deadline):
+                        break
+                    continue
+                t_rx = time.perf_counter()
+                action, events = self.safety(reply.action)
+                self.controller.send_command(action)
+                t_tx = time.perf_counter()
+                self.watchdog.feed()
+                history.append(action.to_dict())
+                del history[:-16]
+                t_hand = time.perf_counter()
+                rec = LatencyRecord.from_parts(
+                    (t_pre - t_acq) * 1e3, reply.client_timing_ms, reply.server_timing_ms,
+                    (t_tx - t_rx) * 1e3, (t_hand - t_tx) * 1e3, (t_hand - t_acq) * 1e3,
+                )
+                result.latency.add(rec)
+                step = StepRecord(result.steps, action, reply.action, reply.reasoning, [e.kind for e in events], rec)
+                if len(result.records) < self.keep_records:
+                    result.records.append(step)
+                result.steps += 1
+                if self.on_step is not None:
+                    self.on_step(step)
+                if cfg.stop_on_stop_behavior and action.behavior == "stop":
+                    result.ended_by = "policy_stop"
+                    break
+                if period:
+                    self._stop.wait(max(period - (time.monotonic() - t_period), 0.0))
+            else:
+                result.ended_by = result.ended_by or "stopped"
+        finally:
+            self.controller.stop()
+            self.watchdog.close()
+            result.watchdog_trips = self.watchdog.trips
+            if self.safety is not None:
+                result.safety_counts = dict(self.safety.counts)
+            self.client.close()
+            self.controller.disconnect()
+        return result

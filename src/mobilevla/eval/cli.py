@@ -1,0 +1,123 @@
+"""``mobilevla eval``: benchmark metrics and closed-loop evaluation.
+
+Subcommands:
+
+* ``mobilevla eval metrics --logs LOGS.jsonl [--gt GT.json[.gz]] [--dtw exact|fast]``: prints
+  one JSON object (design.md section 4). ``--gt`` is needed for VLN logs (nDTW/SDTW).
+* ``mobilevla eval run --policy oracle|random|forward --suite r2r|rxr|quard|g1 --split S
+  --episodes N --out DIR``: plays a baseline on a suite, writes ``DIR/episodes.jsonl`` and
+  ``DIR/metrics.json``.
+* ``mobilevla eval generate --suite r2r|rxr --split S --episodes N --out DIR``: writes the
+  R2R-CE-format episode files of a generated suite.
+
+Only ``argparse`` (and the standard library) are imported at module level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+SUITES = ("r2r", "rxr", "quard", "g1")
+SPLITS = ("train", "val_seen", "val_unseen")
+POLICIES = ("oracle", "random", "forward")
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help="benchmark metrics and closed-loop evaluation")
+    sub = p.add_subparsers(dest="eval_command", metavar="SUBCOMMAND")
+
+    m = sub.add_parser("metrics", help="VLN-CE / QUARD / G1 metrics of a per-episode log; prints JSON")
+    m.add_argument("--logs", required=True, help="per-episode JSONL log (design.md section 4)")
+    m.add_argument("--gt", default=None, help="ground truth {episode_id: {locations: [...]}} .json or .json.gz")
+    m.add_argument("--dtw", choices=("exact", "fast"), default="fast", help="DTW used by nDTW (VLN-CE default: fast)")
+    m.add_argument("--success-distance", type=float, default=3.0, help="metres (VLN-CE: 3.0)")
+    m.set_defaults(func=_cmd_metrics)
+
+    r = sub.add_parser("run", help="play a policy on a benchmark suite; write logs and metrics")
+    r.add_argument("--policy", required=True, help="oracle | random | forward (more are registered by plug-ins)")
+    r.add_argument("--suite", choices=SUITES, required=True)
+    r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen (QUARD/G1: any)")
+    r.add_argument("--episodes", type=int, default=None, help="episodes (QUARD: per task; G1: trials per task)")
+    r.add_argument("--out", required=True, help="output folder (resumable: logged episodes are skipped)")
+    r.add_argument("--workers", type=int, default=1, help="worker processes (spawn)")
+    r.add_argument("--seed", type=int, default=0, help="policy seed")
+    r.add_argument("--dtw", choices=("exact", "fast"), default="fast")
+    r.add_argument("--data", default=None, help="R2R-CE/RxR-CE episode file to run instead of generated episodes")
+    r.add_argument("--max-steps", type=int, default=None, help="override the suite's step limit")
+    r.set_defaults(func=_cmd_run)
+
+    g = sub.add_parser("generate", help="write generated R2R-CE/RxR-CE-format episode files")
+    g.add_argument("--suite", choices=("r2r", "rxr"), required=True)
+    g.add_argument("--split", choices=SPLITS, required=True)
+    g.add_argument("--episodes", type=int, default=20)
+    g.add_argument("--out", required=True)
+    g.set_defaults(func=_cmd_generate)
+
+    def _help(args: argparse.Namespace) -> int:
+        p.print_help()
+        return 0
+
+    p.set_defaults(func=_help)
+    return p
+
+
+def _cmd_metrics(args: argparse.Namespace) -> int:
+    from .episode_log import read_json_any, read_jsonl
+    from .metrics import suite_metrics_from_logs
+
+    try:
+        rows = read_jsonl(args.logs)
+        if not rows:
+            raise ValueError(f"{args.logs}: the log has no episodes")
+        records = [r for _, r in rows]
+        where = [w for w, _ in rows]
+        suite = {str(r.get("suite", "")) if isinstance(r, dict) else "" for r in records}
+        gt = None
+        if args.gt is not None:
+            gt = read_json_any(args.gt)
+            if not isinstance(gt, dict):
+                raise ValueError(f"{args.gt}: must be a JSON object mapping episode ids to {{locations: [...]}}")
+        elif not suite & {"quard", "g1"}:
+            raise ValueError("--gt is required for VLN logs (nDTW needs the reference locations)")
+        out = suite_metrics_from_logs(records, gt, dtw=args.dtw, where=where)
+    except ValueError as e:
+        print(f"mobilevla eval metrics: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, sort_keys=False))
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .runner import RunConfig, run_suite
+
+    cfg = RunConfig(
+        policy=args.policy,
+        suite=args.suite,
+        split=args.split,
+        episodes=args.episodes,
+        out=args.out,
+        workers=args.workers,
+        seed=args.seed,
+        dtw=args.dtw,
+        data=args.data,
+        max_steps=args.max_steps,
+    )
+    try:
+        metrics = run_suite(cfg, progress=True)
+    except ValueError as e:
+        print(f"mobilevla eval run: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics))
+    return 0
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from ..tasks.vln import write_vlnce_split
+    from ..tasks.vln_suite import generate_vln_suite
+
+    eps, gt = generate_vln_suite(args.suite, args.split, args.episodes)
+    paths = write_vlnce_split(args.out, args.suite, args.split, eps, gt)
+    print(json.dumps({"episodes": len(eps), "files": [str(p) for p in paths]}))
+    return 0

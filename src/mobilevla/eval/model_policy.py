@@ -1,0 +1,408 @@
+"""A trained checkpoint as a policy of the evaluation runner (``eval.runner``).
+
+``CheckpointPolicy`` implements the runner's policy interface (``reset(episode)``,
+``act(observation, info) -> PolicyOutput``) on top of ``MobileVLAPolicy.act``:
+
+* the prompt is built exactly as the data engine builds its step samples: ``Mode: step``, the
+  episode's instruction, and the last ``history_steps`` state-action pairs
+  (``{"step", "pose", "action", "nav_action"}``, ``data.requests._history``);
+* the RGB history is the last ``rgb_frames`` ego frames (the current one last), as the step
+  records' ``observation.rgb.paths`` hold them;
+* the action interface is selectable: ``"decoder"`` (the learned reasoning-conditioned
+  decoder) or ``"parsing"`` (deterministic parsing of the answer text, the paper's baseline);
+* greedy decoding by default; with ``sample=True`` the generator is seeded from
+  ``(seed, episode_id)``, so results do not depend on the number of workers.
+
+With ``trace_dir`` set, every step is also written to ``trace_dir/<episode_id>.jsonl``
+(reasoning, answer, raw text, action, well-formedness, per-stage timings) and, with
+``save_frames``, the ego frame to ``trace_dir/<episode_id>/NNNN.png``: the per-episode HTML
+pages of ``eval.report`` are built from these. A trace is rewritten when its episode restarts,
+so resumed runs stay consistent.
+
+Use it with ``run_checkpoint`` (the runner's ``play_episode``, logs, resume and metrics, on a
+rendering env, with spawned workers that know this policy)::
+
+    from mobilevla.eval.model_policy import run_checkpoint
+    metrics = run_checkpoint("runs/x/grpo/final", suite="r2r", out="runs/x/eval", workers=2)
+
+Importing this module also registers ``"checkpoint"`` in the runner's registry, so
+``run_suite(RunConfig(policy="checkpoint", policy_options={"checkpoint": DIR}))`` works in one
+process; note that ``run_suite``'s envs do not render (see ``make_render_env``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import deque
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..types import PolicyOutput, TaskAction
+from .baselines import register_policy
+
+INTERFACES = ("decoder", "parsing")
+_CACHE: dict[tuple[str, str], Any] = {}  # one loaded model per (checkpoint, interface) and process
+
+
+def load_checkpoint_policy(path: str | os.PathLike, action_interface: str = "decoder", threads: int = 0):
+    """``MobileVLAPolicy.from_pretrained`` once per process (the runner builds one policy per episode)."""
+    if action_interface not in INTERFACES:
+        raise ValueError(f"action_interface must be one of {list(INTERFACES)}, got {action_interface!r}")
+    key = (str(Path(path).resolve()), action_interface)
+    pol = _CACHE.get(key)
+    if pol is None:
+        import torch
+
+        if threads > 0:
+            torch.set_num_threads(threads)
+        from ..model import MobileVLAPolicy
+
+        p = Path(path)
+        if not (p / "model.safetensors").exists() and (p / "final" / "model.safetensors").exists():
+            p = p / "final"  # a training run folder
+        pol = MobileVLAPolicy.from_pretrained(p)
+        pol.action_interface = action_interface
+        _CACHE[key] = pol
+    return pol
+
+
+def _r(x: float, n: int = 2) -> float:
+    return round(float(x), n) + 0.0
+
+
+def nav_text(action: TaskAction, control_period_s: float = 0.25, turn_step_deg: float = 15.0) -> str | None:
+    """The discrete VLN-CE command nearest to an executed action, in the strict nav grammar
+    (the expert labels its steps with the command it would issue; a policy's own steps get
+    the command its action amounts to): stop, a turn in place, or a forward step."""
+    if action.behavior == "stop":
+        return "stop"
+    if action.behavior != "locomotion":
+        return None
+    vx, _, w = action.velocity
+    if abs(w) * control_period_s > math.radians(turn_step_deg) / 2 and vx < 0.3:
+        return f"turn {'left' if w > 0 else 'right'} {turn_step_deg:g} degrees"
+    if vx > 0.05:
+        return "move forward 25 cm"
+    return None
+
+
+def history_entry(step: int, pose: Sequence[float], action: TaskAction, nav_action: str | None = None) -> dict[str, Any]:
+    """One state-action pair as the data engine writes it into a step sample's ``history``."""
+    d = action.to_dict()
+    d["velocity"] = [_r(v) for v in d["velocity"]]
+    h: dict[str, Any] = {"step": int(step), "pose": [_r(v) for v in pose], "action": d}
+    if nav_action:
+        h["nav_action"] = nav_action
+    return h
+
+
+class CheckpointPolicy:
+    """A ``MobileVLAPolicy`` checkpoint behind the runner's policy interface."""
+
+    name = "checkpoint"
+    needs_env = False
+
+    def __init__(
+        self,
+        seed: int = 0,
+        checkpoint: str | None = None,
+        action_interface: str = "decoder",
+        history_steps: int = 4,
+        sample: bool = False,
+        temperature: float = 1.0,
+        max_new_tokens: int | None = None,
+        control_period_s: float = 0.25,
+        trace_dir: str | None = None,
+        save_frames: bool = False,
+        threads: int = 0,
+        model: Any = None,
+    ):
+        if model is None and not checkpoint:
+            raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
+        self.seed = int(seed)
+        self.model = model if model is not None else load_checkpoint_policy(checkpoint, action_interface, threads)
+        if model is not None:
+            self.model.action_interface = action_interface
+        self.action_interface = action_interface
+        self.history_steps = int(history_steps)
+        self.sample = bool(sample)
+        self.temperature = float(temperature)
+        self.max_new_tokens = max_new_tokens
+        self.control_period_s = float(control_period_s)
+        self.trace_dir = Path(trace_dir) if trace_dir else None
+        self.save_frames = bool(save_frames)
+        self.frames: deque = deque(maxlen=int(self.model.cfg.model.rgb_frames))
+        self.history: list[dict[str, Any]] = []
+        self.instruction = ""
+        self.episode_id = ""
+        self.t = 0
+        self.generator = None
+
+    # ------------------------------------------------------------------ runner interface
+    def reset(self, episode: Any) -> None:
+        self.episode_id = str(getattr(episode, "episode_id", ""))
+        self.instruction = episode_instruction(episode)
+        self.frames.clear()
+        self.history = []
+        self.t = 0
+        if self.sample:
+            import torch
+
+            self.generator = torch.Generator().manual_seed(_stable_seed(f"{self.seed}:{self.episode_id}"))
+        if self.trace_dir is not None:
+            self.trace_dir.mkdir(parents=True, exist_ok=True)
+            self._trace_path().write_text("", encoding="utf-8")
+
+    def act(self, observation: Any, info: dict[str, Any]) -> PolicyOutput:
+        import numpy as np
+
+        from ..types import Observation
+
+        for f in observation.rgb:
+            self.frames.append(f)
+        obs = Observation(
+            rgb=np.stack(list(self.frames)), depth=observation.depth, points=observation.points,
+            intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
+        )
+        hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
+        kw: dict[str, Any] = {}
+        if self.max_new_tokens:
+            kw["max_new_tokens"] = int(self.max_new_tokens)
+        if self.sample:
+            kw.update(generator=self.generator, temperature=self.temperature)
+        out: PolicyOutput = self.model.act(obs, self.instruction, hist or None, sample=self.sample, **kw)
+        action = _finite_action(out.action)
+        if action is not out.action:
+            out = PolicyOutput(out.reasoning, out.answer, action, out.raw, out.behavior_probs, out.timing_ms, False)
+        pose = _pose_list(observation, info)
+        if self.trace_dir is not None:
+            self._write_trace(out, pose, observation)
+        self.history.append(history_entry(self.t, pose, action, nav_text(action, self.control_period_s)))
+        self.t += 1
+        return out
+
+    # ------------------------------------------------------------------ traces
+    def _trace_path(self) -> Path:
+        return self.trace_dir / f"{_safe(self.episode_id)}.jsonl"
+
+    def _write_trace(self, out: PolicyOutput, pose: list[float], observation: Any) -> None:
+        row = {
+            "step": self.t, "pose": [_r(v, 3) for v in pose], "reasoning": out.reasoning, "answer": out.answer,
+            "raw": out.raw, "action": out.action.to_dict(), "well_formed": bool(out.well_formed),
+            "timing_ms": {k: round(float(v), 3) for k, v in out.timing_ms.items()},
+            "behavior_probs": {k: round(float(v), 4) for k, v in out.behavior_probs.items()},
+        }
+        if self.save_frames:
+            import imageio.v3 as iio
+
+            d = self.trace_dir / _safe(self.episode_id)
+            d.mkdir(parents=True, exist_ok=True)
+            name = f"{self.t:04d}.png"
+            iio.imwrite(d / name, observation.rgb[-1])
+            row["frame"] = f"{_safe(self.episode_id)}/{name}"
+        with open(self._trace_path(), "a", encoding="utf-8") as fh:
+            fh.write(json.dumps(row, allow_nan=False) + "\n")
+
+
+def episode_instruction(episode: Any) -> str:
+    for obj in (episode, getattr(episode, "spec", None)):
+        text = getattr(obj, "instruction", None) if obj is not None else None
+        if isinstance(text, str) and text:
+            return text
+        if isinstance(text, dict) and text.get("instruction_text"):
+            return str(text["instruction_text"])
+    return ""
+
+
+def _pose_list(observation: Any, info: dict[str, Any]) -> list[float]:
+    p = info.get("pose") if isinstance(info, dict) else None
+    p = p if p is not None else getattr(observation, "pose", None)
+    if p is None:
+        return [0.0, 0.0, 0.0]
+    return list(p.to_list()) if hasattr(p, "to_list") else [float(v) for v in p][:3]
+
+
+def _finite_action(a: TaskAction) -> TaskAction:
+    if a.is_finite():
+        return a
+    return TaskAction(*(v if math.isfinite(v) else 0.0 for v in a.velocity), a.behavior)
+
+
+def _safe(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s) or "episode"
+
+
+def _stable_seed(text: str) -> int:
+    import hashlib
+
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little") & ((1 << 63) - 1)
+
+
+register_policy("checkpoint", CheckpointPolicy)
+
+
+# --------------------------------------------------------------------------------------
+# Running a checkpoint through the runner (workers included)
+# --------------------------------------------------------------------------------------
+
+
+def _worker(cfg_dict: dict[str, Any], episodes: list, queue: Any) -> None:
+    """A spawned evaluation worker (importing this module registers ``checkpoint``)."""
+    from .runner import RunConfig, play_episode
+
+    cfg = RunConfig(**cfg_dict)
+    try:
+        envs: dict[str, Any] = {}
+        for ep in episodes:
+            env = envs.get(ep.robot)
+            if env is None:
+                env = envs[ep.robot] = make_render_env(ep.robot, cfg.image_size)
+            policy = CheckpointPolicy(seed=cfg.seed, **cfg.policy_options)
+            queue.put(("ok", play_episode(env, policy, ep, cfg.max_steps)))
+        for env in envs.values():
+            env.close()
+    except BaseException as e:  # report, then let the parent fail loudly
+        import traceback
+
+        queue.put(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+    queue.put(("done", None))
+
+
+def make_render_env(robot: str, image_size: int):
+    """The suites' env with rendering on (the runner's ``make_env`` renders nothing: its
+    baselines read no pixels, a trained policy does)."""
+    from ..tasks.suites import make_env
+
+    return make_env(robot, image_size, render=True)
+
+
+def run_checkpoint(
+    checkpoint: str | os.PathLike,
+    *,
+    suite: str = "r2r",
+    split: str = "val_unseen",
+    out: str | os.PathLike = "runs/eval-checkpoint",
+    episodes: int | Sequence[Any] | None = None,
+    action_interface: str = "decoder",
+    workers: int = 1,
+    seed: int = 0,
+    max_steps: int | None = None,
+    image_size: int = 64,
+    trace: bool = True,
+    save_frames: bool = True,
+    progress: bool = False,
+    dtw: str = "fast",
+    **options: Any,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint closed-loop; ``episodes`` is a count or a list of ``EvalEpisode``.
+
+    Writes what ``eval.runner.run_suite`` writes (``config.json``, ``episodes.jsonl``,
+    ``gt.json.gz``, ``metrics.json``; resumable, seeded, ``workers`` spawned processes) plus
+    ``traces/``. It uses the runner's ``play_episode`` and the suites' scoring unchanged, with
+    a rendering env (see ``make_render_env``)."""
+    import multiprocessing as mp
+    import sys
+    from dataclasses import asdict
+
+    from ..tasks.suites import build_episodes
+    from .episode_log import append_jsonl, iter_logged_ids, read_jsonl, write_json_any
+    from .metrics import suite_metrics_from_logs
+    from .runner import LOG_NAME, RunConfig, _drop_torn_tail, play_episode
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    out = Path(out)
+    opts: dict[str, Any] = {"checkpoint": str(checkpoint), "action_interface": action_interface, **options}
+    if trace:
+        opts.update(trace_dir=str(out / "traces"), save_frames=save_frames)
+    if workers > 1:
+        opts.setdefault("threads", max(1, (os.cpu_count() or 1) // workers))
+    cfg = RunConfig(
+        policy="checkpoint", suite=suite, split=split, episodes=episodes if isinstance(episodes, int) else None,
+        out=str(out), workers=workers, seed=seed, dtw=dtw, max_steps=max_steps, policy_options=opts, image_size=image_size,
+    )
+    eps = build_episodes(suite, split, cfg.episodes) if episodes is None or isinstance(episodes, int) else list(episodes)
+    ids = [e.episode_id for e in eps]
+    if len(set(ids)) != len(ids):
+        raise ValueError("episode ids must be unique within a run")
+    load_checkpoint_policy(checkpoint, action_interface)  # fail early on a bad checkpoint
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n", encoding="utf-8")
+    gt = {e.episode_id: {"locations": e.reference} for e in eps if e.reference is not None}
+    if gt:
+        write_json_any(out / "gt.json.gz", gt)
+    log = out / LOG_NAME
+    logged = set(iter_logged_ids(log))
+    _drop_torn_tail(log)
+    todo = [e for e in eps if e.episode_id not in logged]
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
+    if logged:
+        say(f"resuming: {len(logged)} episodes already logged, {len(todo)} to run")
+
+    def short(k: int, rec: dict[str, Any]) -> str:
+        return f"[{k}/{len(todo)}] {rec['episode_id']}: steps={rec['steps']} stopped={rec['stopped']} success={rec.get('success')}"
+
+    if todo and workers == 1:
+        envs: dict[str, Any] = {}
+        try:
+            for k, ep in enumerate(todo, 1):
+                env = envs.get(ep.robot)
+                if env is None:
+                    env = envs[ep.robot] = make_render_env(ep.robot, image_size)
+                rec = play_episode(env, CheckpointPolicy(seed=seed, **opts), ep, max_steps)
+                append_jsonl(log, rec)
+                say(short(k, rec))
+        finally:
+            for env in envs.values():
+                env.close()
+    elif todo:
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        n = min(workers, len(todo))
+        procs = [ctx.Process(target=_worker, args=(asdict(cfg), list(todo[i::n]), queue), daemon=True) for i in range(n)]
+        for p in procs:
+            p.start()
+        done, k, error = 0, 0, None
+        while done < n:
+            kind, payload = queue.get()
+            if kind == "done":
+                done += 1
+            elif kind == "error":
+                error = error or payload
+            else:
+                k += 1
+                append_jsonl(log, payload)
+                say(short(k, payload))
+        for p in procs:
+            p.join()
+        if error:
+            raise RuntimeError(f"an evaluation worker failed:\n{error}")
+    rows = [(w, r) for w, r in read_jsonl(log) if str(r.get("episode_id")) in set(ids)]
+    metrics = suite_metrics_from_logs([r for _, r in rows], gt or None, dtw=dtw, where=[w for w, _ in rows])
+    metrics["policy"] = "checkpoint"
+    metrics["split"] = split
+    metrics["action_interface"] = action_interface
+    write_json_any(out / "metrics.json", metrics)
+    return metrics
+
+
+def read_traces(trace_dir: str | os.PathLike) -> dict[str, list[dict[str, Any]]]:
+    """``{episode_file_stem: [step rows]}`` of a run's ``traces/`` folder."""
+    d = Path(trace_dir)
+    out: dict[str, list[dict[str, Any]]] = {}
+    if not d.exists():
+        return out
+    for f in sorted(d.glob("*.jsonl")):
+        rows = []
+        for line in f.read_text(encoding="utf-8").splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a torn last line
+        out[f.stem] = rows
+    return out
+
+
+__all__ = ["CheckpointPolicy", "load_checkpoint_policy", "run_checkpoint", "history_entry", "nav_text", "read_traces", "episode_instruction"]

@@ -1,0 +1,192 @@
+"""Batched structured-output generation with a KV cache, in one lean loop.
+
+Prefill once with ``inputs_embeds`` (observation tokens spliced in), then feed one token per
+step with ``past_key_values``. Greedy or temperature / top-p sampling; each row stops at
+``</answer>`` (or eos). As the loop goes it keeps, for every generated token, the backbone's
+last-layer hidden state at that token's position (computed when the token is fed back), so the
+action decoder needs no second forward pass; the observation states H_obs come from the prefill.
+``lm_head`` is applied to the last position only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .backbone import lm_parts
+from .fastpath import FastLlama, supports_fast_path
+from .tokenizer import END_ANSWER, END_THINK, THINK, single_token_id
+
+
+@dataclass
+class GenerationOutput:
+    sequences: torch.Tensor  # (B, T) generated ids, pad after the stop
+    texts: list[str]  # decoded generated text per row (up to and including the stop)
+    token_mask: torch.Tensor  # (B, T) bool, valid generated tokens (stop included)
+    token_logprobs: torch.Tensor  # (B, T) log p_theta(token | prefix) at temperature 1 (0 where invalid)
+    reasoning_mask: torch.Tensor  # (B, T) bool, tokens strictly inside <think>...</think>
+    hidden: torch.Tensor  # (B, T, d) last-layer state at each generated token (0 where not computed)
+    obs_hidden: torch.Tensor  # (B, N_obs, d) last-layer states at the observation tokens (prefill)
+    obs_mask: torch.Tensor  # (B, N_obs) bool (all True: every row has every observation slot)
+    finished: torch.Tensor  # (B,) bool, stopped at </answer> or eos before max_new_tokens
+    prompt_lengths: torch.Tensor  # (B,) prompt tokens per row (without left padding)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+class StopSpec:
+    """Stop sequences as token ids: ``</answer>`` as one id when the tokenizer has it, else its
+    token sequence(s); eos always stops."""
+
+    def __init__(self, tok):
+        self.tok = tok
+        self.eos = int(tok.eos_token_id)
+        one = single_token_id(tok, END_ANSWER)
+        self.single = one
+        self.seqs: list[list[int]] = []
+        if one is None:
+            for variant in (END_ANSWER, " " + END_ANSWER):
+                ids = list(tok(variant, add_special_tokens=False).input_ids)
+                if ids and ids not in self.seqs:
+                    self.seqs.append(ids)
+        self.think = single_token_id(tok, THINK)
+        self.end_think = single_token_id(tok, END_THINK)
+
+    def hit(self, rows: list[list[int]], last: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: the row just produced a stop."""
+        hit = last == self.eos
+        if self.single is not None:
+            return hit | (last == self.single)
+        for b, r in enumerate(rows):
+            if not hit[b] and any(len(r) >= len(s) and r[-len(s) :] == s for s in self.seqs):
+                hit[b] = True
+            elif not hit[b] and END_ANSWER in self.tok.decode(r[-8:]):
+                hit[b] = True
+        return hit
+
+    def reasoning_mask(self, ids: list[int]) -> list[bool]:
+        """True for tokens strictly inside the first <think> ... </think>."""
+        if self.think is not None and self.end_think is not None:
+            out, inside, done = [], False, False
+            for t in ids:
+                if t == self.think and not done and not inside:
+                    inside = False if done else True
+                    out.append(False)
+                    continue
+                if t == self.end_think and inside:
+                    inside, done = False, True
+                    out.append(False)
+                    continue
+                out.append(inside)
+            return out
+        # multi-token tags: locate them in the decoded text, map back by prefix lengths
+        ends = [len(self.tok.decode(ids[: i + 1])) for i in range(len(ids))]
+        text = self.tok.decode(ids)
+        a, b = text.find(THINK), text.find(END_THINK)
+        if a < 0 or b <= a:
+            return [False] * len(ids)
+        lo, hi = a + len(THINK), b
+        starts = [0] + ends[:-1]
+        return [s >= lo and e <= hi and e > s for s, e in zip(starts, ends)]
+
+
+def _sample(logits: torch.Tensor, temperature: float, top_p: float, generator) -> torch.Tensor:
+    """(B, V) float logits -> (B,) ids."""
+    if temperature <= 0:
+        return logits.argmax(-1)
+    probs = (logits / temperature).softmax(-1)
+    if top_p < 1.0:
+        sp, si = probs.sort(-1, descending=True)
+        cum = sp.cumsum(-1)
+        sp = torch.where(cum - sp > top_p, torch.zeros_like(sp), sp)  # keep the smallest nucleus
+        pick = torch.multinomial(sp, 1, generator=generator)  # (B, 1) in sorted order
+        return si.gather(-1, pick)[:, 0]
+    return torch.multinomial(probs, 1, generator=generator)[:, 0]
+
+
+@torch.no_grad()
+def generate(
+    lm,
+    tok,
+    inputs_embeds: torch.Tensor,  # (B, L, d), left-padded
+    attention_mask: torch.Tensor,  # (B, L) 1 = token, 0 = left padding
+    obs_positions: torch.Tensor,  # (B, L) bool, the observation-token slots
+    *,
+    max_new_tokens: int,
+    sample: bool = False,
+    temperature: float = 1.0,
+    top_p: float = 1.0,
+    generator: torch.Generator | None = None,
+    stop: StopSpec | None = None,
+    use_fast_path: bool = True,
+) -> GenerationOutput:
+    stop = stop or StopSpec(tok)
+    base, body, head = lm_parts(lm)
+    B, L, d = inputs_embeds.shape
+    dev = inputs_embeds.device
+    pad_id = int(tok.pad_token_id)
+    t0 = time.perf_counter()
+    am = attention_mask.to(torch.long)
+    padded = bool((am == 0).any())
+    pos = (am.cumsum(-1) - 1).clamp(min=0)  # (B, L)
+    fast = None
+    if use_fast_path and supports_fast_path(base):
+        fast = FastLlama(base, B, L + max_new_tokens, inputs_embeds.dtype, dev)
+        hs = fast.prefill(inputs_embeds, am, pos)  # (B, L, d)
+    else:
+        out = body(inputs_embeds=inputs_embeds, attention_mask=am if padded else None, position_ids=pos, use_cache=True)
+        hs, cache = out.last_hidden_state, out.past_key_values  # (B, L, d)
+    n_obs = int(obs_positions[0].sum())
+    obs_hidden = hs[obs_positions.bool()].view(B, n_obs, d)  # (B, N_obs, d)
+    logits = head(hs[:, -1]).float()  # (B, V)
+    t1 = time.perf_counter()
+
+    temp = temperature if sample else 0.0
+    ids = torch.full((B, max_new_tokens), pad_id, dtype=torch.long, device=dev)
+    lps = torch.zeros(B, max_new_tokens, device=dev)
+    hidden = torch.zeros(B, max_new_tokens, d, dtype=hs.dtype, device=dev)
+    valid = torch.zeros(B, max_new_tokens, dtype=torch.bool, device=dev)
+    done = torch.zeros(B, dtype=torch.bool, device=dev)
+    rows: list[list[int]] = [[] for _ in range(B)]
+    next_pos = pos[:, -1] + 1  # (B,)
+    T = 0
+    for t in range(max_new_tokens):
+        nxt = _sample(logits, temp, top_p, generator)  # (B,)
+        nxt = torch.where(done, torch.full_like(nxt, pad_id), nxt)
+        lp = logits.log_softmax(-1).gather(-1, nxt[:, None])[:, 0]
+        ids[:, t], lps[:, t], valid[:, t] = nxt, torch.where(done, 0.0, lp), ~done
+        T = t + 1
+        if stop.single is None:
+            for b in range(B):
+                if not done[b]:
+                    rows[b].append(int(nxt[b]))
+        done = done | (stop.hit(rows, nxt) & ~done)
+        if bool(done.all()) or t == max_new_tokens - 1:
+            break
+        if fast is not None:
+            h = fast.step(nxt, next_pos)  # (B, 1, d)
+        else:
+            if padded:
+                am = torch.cat([am, torch.ones(B, 1, dtype=am.dtype, device=dev)], 1)
+            o = body(input_ids=nxt[:, None], attention_mask=am if padded else None, position_ids=next_pos[:, None], cache=cache, use_cache=True)
+            h = o.last_hidden_state  # (B, 1, d)
+        hidden[:, t] = h[:, 0]
+        logits = head(h[:, 0]).float()
+        next_pos = next_pos + 1
+    t2 = time.perf_counter()
+
+    ids, lps, hidden, valid = ids[:, :T], lps[:, :T], hidden[:, :T], valid[:, :T]
+    seqs = [ids[b][valid[b]].tolist() for b in range(B)]
+    texts = [tok.decode([i for i in s if i != stop.eos]) for s in seqs]
+    rea = torch.zeros(B, T, dtype=torch.bool, device=dev)
+    for b, s in enumerate(seqs):
+        m = stop.reasoning_mask(s)
+        if m:
+            rea[b, : len(m)] = torch.tensor(m, dtype=torch.bool)
+    return GenerationOutput(
+        sequences=ids, texts=texts, token_mask=valid, token_logprobs=lps, reasoning_mask=rea,
+        hidden=hidden, obs_hidden=obs_hidden, obs_mask=torch.ones(B, n_obs, dtype=torch.bool, device=dev),
+        finished=done, prompt_lengths=attention_mask.sum(-1),
+        timing_ms={"prefill": (t1 - t0) * 1e3, "generate": (t2 - t1) * 1e3},
+    )

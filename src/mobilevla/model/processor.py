@@ -1,0 +1,253 @@
+"""One processor for training, evaluation and serving: observation + instruction + history
+(+ target) -> model inputs, and padded batches of them.
+
+Sequence layout (one example)::
+
+    <bos> <obs_rgb> x (T*N_rgb) <obs_depth> x N_depth <obs_point> x N_pc
+    "Mode: step\\nInstruction: ...\\nHistory: [...]\\n"            <- prompt (no loss)
+    <think> r </think> <answer> u </answer> <eos>                  <- target (loss, teacher forcing)
+
+The observation placeholders mark where the projected observation tokens are spliced in
+(``token_type`` 1/2/3); their embedding rows are never used.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..types import BehaviorVocab, Observation, TaskAction
+from .config import ModelConfig
+from .projector import MODALITY_IDS
+from .tokenizer import END_THINK, OBS_TOKENS, THINK
+
+IGNORE = -100
+OBS_KEYS = ("rgb", "depth", "points")
+FEATURE_KEYS = ("rgb_features", "depth_features", "point_features")
+
+
+class MobileVLAProcessor:
+    def __init__(self, tokenizer, cfg: ModelConfig, vocab: BehaviorVocab):
+        self.tok = tokenizer
+        self.cfg = cfg
+        self.vocab = vocab
+        self.pad_id = int(tokenizer.pad_token_id)
+        self.bos_id = tokenizer.bos_token_id
+        self.eos_id = int(tokenizer.eos_token_id)
+        self.obs_ids = {m: int(tokenizer.convert_tokens_to_ids(t)) for m, t in OBS_TOKENS.items()}
+        self.n_tokens = {"rgb": cfg.rgb_frames * cfg.rgb_tokens, "depth": cfg.depth_tokens, "point": cfg.point_tokens}
+
+    @property
+    def num_obs_tokens(self) -> int:
+        return sum(self.n_tokens.values())
+
+    # ------------------------------------------------------------------ observations
+    def prepare_observation(self, obs: Observation) -> dict[str, torch.Tensor]:
+        """Observation -> rgb (T,3,S,S) [0,1], depth (1,S,S) [0,1], points (N,C) metres."""
+        c, S, T = self.cfg, self.cfg.image_size, self.cfg.rgb_frames
+        rgb = torch.from_numpy(np.ascontiguousarray(obs.rgb[-T:])).permute(0, 3, 1, 2).float() / 255.0
+        rgb = _resize(rgb, S, "bilinear")
+        if rgb.shape[0] < T:  # too little history: repeat the oldest frame
+            rgb = torch.cat([rgb[:1].expand(T - rgb.shape[0], -1, -1, -1), rgb], 0)
+        if obs.depth is not None:
+            d = torch.from_numpy(np.ascontiguousarray(obs.depth[-1]))[None, None]
+            depth = _resize(_norm_depth(d, c.depth_max_m), S, "area")[0]
+        else:
+            depth = torch.zeros(1, S, S)
+        return {"rgb": rgb, "depth": depth, "points": self._points(obs.points)}
+
+    def _points(self, p: np.ndarray | None) -> torch.Tensor:
+        C, N = self.cfg.point_channels, self.cfg.num_points
+        if p is None or len(p) == 0:
+            return torch.zeros(N, C)
+        t = torch.from_numpy(np.ascontiguousarray(p, dtype=np.float32))
+        t = t[:, :C] if t.shape[1] >= C else F.pad(t, (0, C - t.shape[1]))
+        if len(t) >= N:  # deterministic, evenly spread subset
+            t = t[torch.linspace(0, len(t) - 1, N).round().long()]
+        else:  # cyclic repeat
+            t = t[torch.arange(N) % len(t)]
+        return t
+
+    def load_record_observation(self, observation: dict[str, dict[str, Any]], root: str | Path) -> dict[str, torch.Tensor]:
+        """The authors' ``observation`` field -> tensors. ``features`` .npy are cached encoder
+        outputs ([tokens, C] or [frames, tokens, C]); ``paths`` are images / .npy arrays."""
+        root = Path(root)
+        c, S, T = self.cfg, self.cfg.image_size, self.cfg.rgb_frames
+        out: dict[str, torch.Tensor] = {}
+        for mod, spec in observation.items():
+            if "features" in spec:
+                a = np.load(root / spec["features"], allow_pickle=False).astype(np.float32)
+                f = torch.from_numpy(a)
+                key = {"rgb": "rgb_features", "depth": "depth_features", "point": "point_features"}[mod]
+                if mod == "rgb":
+                    f = f[None] if f.dim() == 2 else f  # (frames, tokens, C)
+                    f = f[-T:]
+                    if f.shape[0] < T:
+                        f = torch.cat([f[:1].expand(T - f.shape[0], -1, -1), f], 0)
+                elif f.dim() == 3:
+                    f = f[-1]  # current frame
+                out[key] = f
+                continue
+            paths = [root / p for p in spec["paths"]]
+            if mod == "rgb":
+                frames = np.stack([_load_image(p) for p in paths[-T:]])
+                out.update({"rgb": self.prepare_observation(Observation(rgb=frames))["rgb"]})
+            elif mod == "depth":
+                d = torch.from_numpy(np.load(paths[-1], allow_pickle=False).astype(np.float32))[None, None]
+                out["depth"] = _resize(_norm_depth(d, c.depth_max_m), S, "area")[0]
+            else:
+                out["points"] = self._points(np.load(paths[-1], allow_pickle=False).astype(np.float32))
+        if "rgb" not in out and "rgb_features" not in out:
+            out["rgb"] = torch.zeros(T, 3, S, S)
+        if "depth" not in out and "depth_features" not in out:
+            out["depth"] = torch.zeros(1, S, S)
+        if "points" not in out and "point_features" not in out:
+            out["points"] = torch.zeros(c.num_points, c.point_channels)
+        return out
+
+    # ------------------------------------------------------------------ text
+    @staticmethod
+    def history_text(history: Any) -> str:
+        """History (any JSON) as the line ``History: <compact JSON>``; empty for none."""
+        if history is None or history == [] or history == "":
+            return ""
+        h = history if isinstance(history, str) else json.dumps(history, ensure_ascii=False, separators=(",", ":"))
+        return f"History: {h}\n"
+
+    def prompt_text(self, instruction: str, history: Any = None, granularity: str = "step") -> str:
+        return f"Mode: {granularity}\nInstruction: {instruction.strip()}\n{self.history_text(history)}"
+
+    def _ids(self, text: str) -> list[int]:
+        return list(self.tok(text, add_special_tokens=False).input_ids)
+
+    def encode(
+        self,
+        obs: Observation | dict[str, torch.Tensor],
+        instruction: str,
+        history: Any = None,
+        target: str | None = None,
+        action: TaskAction | None = None,
+        granularity: str = "step",
+    ) -> dict[str, Any]:
+        """One example: token ids, labels, token types, the target's reasoning mask, the
+        observation tensors and the action targets (with their validity masks)."""
+        obs_t = self.prepare_observation(obs) if isinstance(obs, Observation) else obs
+        head = ([self.bos_id] if self.bos_id is not None else []) + [
+            self.obs_ids[m] for m in ("rgb", "depth", "point") for _ in range(self.n_tokens[m])
+        ]
+        ttype = [0] * (len(head) - self.num_obs_tokens) + [
+            MODALITY_IDS[m] for m in ("rgb", "depth", "point") for _ in range(self.n_tokens[m])
+        ]
+        text_ids = self._ids(self.prompt_text(instruction, None, granularity))
+        hist = self.history_text(history)
+        hist_ids = self._ids(hist) if hist else []
+        tgt_ids, rea = ([], [])
+        if target is not None:
+            tgt_ids, rea = self._target_ids(target)
+        budget = self.cfg.max_seq_len - len(head) - len(text_ids) - len(tgt_ids)
+        if budget < 0:
+            raise ValueError(
+                f"example does not fit model.max_seq_len={self.cfg.max_seq_len}: {len(head)} observation tokens, "
+                f"{len(text_ids)} instruction tokens, {len(tgt_ids)} target tokens"
+            )
+        if len(hist_ids) > budget:  # keep the most recent history
+            hist_ids = hist_ids[len(hist_ids) - budget :]
+        prompt = head + text_ids + hist_ids
+        ids = prompt + tgt_ids
+        ex: dict[str, Any] = {
+            "input_ids": torch.tensor(ids, dtype=torch.long),
+            "labels": torch.tensor([IGNORE] * len(prompt) + tgt_ids, dtype=torch.long),
+            "token_type": torch.tensor(ttype + [0] * (len(ids) - len(ttype)), dtype=torch.long),
+            "reasoning_mask": torch.tensor([False] * len(prompt) + rea, dtype=torch.bool),
+            "prompt_len": len(prompt),
+        }
+        ex.update(obs_t)
+        vel, beh, ml, mb = torch.zeros(3), IGNORE, 0.0, 0.0
+        if action is not None:
+            if action.is_finite():
+                vel, ml = torch.tensor(action.velocity, dtype=torch.float32), 1.0
+            if action.behavior in self.vocab:
+                beh, mb = self.vocab.index(action.behavior), 1.0
+        ex.update(velocity=vel, behavior=torch.tensor(beh), loc_mask=torch.tensor(ml), beh_mask=torch.tensor(mb))
+        return ex
+
+    def encode_record(self, record, root: str | Path | None = None, with_target: bool = True) -> dict[str, Any]:
+        """A ``CoTRecord`` -> example; paths resolve against ``root`` (the JSONL's folder)."""
+        obs = self.load_record_observation(record.observation, root or ".")
+        return self.encode(
+            obs, record.instruction, record.history, target=record.output if with_target else None,
+            action=record.action, granularity=record.granularity,
+        )
+
+    def _target_ids(self, target: str) -> tuple[list[int], list[bool]]:
+        """Target ids (+ eos) and the mask of tokens strictly inside <think>...</think>."""
+        enc = self.tok(target, add_special_tokens=False, return_offsets_mapping=True)
+        ids = list(enc.input_ids) + [self.eos_id]
+        a = target.find(THINK)
+        b = target.find(END_THINK)
+        mask = [False] * len(ids)
+        if a >= 0 and b > a:
+            lo, hi = a + len(THINK), b
+            for i, (s, e) in enumerate(enc.offset_mapping):
+                mask[i] = e > s and s >= lo and e <= hi
+        return ids, mask
+
+    # ------------------------------------------------------------------ batching
+    def collate(self, examples: Sequence[dict[str, Any]], padding_side: str = "right") -> dict[str, torch.Tensor]:
+        """Pad to the longest example. ``right`` for training, ``left`` for generation."""
+        if not examples:
+            raise ValueError("collate needs at least one example")
+        L = max(len(e["input_ids"]) for e in examples)
+        fill = {"input_ids": self.pad_id, "labels": IGNORE, "token_type": 0, "reasoning_mask": False}
+        out: dict[str, torch.Tensor] = {}
+        for k, v in fill.items():
+            rows = []
+            for e in examples:
+                t = e[k]
+                pad = (L - len(t), 0) if padding_side == "left" else (0, L - len(t))
+                rows.append(F.pad(t.to(torch.long), pad, value=int(v)).to(t.dtype))
+            out[k] = torch.stack(rows)
+        am = []
+        for e in examples:
+            n = len(e["input_ids"])
+            m = torch.ones(n, dtype=torch.long)
+            am.append(F.pad(m, (L - n, 0) if padding_side == "left" else (0, L - n)))
+        out["attention_mask"] = torch.stack(am)
+        for k in OBS_KEYS + FEATURE_KEYS + ("velocity", "behavior", "loc_mask", "beh_mask"):
+            have = [k in e for e in examples]
+            if any(have) and not all(have):
+                raise ValueError(f"collate: {k!r} is present in some examples and missing in others")
+            if all(have):
+                out[k] = torch.stack([e[k] for e in examples])
+        return out
+
+
+def _norm_depth(d: torch.Tensor, max_m: float) -> torch.Tensor:
+    d = torch.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0)
+    return d.clamp(0.0, max_m) / max_m
+
+
+def _resize(x: torch.Tensor, S: int, mode: str) -> torch.Tensor:
+    if x.shape[-2:] == (S, S):
+        return x
+    if mode == "bilinear":
+        return F.interpolate(x, size=(S, S), mode="bilinear", align_corners=False, antialias=True)
+    return F.interpolate(x, size=(S, S), mode="area")
+
+
+def _load_image(p: Path) -> np.ndarray:
+    if p.suffix.lower() == ".npy":
+        a = np.load(p, allow_pickle=False)
+    else:
+        from PIL import Image
+
+        with Image.open(p) as im:
+            a = np.asarray(im.convert("RGB"))
+    if a.dtype != np.uint8:
+        a = (np.clip(a, 0, 1) * 255).astype(np.uint8) if a.max() <= 1.0 else a.astype(np.uint8)
+    return a

@@ -1,0 +1,353 @@
+"""The oracle that produces the data engine's raw material.
+
+``ExpertPolicy`` follows the geodesic shortest path with smooth velocity commands (pure
+pursuit on the string-pulled path, turning in place when the heading error is large, slowing
+down before the goal), crawls under low bars (Go2), runs the G1 manipulation skills for
+``pick`` / ``pick_place`` episodes, and labels every step (``trajectory.StepLabel``): the
+TaskAction, the equivalent discrete VLN-CE command, the objects in view with bearing and
+distance, progress along the path, the next turn, the free distance ahead and the room.
+
+``record_expert_trajectory`` runs one episode and writes the trajectory folder of
+``mobilevla.trajectory`` (rgb png, depth npy, points npy per step).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
+from ..types import NavCommand, TaskAction
+from .episode import EpisodeSpec
+from .navgrid import path_length
+
+
+def _wrap(a: float) -> float:
+    return math.remainder(a, 2 * math.pi)
+
+
+class ExpertPolicy:
+    """Shortest-path follower + skill sequencer for one ``MobileVLAEnv`` episode."""
+
+    def __init__(self, env, stop_distance_m: float = 0.3, lookahead_m: float = 0.6, speed_frac: float = 0.6):
+        self.env = env
+        self.stop_distance_m = stop_distance_m
+        self.lookahead_m = lookahead_m
+        self.speed_frac = speed_frac
+        self.path: list[tuple[float, float]] = []
+        self._phase = "nav"
+        self._since_progress = 0
+        self._best = math.inf
+        self._replans = 0
+        self._last = None  # (x, y, yaw) at the previous decision
+        self._stuck = 0
+        self._recover: list[tuple[float, float, float]] = []  # queued (vx, vy, omega) recovery commands
+
+    # ------------------------------------------------------------------ planning
+    def reset(self) -> None:
+        ep = self.env.episode
+        self._phase = "nav"
+        self._skills: list[str] = []
+        if ep.task in ("pick", "pick_place") and ep.goal_object_id:
+            self._skills = ["face", "reach", "grasp", "lift"]
+            if ep.task == "pick_place":
+                self._skills += ["nav_place", "face_place", "place"]
+        self._goal = self.env.goal_xy
+        self._plan(self._goal)
+        self.reference_path = list(self.path)
+        self._best, self._since_progress = math.inf, 0
+
+    def _plan(self, goal) -> None:
+        p = self.env.pose
+        self.path = self.env.navgrid.shortest_path((p.x, p.y), goal) or [(p.x, p.y), tuple(goal)]
+        self._seg = 0
+
+    def _stop_distance(self) -> float:
+        return 0.12 if self._skills else self.stop_distance_m
+
+    # ------------------------------------------------------------------ path geometry
+    def _closest(self, x: float, y: float) -> tuple[int, float, float]:
+        """(segment index, distance to the path, arc length at the projection) from the current segment on."""
+        best = (self._seg, math.inf, 0.0)
+        acc = sum(math.dist(self.path[k], self.path[k + 1]) for k in range(self._seg))
+        for k in range(self._seg, min(len(self.path) - 1, self._seg + 4)):
+            a, b = np.array(self.path[k]), np.array(self.path[k + 1])
+            ab = b - a
+            L2 = float(ab @ ab)
+            t = 0.0 if L2 < 1e-12 else float(np.clip((np.array([x, y]) - a) @ ab / L2, 0.0, 1.0))
+            q = a + t * ab
+            dist = math.dist((x, y), q)
+            if dist < best[1] - 1e-9:
+                best = (k, dist, acc + t * math.sqrt(L2))
+            acc += math.sqrt(L2)
+        return best
+
+    def _point_at(self, s: float) -> tuple[float, float]:
+        acc = 0.0
+        for k in range(len(self.path) - 1):
+            L = math.dist(self.path[k], self.path[k + 1])
+            if acc + L >= s and L > 0:
+                t = (s - acc) / L
+                a, b = self.path[k], self.path[k + 1]
+                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
+            acc += L
+        return self.path[-1]
+
+    def _next_turn(self, seg: int, s_here: float) -> tuple[str | None, float | None]:
+        acc = sum(math.dist(self.path[k], self.path[k + 1]) for k in range(seg + 1))
+        for k in range(seg + 1, len(self.path) - 1):
+            a, b, c = np.array(self.path[k - 1]), np.array(self.path[k]), np.array(self.path[k + 1])
+            h1, h2 = math.atan2(*(b - a)[::-1]), math.atan2(*(c - b)[::-1])
+            turn = _wrap(h2 - h1)
+            if abs(turn) > math.radians(20):
+                return ("left" if turn > 0 else "right"), round(max(acc - s_here, 0.0), 3)
+            acc += math.dist(self.path[k], self.path[k + 1])
+        return None, None
+
+    # ------------------------------------------------------------------ acting
+    def act(self, info: dict[str, Any] | None = None) -> tuple[TaskAction, StepLabel]:
+        env = self.env
+        info = info or {}
+        p = env.pose
+        robot = env.robot
+        action = self._decide(info)
+        seg, off, s_here = self._closest(p.x, p.y)
+        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
+        d0 = max(env.geodesic_start_m, 1e-6) if math.isfinite(env.geodesic_start_m) else 1.0
+        turn, turn_d = self._next_turn(seg, s_here)
+        room = env.scene.room_at(p.x, p.y)
+        label = StepLabel(
+            step_index=int(info.get("step", 0)),
+            pose=p,
+            action=action,
+            nav_action=self._nav_command(action).text(),
+            objects_in_view=[ObjectInView(**o) for o in info.get("objects_in_view", env.objects_in_view())],
+            progress=float(np.clip(1.0 - geo / d0, 0.0, 1.0)) if math.isfinite(geo) else 0.0,
+            distance_to_goal_m=round(float(geo), 4) if math.isfinite(geo) else -1.0,
+            next_turn=turn,
+            next_turn_distance_m=turn_d,
+            obstacle_ahead_m=round(env.world.grid.free_distance((p.x, p.y), p.yaw, 5.0), 3),
+            room=room.type if room else None,
+            skill=None,  # filled in by run_expert with the executed skill's outcome
+        )
+        return action, label
+
+    def _nav_command(self, action: TaskAction) -> NavCommand:
+        """The discrete VLN-CE command a shortest-path follower would issue here."""
+        if action.behavior == "stop":
+            return NavCommand("stop")
+        a = self.act_discrete()
+        return {0: NavCommand("stop"), 1: NavCommand("forward", 25), 2: NavCommand("left", 15), 3: NavCommand("right", 15)}[a]
+
+    def act_discrete(self) -> int:
+        """VLN-CE action id (0 STOP, 1 FORWARD, 2 LEFT, 3 RIGHT) toward the goal along the path."""
+        env = self.env
+        p = env.pose
+        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
+        if geo < max(self.stop_distance_m, 0.5 * env.config.forward_step_m + 0.05):
+            return 0
+        seg, off, s_here = self._closest(p.x, p.y)
+        self._seg = seg
+        tx, ty = self._point_at(s_here + max(self.lookahead_m, env.config.forward_step_m))
+        err = _wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
+        if abs(err) > math.radians(env.config.turn_step_deg) / 2 + 1e-3:
+            return 2 if err > 0 else 3
+        return 1
+
+    def _decide(self, info: dict[str, Any]) -> TaskAction:
+        env = self.env
+        ep = env.episode
+        skill = info.get("skill") or {}
+        if self._phase == "nav":
+            a = self._follow()
+            if a is not None:
+                return a
+            if not self._skills:
+                return TaskAction.stop()
+            self._phase = self._skills.pop(0)
+        # skill phases (G1 manipulation)
+        if self._phase in ("face", "face_place"):
+            target = env.body.object_pos(ep.goal_object_id) if self._phase == "face" else self._place_target()
+            p = env.pose
+            err = _wrap(math.atan2(target[1] - p.y, target[0] - p.x) - p.yaw)
+            if abs(err) > math.radians(4):
+                w = float(np.clip(2.0 * err / 1.0, *env.robot.limits.omega))
+                return TaskAction(0.0, 0.0, w, "locomotion")
+            self._phase = self._skills.pop(0) if self._skills else "done"
+        if self._phase == "nav_place":
+            self._goal = env.navgrid.nearest_free(self._place_target()[:2])
+            self._plan(self._goal)
+            self._phase = "nav_place_go"
+        if self._phase == "nav_place_go":
+            a = self._follow(behavior="transport")
+            if a is not None:
+                return a
+            self._phase = self._skills.pop(0) if self._skills else "done"
+            if self._phase == "face_place":
+                return self._decide({})
+        if self._phase in ("reach", "grasp", "lift", "place"):
+            if skill.get("name") == self._phase and skill.get("done"):
+                if not skill.get("ok"):
+                    self._phase = "done"
+                    return TaskAction.stop()
+                self._phase = self._skills.pop(0) if self._skills else "done"
+                if self._phase in ("face_place", "nav_place"):
+                    return self._decide({})
+            if self._phase in ("reach", "grasp", "lift", "place"):
+                return TaskAction(0.0, 0.0, 0.0, self._phase)
+        return TaskAction.stop()
+
+    def _place_target(self) -> np.ndarray:
+        ep = self.env.episode
+        tid = ep.params.get("target_object_id")
+        if tid is None:
+            raise ValueError(f"episode {ep.episode_id!r}: pick_place needs params['target_object_id'] (a surface)")
+        o = self.env.scene.object(tid)
+        return np.array(o.position)
+
+    def _follow(self, behavior: str = "locomotion") -> TaskAction | None:
+        """A velocity command along the path, or None once within the stop distance."""
+        env = self.env
+        p = env.pose
+        robot = env.robot
+        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
+        if geo < self._stop_distance():
+            return None
+        if geo < self._best - 0.02:
+            self._best, self._since_progress = geo, 0
+        else:
+            self._since_progress += 1
+        seg, off, s_here = self._closest(p.x, p.y)
+        if off > 0.6 or self._since_progress > 10:
+            self._plan(self._goal)
+            self._since_progress = 0
+            self._replans += 1
+            seg, off, s_here = self._closest(p.x, p.y)
+        self._seg = seg
+        tx, ty = self._point_at(s_here + self.lookahead_m)
+        err = _wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
+        # stuck (blocked while turning or pushing): back up, then turn the other way round
+        moved = self._last is None or math.hypot(p.x - self._last[0], p.y - self._last[1]) > 0.01 or abs(_wrap(p.yaw - self._last[2])) > 0.02
+        self._last = (p.x, p.y, p.yaw)
+        self._stuck = 0 if moved else self._stuck + 1
+        if self._stuck >= 2 and not self._recover:
+            # cannot turn or push on: translate (the base is holonomic) toward the lookahead point
+            c, sn = math.cos(p.yaw), math.sin(p.yaw)
+            dx, dy = tx - p.x, ty - p.y
+            n = max(math.hypot(dx, dy), 1e-6)
+            bx, by = (c * dx + sn * dy) / n, (-sn * dx + c * dy) / n  # unit direction, robot frame
+            lim = robot.limits
+            sp = 0.5 * min(abs(lim.vx[0]), lim.vx[1], lim.vy[1] / max(abs(by), 1e-6))
+            self._recover = [(bx * sp, by * sp, 0.0)] * 4
+            self._stuck = 0
+        if self._recover:
+            vx_r, vy_r, w_r = self._recover.pop(0)
+            return TaskAction(float(vx_r), float(vy_r), float(w_r), behavior)
+        crawl = self._near_bar(p) if robot.crawl_z is not None else False
+        lim = robot.crawl_limits if crawl else robot.limits
+        vmax = self.speed_frac * lim.vx[1]
+        T = env.config.control_period_s
+        w = float(np.clip(2.5 * err, lim.omega[0] * 0.8, lim.omega[1] * 0.8))
+        if abs(err) > math.radians(50):
+            vx = 0.0
+        else:
+            vx = vmax * math.cos(err) ** 2
+        vx = min(vx, max(geo, 0.05) / (2.0 * T))  # never overshoot the goal within a period
+        if self._since_progress > 6:
+            vx = min(vx, 0.3 * vmax)
+        return TaskAction(float(vx), 0.0, w, "crawl" if crawl else behavior)
+
+    def _near_bar(self, p) -> bool:
+        for o in self.env.scene.objects:
+            if o.kind == "bar":
+                x0, y0, x1, y1 = o.footprint()
+                dx = max(x0 - p.x, 0.0, p.x - x1)
+                dy = max(y0 - p.y, 0.0, p.y - y1)
+                if math.hypot(dx, dy) < 0.9:
+                    return True
+        return False
+
+
+def run_expert(env, episode: EpisodeSpec, on_step=None) -> dict[str, Any]:
+    """Run the expert to the end of ``episode``; ``on_step(obs, action, label)`` sees each decision.
+    Returns {"success", "stopped", "steps", "geodesic_distance_m", "positions", "labels", "info"}."""
+    obs, info = env.reset(options={"episode": episode})
+    expert = ExpertPolicy(env)
+    expert.reset()
+    labels = []
+    for _ in range(episode.max_steps):
+        action, label = expert.act(info)
+        label.step_index = info["step"]
+        labels.append(label)
+        if on_step is not None:
+            on_step(obs, action, label)
+        obs, r, term, trunc, info = env.step(action)
+        if action.behavior != "locomotion":
+            label.skill = dict(info["skill"])
+        if term or trunc:
+            break
+    return {
+        "success": _task_success(env, episode, info), "stopped": info["stopped"], "steps": info["step"],
+        "geodesic_distance_m": info["geodesic_distance_m"], "positions": list(env.positions), "labels": labels, "info": info,
+        "reference_path": expert.reference_path,
+    }
+
+
+def _task_success(env, ep: EpisodeSpec, info: dict[str, Any]) -> bool:
+    if ep.task == "pick":
+        return info["held_object"] == ep.goal_object_id
+    if ep.task == "pick_place":
+        tid = ep.params.get("target_object_id")
+        if info["held_object"] is not None or tid is None:
+            return False
+        pos = env.body.object_pos(ep.goal_object_id)
+        fp = env.scene.object(tid).footprint()
+        return fp[0] <= pos[0] <= fp[2] and fp[1] <= pos[1] <= fp[3]
+    return bool(info["success"])
+
+
+def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom") -> Trajectory:
+    """Run the expert on ``episode`` and write the trajectory folder (``mobilevla.trajectory``):
+    trajectory.json, rgb/NNNN.png, depth/NNNN.npy, points/NNNN.npy, plus semantic_map.json."""
+    from PIL import Image
+
+    out = Path(out_dir)
+    for sub in ("rgb", "depth", "points"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    render = env.config.render
+
+    def save(obs, action, label):
+        if not render:
+            return
+        paths = frame_paths(label.step_index)
+        Image.fromarray(obs.rgb[-1]).save(out / paths["rgb"], compress_level=1)
+        np.save(out / paths["depth"], obs.depth[-1])
+        np.save(out / paths["point"], obs.points)
+
+    res = run_expert(env, episode, on_step=save)
+    (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
+    goal = ""
+    if episode.goal_object_id:
+        o = env.scene.object(episode.goal_object_id)
+        goal = f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
+    traj = Trajectory(
+        episode_id=episode.episode_id, split=episode.split, embodiment=episode.robot, instruction=episode.instruction,
+        scene_id=env.scene.scene_id, suite=suite, steps=res["labels"], success=bool(res["success"]), goal_description=goal,
+        source="sim-expert",
+        extras={
+            "episode": episode.to_dict(), "positions": [[round(v, 4) for v in p] for p in res["positions"]],
+            "reference_path": [[round(x, 4), round(y, 4)] for x, y in res["reference_path"]],
+            "geodesic_start_m": round(float(env.geodesic_start_m), 4), "final_geodesic_m": round(float(res["geodesic_distance_m"]), 4),
+            "semantic_map": "semantic_map.json", "frames": bool(render), "control_period_s": env.config.control_period_s,
+            "intrinsics": env.robot.intrinsics(env.config.image_size).to_dict(), "path_length_m": round(path_length(res["positions"]), 4),
+        },
+    )
+    traj.save(out)
+    return traj
+
+
+__all__ = ["ExpertPolicy", "run_expert", "record_expert_trajectory"]

@@ -1,0 +1,172 @@
+"""The oracle baseline: a privileged scripted controller that knows the episode (its goal, the
+scene's navigation grid) and drives the robot with task-level commands ``(vx, vy, omega,
+behavior)`` only, through the same ``env.step`` every policy uses.
+
+It follows the grid's shortest path with pure pursuit (replanned every step, so it recovers
+from sliding along walls), finishes precise approaches holonomically, and runs the task's
+skills (crawl under a bar, unload, reach / grasp / lift / transport / place) in order. It is
+the upper bound the benchmark tables compare against; it reads no observation pixels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..types import TaskAction
+
+LOOKAHEAD_M = 0.6
+
+
+def _wrap(a: float) -> float:
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@dataclass
+class Stage:
+    kind: str  # goto | face | skill | stop
+    xy: tuple[float, float] | None = None
+    tol: float = 0.3
+    name: str = "locomotion"  # skill name (skill stages)
+    precise: bool = False  # finish the goto holonomically to within tol
+    final_yaw: float | None = None  # goto: then turn to this heading
+    crawl_zone: tuple[tuple[float, float], float, float] | None = None  # (centre, axis_yaw, half extent along the axis)
+    tries: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class TaskOracle:
+    name = "oracle"
+    needs_env = True
+
+    def __init__(self, seed: int = 0, **options: Any):
+        self.env = None
+        self.stages: list[Stage] = []
+
+    def bind(self, env: Any) -> None:
+        self.env = env
+
+    def reset(self, episode: Any) -> None:
+        self.stages = [Stage(**s) if isinstance(s, dict) else s for s in episode.oracle_plan()]
+        self.k = 0
+
+    # ------------------------------------------------------------------ control
+    def act(self, observation: Any, info: dict[str, Any]) -> TaskAction:
+        env = self.env
+        while self.k < len(self.stages):
+            st = self.stages[self.k]
+            a = getattr(self, f"_{st.kind}")(st, env.pose, info)
+            if a is not None:
+                return a
+            self.k += 1
+        return TaskAction.stop()
+
+    def _limits(self, crawling: bool):
+        r = self.env.robot
+        return (r.crawl_limits if crawling and r.crawl_limits is not None else r.limits)
+
+    def _in_crawl_zone(self, st: Stage, pose) -> bool:
+        if st.crawl_zone is None:
+            return False
+        (cx, cy), ax, half = st.crawl_zone
+        along = math.cos(ax) * (pose.x - cx) + math.sin(ax) * (pose.y - cy)
+        lat = -math.sin(ax) * (pose.x - cx) + math.cos(ax) * (pose.y - cy)
+        return abs(along) <= half and abs(lat) <= 1.5
+
+    def _goto(self, st: Stage, pose, info) -> TaskAction | None:
+        env = self.env
+        tx, ty = st.xy
+        off = st.extra.get("carry_offset")
+        if off == "hand":  # the held object's offset from the base, measured now (robot frame)
+            off = self._hand_offset(pose)
+        if off is not None:  # put a point carried at `off` (robot frame) over xy
+            c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+            tx, ty = tx - (c * off[0] - s * off[1]), ty - (s * off[0] + c * off[1])
+        d = math.hypot(tx - pose.x, ty - pose.y)
+        crawling = self._in_crawl_zone(st, pose)
+        carrying = env.body.held is not None and "transport" in env.robot.skills
+        behavior = "crawl" if crawling else ("transport" if carrying else "locomotion")
+        lim = self._limits(crawling)
+        T = env.config.control_period_s
+        if d <= st.tol:
+            if st.final_yaw is not None:
+                e = _wrap(st.final_yaw - pose.yaw)
+                if abs(e) > math.radians(3):
+                    w = max(lim.omega[0], min(lim.omega[1], 0.8 * e / env.config.control_period_s))
+                    return TaskAction(0.0, 0.0, w, behavior)
+            return None
+        T = env.config.control_period_s
+        if st.precise and d < 0.6:
+            if st.final_yaw is not None:
+                e = _wrap(st.final_yaw - pose.yaw)
+                if abs(e) > math.radians(3):  # turn first: the carried offset depends on the heading
+                    w = max(lim.omega[0], min(lim.omega[1], 0.8 * e / T))
+                    return TaskAction(0.0, 0.0, w, behavior)
+            c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+            wx, wy = 0.7 * (tx - pose.x) / T, 0.7 * (ty - pose.y) / T
+            vx, vy = c * wx + s * wy, -s * wx + c * wy
+            vx = max(lim.vx[0], min(lim.vx[1], vx))
+            vy = max(lim.vy[0], min(lim.vy[1], vy))
+            return TaskAction(vx, vy, 0.0, behavior)
+        grid = env.navgrid
+        path = grid.shortest_path((pose.x, pose.y), (tx, ty))
+        if len(path) < 2:
+            path = [(pose.x, pose.y), (tx, ty)]
+        aim = _lookahead(path, (pose.x, pose.y), LOOKAHEAD_M)
+        e = _wrap(math.atan2(aim[1] - pose.y, aim[0] - pose.x) - pose.yaw)
+        w = max(lim.omega[0], min(lim.omega[1], 0.9 * e / T))
+        vmax = min(lim.vx[1], 1.0)
+        if abs(e) > math.radians(50):
+            vx = 0.0
+        else:
+            vx = vmax * math.cos(e) ** 2
+        vx = min(vx, max(0.15, d / T * 0.8))
+        return TaskAction(vx, 0.0, w, behavior)
+
+    def _hand_offset(self, pose) -> tuple[float, float] | None:
+        body = self.env.body
+        if body.held is None or body.held_by not in ("r", "l"):
+            return None
+        h = body.hand_pos(body.held_by)
+        dx, dy = h[0] - pose.x, h[1] - pose.y
+        c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+        return (c * dx + s * dy, -s * dx + c * dy)
+
+    def _face(self, st: Stage, pose, info) -> TaskAction | None:
+        e = _wrap(math.atan2(st.xy[1] - pose.y, st.xy[0] - pose.x) - pose.yaw)
+        if abs(e) <= math.radians(st.tol):
+            return None
+        lim = self._limits(False)
+        w = max(lim.omega[0], min(lim.omega[1], 0.8 * e / self.env.config.control_period_s))
+        return TaskAction(0.0, 0.0, w, "locomotion")
+
+    def _skill(self, st: Stage, pose, info) -> TaskAction | None:
+        sk = info.get("skill") or {}
+        if st.tries > 0 and sk.get("name") == st.name and sk.get("done"):
+            if sk.get("ok") or st.tries >= 3:
+                return None
+        st.tries += 1
+        return TaskAction(0.0, 0.0, 0.0, st.name)
+
+    def _stop(self, st: Stage, pose, info) -> TaskAction | None:
+        return TaskAction.stop()
+
+
+def _lookahead(path, xy, dist: float) -> tuple[float, float]:
+    """The point ``dist`` metres along ``path`` from its vertex nearest ``xy``."""
+    best, bk = math.inf, 0
+    for k, p in enumerate(path):
+        d = math.dist(p, xy)
+        if d < best:
+            best, bk = d, k
+    left = dist
+    cur = xy
+    for p in path[bk + 1:] if bk + 1 < len(path) else path[-1:]:
+        seg = math.dist(cur, p)
+        if seg >= left:
+            t = left / seg
+            return (cur[0] + t * (p[0] - cur[0]), cur[1] + t * (p[1] - cur[1]))
+        left -= seg
+        cur = p
+    return tuple(path[-1])

@@ -1,0 +1,83 @@
+"""Training data: MobileVLA-CoT JSONL records for one stage, encoded by the policy's processor.
+
+Stages and the granularities they read (``schema.STAGES``):
+``long_sft`` episode + nav records, ``action_sft`` step records, ``grpo`` step records.
+Only ``split == "train"`` records are used. Observation paths resolve against ``root``
+or the JSONL file's folder, exactly as ``mobilevla data validate`` resolves them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..schema import STAGES, CoTRecord, read_records
+from ..types import BehaviorVocab
+
+
+@dataclass
+class StageRecord:
+    record: CoTRecord
+    root: Path  # where its observation paths resolve
+
+
+def load_stage_records(
+    paths: Sequence[str | os.PathLike], stage: str, vocab: BehaviorVocab | None = None, root: str | os.PathLike | None = None
+) -> list[StageRecord]:
+    """Every train record of ``stage``'s granularities from the JSONL files, in file order.
+
+    Invalid lines raise ``ValueError`` naming ``file:line`` (``schema.read_records``); a stage
+    with no usable record is an error that says which granularities it needs.
+    """
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
+    if not paths:
+        raise ValueError(f"stage {stage} needs at least one JSONL file")
+    grans = STAGES[stage]
+    out: list[StageRecord] = []
+    for p in paths:
+        p = Path(p)
+        if not p.exists():
+            raise FileNotFoundError(f"dataset not found: {p}")
+        base = Path(root) if root is not None else p.parent
+        for rec in read_records(p, vocab=vocab):
+            if rec.split == "train" and rec.granularity in grans:
+                if stage == "grpo" and rec.action is None:
+                    continue
+                out.append(StageRecord(rec, base))
+    if not out:
+        raise ValueError(f"no train records for stage {stage} (needs granularity {list(grans)}) in {[str(p) for p in paths]}")
+    return out
+
+
+class EncodedDataset:
+    """Records encoded on first use and cached (encoding loads .npy/.png files; tiny data fits)."""
+
+    def __init__(self, records: Sequence[StageRecord], processor: Any, with_target: bool = True, cache: bool = True):
+        self.records = list(records)
+        self.proc = processor
+        self.with_target = with_target
+        self._cache: dict[int, dict[str, Any]] | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if self._cache is not None and i in self._cache:
+            return self._cache[i]
+        sr = self.records[i]
+        try:
+            ex = self.proc.encode_record(sr.record, root=sr.root, with_target=self.with_target)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"record {sr.record.id!r}: cannot encode it: {e}") from e
+        if self._cache is not None:
+            self._cache[i] = ex
+        return ex
+
+    def batch(self, indices: Sequence[int], padding_side: str = "right") -> dict[str, Any]:
+        return self.proc.collate([self[i] for i in indices], padding_side=padding_side)
+
+
+__all__ = ["StageRecord", "load_stage_records", "EncodedDataset"]

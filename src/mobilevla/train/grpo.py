@@ -1,0 +1,277 @@
+"""Offline GRPO (the paper's "GRPO-Based Reasoning-to-Action Optimization") and its baselines.
+
+Each step: take ``inputs_per_update`` step records (5), sample N = 8 candidates for each in one
+batched generation, let the frozen decoder turn every candidate's reasoning states into an
+action, score R_mov / R_beh / R_fmt (weights 1.0 / 1.0 / 0.2), form group-relative
+advantages, and maximise the clipped surrogate minus beta * k3 KL to a frozen copy of the
+starting policy, with per-sequence 1/L_j averaging. ``epochs_per_batch`` > 1 repeats the
+update on the same rollout, so that the ratio leaves 1 and clipping can act (in the authors'
+code it never does). The decoder is frozen (policy stage ``grpo``).
+
+``objective``: ``grpo`` | ``ppo`` (value head + GAE, ``ppo.py``) | ``reward_sft`` (greedy,
+reward-weighted CE, ``reward_sft.py``); the same loop, data, rewards and logging.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from .data import EncodedDataset, load_stage_records
+from .grpo_math import advantage_contributions, group_advantages, grpo_loss
+from .loop_utils import (
+    EpochBatches,
+    RunLogger,
+    build_optimizer,
+    build_scheduler,
+    iterate_forever,
+    latest_checkpoint,
+    load_train_state,
+    save_checkpoint,
+)
+from .rewards import RewardConfig
+from .rollout import Rollout, gather_completion, make_rollout, scoring_batch
+from .sft import load_policy, make_accelerator
+
+OBJECTIVES = ("grpo", "ppo", "reward_sft")
+
+
+@dataclass
+class GRPOResult:
+    out_dir: Path
+    final: Path | None
+    steps: int
+    history: list[dict[str, Any]] = field(default_factory=list)
+    policy: Any = None
+
+
+def reward_config(gcfg) -> RewardConfig:
+    return RewardConfig(
+        use_mov=gcfg.use_mov, use_beh=gcfg.use_beh, use_fmt=gcfg.use_fmt,
+        lambda_mov=gcfg.lambda_mov, lambda_beh=gcfg.lambda_beh, lambda_fmt=gcfg.lambda_fmt,
+        s_v=gcfg.s_v, s_omega=gcfg.s_omega,
+    )
+
+
+def frozen_reference(policy):
+    """A frozen copy of the starting policy (pi_ref), never updated."""
+    ref = copy.deepcopy(policy)
+    ref.set_stage("inference")
+    ref.eval()
+    return ref
+
+
+def grpo_update(model, ref, rollout: Rollout, batch, positions, advantages, gcfg, optimizer, acc, params) -> dict[str, Any]:
+    """``epochs_per_batch`` optimisation epochs of -J_GRPO on one rollout batch."""
+    mask = rollout.completion_mask
+    ref_logp = None
+    old_logp = None
+    with torch.no_grad():
+        if gcfg.beta != 0.0:
+            ref_logp = gather_completion(ref(batch, run_decoder=False)["token_logprobs"], positions, mask)
+        if gcfg.epochs_per_batch > 1:  # pi_old: the policy that sampled, re-scored by teacher forcing
+            old_logp = gather_completion(model(batch, run_decoder=False)["token_logprobs"], positions, mask)
+    stats: dict[str, Any] = {}
+    clip_fracs = []
+    for _ in range(gcfg.epochs_per_batch):
+        with acc.autocast():
+            out = model(batch, run_decoder=False)
+            logp = gather_completion(out["token_logprobs"], positions, mask)  # (M, T)
+            old = logp.detach() if old_logp is None else old_logp
+            loss, stats = grpo_loss(logp, old, ref_logp, advantages.to(logp.device), mask.to(logp.device), clip_eps=gcfg.clip_eps, beta=gcfg.beta)
+        optimizer.zero_grad(set_to_none=True)
+        acc.backward(loss)
+        if gcfg.max_grad_norm > 0:
+            stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
+        optimizer.step()
+        clip_fracs.append(stats["clip_frac"])
+    stats["loss"] = float(loss.detach())
+    stats["clip_frac_max"] = max(clip_fracs)
+    return stats
+
+
+def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[str, Any]:
+    ok = ~torch.isnan(r.rewards)
+    rw = r.rewards[ok]
+    s: dict[str, Any] = {
+        "reward": float(rw.mean()) if rw.numel() else float("nan"),
+        "reward_std": float(rw.std()) if rw.numel() > 1 else 0.0,
+        "unscorable": int((~ok).sum()),
+        "adv_mean": float(adv.mean()), "adv_std": float(adv.std()) if adv.numel() > 1 else 0.0,
+        "adv_min": float(adv.min()), "adv_max": float(adv.max()), "adv_abs_mean": float(adv.abs().mean()),
+        "frac_zero_std_groups": frac_zero_std,
+        "completion_len": float(r.completion_mask.float().sum(-1).mean()),
+    }
+    for k, name in enumerate(r.reward_names):
+        col = r.per_func[:, k]
+        col = col[~torch.isnan(col)]
+        s[f"reward_{name}"] = float(col.mean()) if col.numel() else float("nan")
+    if r.num_generations > 1:
+        contrib = advantage_contributions(r.per_func, r.weights, r.num_generations)
+        for k, name in enumerate(r.reward_names):
+            s[f"adv_contrib_{name}"] = float(contrib[k])
+    return s
+
+
+def train_grpo(
+    cfg,
+    data: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    *,
+    init: str | os.PathLike | None = None,
+    resume: str | os.PathLike | None = None,
+    root: str | os.PathLike | None = None,
+    stop_at_step: int | None = None,
+    policy=None,
+    write_final: bool = True,
+) -> GRPOResult:
+    """Run offline GRPO (or the PPO / reward-SFT baseline, ``cfg.grpo.objective``).
+
+    The starting policy is ``init`` (normally the stage-2 SFT checkpoint) or ``policy``;
+    ``resume`` (a checkpoint dir or ``"auto"``) continues a run exactly.
+    """
+    from ..configuration import save_config
+
+    g = cfg.grpo
+    if g.objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {g.objective!r}; expected one of {list(OBJECTIVES)}")
+    if g.num_generations < 2 and g.objective == "grpo":
+        raise ValueError("GRPO needs num_generations >= 2 (a group baseline)")
+    out_dir = Path(out_dir)
+    ckpt_root = out_dir / "checkpoints"
+    acc = make_accelerator(g.bf16)
+    main = acc.is_main_process
+    records = load_stage_records(data, "grpo", root=root)
+    if resume == "auto":
+        resume = latest_checkpoint(ckpt_root)
+    if resume:
+        # pi_ref is the run's starting policy, stored with the run on its first checkpoint.
+        ref_dir = out_dir / "reference"
+        policy = load_policy(cfg, resume, None)
+        ref = load_policy(cfg, ref_dir, None) if ref_dir.exists() else None
+        if ref is None and g.objective != "reward_sft" and g.beta != 0.0:
+            raise FileNotFoundError(f"cannot resume {resume}: the frozen reference {ref_dir} is missing")
+    else:
+        if policy is None:
+            if init is None:
+                raise ValueError("GRPO starts from a trained policy: give --init CKPT (the stage-2 SFT checkpoint)")
+            policy = load_policy(cfg, init, None)
+        ref = None
+    policy.set_stage("grpo")
+    policy.train()
+    policy.to(acc.device)
+    if ref is None and g.objective != "reward_sft" and g.beta != 0.0:
+        ref = frozen_reference(policy)
+        if main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            if not (out_dir / "reference").exists():
+                ref.save_pretrained(out_dir / "reference", metadata={"role": "grpo reference policy"})
+    if ref is not None:
+        ref.set_stage("inference")
+        ref.eval()
+        ref.to(acc.device)
+
+    ds = EncodedDataset(records, policy.processor, with_target=False)
+    batches = EpochBatches(len(ds), g.inputs_per_update, cfg.seed, rank=acc.process_index, world=acc.num_processes)
+    value_head = None
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = build_optimizer(policy.named_parameters(), g.lr, g.weight_decay)
+    if g.objective == "ppo":
+        from .ppo import ValueHead
+
+        value_head = ValueHead(policy.hidden_size).to(acc.device)
+        optimizer.add_param_group({"params": list(value_head.parameters()), "lr": g.value_lr, "weight_decay": 0.0})
+        params = params + list(value_head.parameters())
+    scheduler = build_scheduler(optimizer, g.steps, g.warmup_ratio, g.scheduler)
+    sampler = torch.Generator().manual_seed(cfg.seed + 1)
+    modules = {"value_head": value_head} if value_head is not None else {}
+    step, epoch, index = 0, 0, 0
+    if resume:
+        pos = load_train_state(resume, optimizer, scheduler, generators={"sample": sampler}, modules=modules)
+        step, epoch, index = pos["step"], pos["epoch"], pos["index"]
+    model, optimizer = acc.prepare(policy, optimizer)
+    base_optimizer = getattr(optimizer, "optimizer", optimizer)
+    rcfg = reward_config(g)
+    N = 1 if g.objective == "reward_sft" else g.num_generations
+    sample = g.objective != "reward_sft"
+
+    logger = RunLogger(out_dir, tensorboard=g.tensorboard, enabled=main)
+    if main:
+        save_config(cfg, out_dir / f"config.{g.objective}.yaml")
+    history: list[dict[str, Any]] = []
+    stream = iterate_forever(batches.epoch, epoch, index)
+    bar = None
+    if main and g.progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=g.steps, initial=step, desc=g.objective, unit="step", dynamic_ncols=True)
+    try:
+        while step < g.steps:
+            t0 = time.perf_counter()
+            ep, idx, b_idx = next(stream)
+            examples = [ds[i] for i in b_idx]
+            unwrapped = acc.unwrap_model(model)
+            rollout = make_rollout(
+                unwrapped, examples, rcfg, N, sample=sample, temperature=g.temperature, top_p=g.top_p,
+                max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
+            )
+            adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
+            batch, positions = scoring_batch(unwrapped.processor, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
+            t1 = time.perf_counter()
+            lr = base_optimizer.param_groups[0]["lr"]
+            if g.objective == "grpo":
+                ustats = grpo_update(model, ref, rollout, batch, positions, adv, g, optimizer, acc, params)
+            elif g.objective == "ppo":
+                from .ppo import ppo_update
+
+                ustats = ppo_update(model, ref, value_head, rollout, batch, positions, g, optimizer, acc, params)
+            else:
+                from .reward_sft import reward_sft_update
+
+                ustats = reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
+            scheduler.step()
+            step += 1
+            epoch, index = (ep, idx + 1) if idx + 1 < len(batches.epoch(ep)) else (ep + 1, 0)
+            t2 = time.perf_counter()
+            row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
+            row.update(ustats)
+            row.update(lr=lr, rollout_s=t1 - t0, update_s=t2 - t1, well_formed=row.get("reward_fmt", float("nan")))
+            history.append({"step": step, **row})
+            if step % g.log_every == 0 or step == g.steps:
+                logger.log(step, row, prefix=g.objective)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(reward=f"{row['reward']:.3f}", kl=f"{row.get('kl', 0.0):.4f}")
+            stopping = stop_at_step is not None and step >= stop_at_step
+            if (g.save_every and step % g.save_every == 0) or stopping or step == g.steps:
+                acc.wait_for_everyone()
+                if main:
+                    save_checkpoint(
+                        ckpt_root, step, acc.unwrap_model(model), base_optimizer, scheduler,
+                        {"epoch": epoch, "index": index, "objective": g.objective},
+                        generators={"sample": sampler}, modules=modules,
+                        metadata={"trainer": g.objective, "step": step}, keep_last=g.keep_last,
+                    )
+            if stopping:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+    policy = acc.unwrap_model(model)
+    final = None
+    if write_final and step >= g.steps and main:
+        final = out_dir / "final"
+        if final.exists():
+            raise FileExistsError(f"{final} exists; refusing to overwrite it (choose a new --out)")
+        policy.save_pretrained(final, metadata={"trainer": g.objective, "step": step})
+    return GRPOResult(out_dir=out_dir, final=final, steps=step, history=history, policy=policy)
+
+
+__all__ = ["OBJECTIVES", "GRPOResult", "train_grpo", "grpo_update", "frozen_reference", "reward_config"]

@@ -1,0 +1,138 @@
+"""The engine end to end: granularities, split refusal, provenance, crash-and-resume, the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mobilevla.data.config import DataConfig
+from mobilevla.data.engine import JOURNAL, ResumeMismatch, generate, load_sources
+from mobilevla.data.requests import SplitError
+from mobilevla.data.synthetic import write_corridor_trajectory
+from mobilevla.schema import parse_nav_answer, parse_output, parse_step_answer, validate_file
+from mobilevla.types import NavCommand
+
+
+def _trajs(root: Path, n: int, split: str = "train") -> Path:
+    for k in range(n):
+        write_corridor_trajectory(root / f"ep{k}", f"ep{k}", split=split, seed=k, forward_steps=6 + k % 3)
+    return root
+
+
+def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", *args], capture_output=True, text=True, timeout=120, **kw)
+
+
+def test_three_granularities_mix_and_valid_output(tmp_path):
+    src = _trajs(tmp_path / "t", 4)
+    res = generate(load_sources([src]), tmp_path / "out", DataConfig(), progress=False)
+    recs = [json.loads(l) for l in res.dataset.read_text().splitlines()]
+    by = {g: [r for r in recs if r["granularity"] == g] for g in ("episode", "step", "nav")}
+    assert len(by["episode"]) == 4 and len(by["step"]) == 17 and len(by["nav"]) == 8  # 18:78:38 scaled to 4 episodes
+    for r in by["step"]:
+        act = parse_step_answer(parse_output(r["output"])[1])
+        assert list(act.velocity) == r["action"]["velocity"] and r["step_index"] is not None
+        assert r["observation"]["rgb"]["paths"][-1].endswith(f"rgb/{r['step_index']:04d}.png")
+        assert r["history"] is None or len(r["history"]) <= 4
+    for r in by["nav"]:
+        cmd = parse_nav_answer(parse_output(r["output"])[1])
+        assert cmd.text() == r["nav_action"]
+    for r in by["episode"]:
+        plan = parse_output(r["output"])[1].split("; ")
+        assert plan[-1] == "stop" and all(NavCommand.parse(p) for p in plan)
+        assert len(r["observation"]["rgb"]["paths"]) == 6
+        assert "succeeded" in r["output"] or "success" in r["output"]
+    for r in recs:  # provenance of every record
+        p = r["provenance"]
+        assert p["source_split"] == "train" and p["teacher"] == "template" and p["prompt_version"] == "v1"
+        assert Path(p["trajectory"]).name == f"ep{r['episode_id'][2:]}"
+        for mod in r["observation"].values():
+            for rel in mod["paths"]:
+                assert (tmp_path / "out" / rel).is_file()  # self-contained
+    assert list(validate_file(res.dataset, check_files=True)) == []
+    assert _cli("validate", str(res.dataset), "--check-files", "--stage", "long_sft").returncode == 1  # step records in it
+    assert _cli("validate", str(res.dataset), "--check-files").returncode == 0
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["final"]["total"] == len(recs) == stats["rows"][-1]["retained"]
+
+
+def test_template_teacher_is_deterministic_and_varied(tmp_path):
+    src = _trajs(tmp_path / "t", 3)
+    a = generate(load_sources([src]), tmp_path / "a", DataConfig(), progress=False).dataset.read_bytes()
+    b = generate(load_sources([src]), tmp_path / "b", DataConfig(), progress=False).dataset.read_bytes()
+    assert a == b
+    openings = {parse_output(json.loads(l)["output"])[0].split(".")[0] for l in a.decode().splitlines()}
+    assert len(openings) >= 3  # varied phrasing
+
+
+@pytest.mark.parametrize("split", ["val_seen", "val_unseen", "test", "val"])
+def test_refuses_non_train_splits(tmp_path, split):
+    _trajs(tmp_path / "t", 2)
+    write_corridor_trajectory(tmp_path / "t" / "bad", "bad", split=split)
+    with pytest.raises(SplitError, match=split):
+        generate(load_sources([tmp_path / "t"]), tmp_path / "out", DataConfig(), progress=False)
+    assert not (tmp_path / "out" / JOURNAL).exists()  # nothing was annotated
+    r = _cli("generate", "--trajectories", str(tmp_path / "t"), "--out", str(tmp_path / "out2"), "--no-progress")
+    assert r.returncode == 2 and "train" in r.stderr and "bad" in r.stderr
+    assert not (tmp_path / "out2" / JOURNAL).exists()
+
+
+def test_resume_refuses_a_changed_configuration(tmp_path):
+    src = load_sources([_trajs(tmp_path / "t", 2)])
+    generate(src, tmp_path / "out", DataConfig(), progress=False)
+    with pytest.raises(ResumeMismatch, match="mix"):
+        generate(src, tmp_path / "out", DataConfig(mix={"episode": 1.0, "step": 1.0, "nav": 1.0}), progress=False)
+
+
+def _lines(p: Path) -> int:
+    try:
+        return p.read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def test_kill_and_resume_loses_and_duplicates_nothing(tmp_path):
+    src = _trajs(tmp_path / "t", 12)
+    ref = generate(load_sources([src]), tmp_path / "ref", DataConfig(), progress=False)
+    expected = ref.dataset.read_bytes()
+    out = tmp_path / "killed"
+    journal = out / JOURNAL
+    cmd = [sys.executable, "-m", "mobilevla.cli", "data", "generate", "--trajectories", str(src), "--out", str(out),
+           "--no-progress", "--rate-limit", "60"]
+    for kill_at in (0.2, 0.55):  # kill twice, at different points
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while _lines(journal) < kill_at * ref.planned and time.monotonic() < deadline:
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert 0 < _lines(journal) < ref.planned, "the kill must land mid-run"
+        assert not (out / "mobilevla_cot.jsonl").exists()
+    r = subprocess.run(cmd[:-2], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = (out / "mobilevla_cot.jsonl").read_bytes()
+    ids = [json.loads(l)["id"] for l in got.decode().splitlines()]
+    assert len(ids) == len(set(ids))
+    assert got.replace(str(out).encode(), b"") == expected.replace(str(tmp_path / "ref").encode(), b"")
+    jids = [json.loads(l)["id"] for l in journal.read_text().splitlines()]
+    assert len(jids) == len(set(jids)) == ref.planned  # nothing generated twice
+    assert "reused" in r.stderr
+
+
+def test_torn_journal_line_is_repaired(tmp_path):
+    src = load_sources([_trajs(tmp_path / "t", 2)])
+    res = generate(src, tmp_path / "out", DataConfig(), progress=False)
+    expected = res.dataset.read_bytes()
+    j = tmp_path / "out" / JOURNAL
+    lines = j.read_text().splitlines(keepends=True)
+    j.write_text("".join(lines[:-2]) + lines[-2][: len(lines[-2]) // 2])  # a kill in the middle of a write
+    res2 = generate(src, tmp_path / "out", DataConfig(), progress=False)
+    assert res2.requested == 2 and res2.dataset.read_bytes() == expected
+    assert len(j.read_text().splitlines()) == len(lines)

@@ -1,0 +1,246 @@
+"""The tiny policy end to end: processor, teacher-forced forward, training stages, generation
+(fast path vs Hugging Face, batching, stop, hidden states, log-probs), act()."""
+
+import numpy as np
+import pytest
+import torch
+
+from mobilevla.config import load_config
+from mobilevla.model import MobileVLAPolicy
+from mobilevla.model.generation import generate as gen_fn
+from mobilevla.model.processor import IGNORE
+from mobilevla.types import Observation, PolicyOutput, TaskAction
+
+TARGET = '<think>The chair is ahead, path clear.</think><answer>{"velocity":[0.2,0.0,0.1],"behavior":"locomotion"}</answer>'
+ACTION = TaskAction(0.2, 0.0, 0.1, "locomotion")
+INSTR = "Approach the chair slowly."
+
+
+def _obs(seed=0, frames=3, size=80):
+    r = np.random.default_rng(seed)
+    return Observation(
+        rgb=r.integers(0, 255, (frames, size, size, 3), dtype=np.uint8),
+        depth=(r.random((frames, size, size)) * 5).astype(np.float32),
+        points=r.normal(size=(700, 3)).astype(np.float32),
+    )
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """The tiny preset, overfit on one step record so that greedy decoding reproduces it."""
+    torch.manual_seed(0)
+    cfg = load_config("tiny", overrides=["model.max_new_tokens=64"])
+    pol = MobileVLAPolicy.build(cfg, corpus=[TARGET, INSTR])
+    ex = pol.processor.encode(_obs(), INSTR, target=TARGET, action=ACTION)
+    batch = pol.processor.collate([ex])
+    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=3e-3)
+    pol.train()
+    for _ in range(60):
+        out = pol(batch)
+        loss = out["loss_cot"] + out["loss_loc"] + out["loss_beh"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pol.eval()
+    return pol, batch
+
+
+def test_processor_layout_labels_and_masks(trained):
+    pol, batch = trained
+    proc = pol.processor
+    ids, labels, tt, rea = batch["input_ids"][0], batch["labels"][0], batch["token_type"][0], batch["reasoning_mask"][0]
+    c = pol.cfg.model
+    assert int((tt == 1).sum()) == c.rgb_frames * c.rgb_tokens and int((tt == 2).sum()) == c.depth_tokens and int((tt == 3).sum()) == c.point_tokens
+    assert ids[0] == proc.bos_id and (tt[1 : 1 + proc.num_obs_tokens] > 0).all()
+    # loss only on the target (from <think> to eos)
+    tgt = labels[labels != IGNORE].tolist()
+    assert pol.tokenizer.decode(tgt) == TARGET + pol.tokenizer.eos_token
+    assert (labels[: ex_prompt_len(batch)] == IGNORE).all()
+    # reasoning mask = exactly the tokens inside <think>..</think>
+    assert pol.tokenizer.decode(ids[rea].tolist()) == "The chair is ahead, path clear."
+    assert batch["rgb"].shape == (1, c.rgb_frames, 3, 64, 64) and batch["depth"].shape == (1, 1, 64, 64)
+    assert batch["points"].shape == (1, c.num_points, 3)
+    torch.testing.assert_close(batch["velocity"], torch.tensor([[0.2, 0.0, 0.1]]))
+    assert True and batch["behavior"].tolist() == [0]
+    # history frames: fewer than rgb_frames -> the oldest is repeated
+    one = proc.prepare_observation(_obs(frames=1))
+    torch.testing.assert_close(one["rgb"][0], one["rgb"][1])
+
+
+def ex_prompt_len(batch):
+    lab = batch["labels"][0]
+    return int((lab == IGNORE).nonzero().max()) if (lab == IGNORE).any() else 0
+
+
+def test_collate_padding_sides(trained):
+    pol, _ = trained
+    p = pol.processor
+    a = p.encode(_obs(), "Go.", target=TARGET, action=ACTION)
+    b = p.encode(_obs(), "Go to the kitchen and then stop at the table near the door.", history=[{"step": 1}])
+    b["velocity"], b["behavior"] = torch.zeros(3), torch.tensor(IGNORE)
+    right = p.collate([a, b])
+    left = p.collate([a, b], padding_side="left")
+    La, Lb = len(a["input_ids"]), len(b["input_ids"])
+    L = max(La, Lb)
+    assert right["input_ids"].shape == (2, L)
+    assert right["attention_mask"].sum(1).tolist() == [La, Lb]
+    assert left["attention_mask"][0, : L - La].sum() == 0 and left["attention_mask"][0, L - La :].all()
+    assert (right["labels"][1] == IGNORE).all() and right["beh_mask"].tolist() == [1.0, 0.0]
+    with pytest.raises(ValueError, match="max_seq_len"):
+        p.encode(_obs(), "word " * 600)
+
+
+def test_forward_losses_shapes_and_logprobs(trained):
+    pol, batch = trained
+    out = pol(batch)
+    assert out["loss_cot"] < 0.5  # overfit
+    assert out["velocity"].shape == (1, 3) and out["behavior_logits"].shape == (1, len(pol.vocab))
+    lab = batch["labels"]
+    lp = out["token_logprobs"]
+    assert lp.shape == lab.shape and (lp[lab == IGNORE] == 0).all() and (lp[:, 1:][lab[:, 1:] != IGNORE] < 0).all()
+    torch.testing.assert_close(-lp.sum() / out["n_tokens"], out["loss_cot"])
+    # targets absent -> masked losses are 0 and carry no gradient signal
+    b2 = dict(batch, loc_mask=torch.zeros(1), beh_mask=torch.zeros(1))
+    o2 = pol(b2, run_decoder=True)
+    assert o2["loss_loc"] == 0 and o2["loss_beh"] == 0 and o2["n_loc"] == 0
+
+
+def test_decoder_never_sees_instruction_answer_or_padding(trained):
+    pol, batch = trained
+    # pad the batch on the right with a second, longer example
+    p = pol.processor
+    long = p.encode(_obs(1), INSTR + " Then keep going past the sofa.", target=TARGET, action=ACTION)
+    b = p.collate([p.encode(_obs(), INSTR, target=TARGET, action=ACTION), long])
+    with torch.no_grad():
+        hs = pol(b, run_decoder=False)["hidden"]
+        ref = pol.decoder(*pol.decoder_inputs(hs, b))
+        other = (b["token_type"] == 0) & ~b["reasoning_mask"]  # instruction, tags, answer, eos, padding
+        hs2 = hs.clone()
+        hs2[other] = torch.randn(int(other.sum()), hs.shape[-1]) * 100
+        out = pol.decoder(*pol.decoder_inputs(hs2, b))
+        torch.testing.assert_close(out.velocity, ref.velocity)
+        torch.testing.assert_close(out.behavior_logits, ref.behavior_logits)
+        hs3 = hs.clone()
+        hs3[b["reasoning_mask"]] += torch.randn(int(b["reasoning_mask"].sum()), hs.shape[-1])
+        assert not torch.allclose(pol.decoder(*pol.decoder_inputs(hs3, b)).velocity, ref.velocity)
+
+
+@pytest.mark.parametrize(
+    "stage,trains",
+    [
+        ("long_sft", {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
+        ("action_sft", {"encoders", "projectors", "type_embed", "frame_embed", "lm", "decoder"}),
+        ("grpo", {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
+        ("inference", set()),
+    ],
+)
+def test_gradients_per_stage(trained, stage, trains):
+    pol, batch = trained
+    pol.set_stage(stage)
+    try:
+        pol.zero_grad(set_to_none=True)
+        if trains:
+            out = pol(batch, run_decoder=True)
+            (out["loss_cot"] + out["loss_loc"] + out["loss_beh"]).backward()
+        got = {n.split(".")[0] for n, p in pol.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+        assert got == trains
+        assert {n.split(".")[0] for n in pol.trainable_parameter_names()} == trains
+    finally:
+        pol.zero_grad(set_to_none=True)
+        pol.set_stage("action_sft")
+
+
+def test_frozen_encoders_get_no_gradient(trained):
+    pol, batch = trained
+    pol.cfg.model.freeze_encoders = True
+    try:
+        pol.set_stage("action_sft")
+        out = pol(batch)
+        (out["loss_cot"] + out["loss_loc"]).backward()
+        assert all(p.grad is None for p in pol.encoders.parameters())
+        assert all(p.grad is not None for p in pol.projectors.parameters())
+    finally:
+        pol.cfg.model.freeze_encoders = False
+        pol.zero_grad(set_to_none=True)
+        pol.set_stage("action_sft")
+
+
+def test_act_reproduces_the_trained_output(trained):
+    pol, _ = trained
+    out = pol.act(_obs(), INSTR)
+    assert isinstance(out, PolicyOutput)
+    assert out.raw == TARGET and out.well_formed
+    assert out.reasoning == "The chair is ahead, path clear."
+    assert set(out.behavior_probs) == set(pol.vocab.names) and sum(out.behavior_probs.values()) == pytest.approx(1.0, abs=1e-5)
+    assert out.action.behavior == "locomotion"
+    assert {"preprocess", "encode", "prefill", "generate", "decode", "total"} <= set(out.timing_ms)
+    pol.action_interface = "parsing"
+    try:
+        p = pol.act(_obs(), INSTR)
+        assert p.action == ACTION and p.behavior_probs == {}
+    finally:
+        pol.action_interface = "decoder"
+
+
+def test_generation_states_equal_teacher_forcing(trained):
+    """No second pass: states kept while generating = the teacher-forced states."""
+    pol, batch = trained
+    prompt = pol.processor.collate([pol.processor.encode(_obs(), INSTR)], padding_side="left")
+    g = pol.generate(prompt)
+    assert g.finished.all() and g.texts[0] == TARGET
+    assert g.sequences[0, -1] == pol.stop.single  # stopped at </answer>
+    with torch.no_grad():
+        tf = pol(batch, run_decoder=False)
+    n_prompt = prompt["input_ids"].shape[1]
+    T = g.sequences.shape[1]
+    ref_h = tf["hidden"][0, n_prompt : n_prompt + T - 1]  # states at generated tokens but the last
+    torch.testing.assert_close(g.hidden[0, : T - 1], ref_h, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(g.obs_hidden[0], tf["hidden"][0][batch["token_type"][0] > 0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(g.token_logprobs[0], tf["token_logprobs"][0, n_prompt : n_prompt + T], atol=1e-4, rtol=1e-4)
+    assert torch.equal(g.reasoning_mask[0], batch["reasoning_mask"][0, n_prompt : n_prompt + T])
+    dec_g = pol.decode_actions(g)
+    dec_tf = pol.decoder(*pol.decoder_inputs(tf["hidden"], batch))
+    torch.testing.assert_close(dec_g.velocity, dec_tf.velocity, atol=1e-4, rtol=1e-4)
+
+
+def test_fast_path_matches_huggingface_and_batching(trained):
+    pol, _ = trained
+    p = pol.processor
+    exs = [p.encode(_obs(i), ins) for i, ins in enumerate([INSTR, "Go.", "Walk to the table near the kitchen door, slowly."])]
+    batch = p.collate(exs, padding_side="left")
+    with torch.no_grad():
+        emb = pol.embed_inputs(batch)
+        kw = dict(max_new_tokens=20, stop=pol.stop)
+        fast = gen_fn(pol.lm, pol.tokenizer, emb, batch["attention_mask"], batch["token_type"] > 0, use_fast_path=True, **kw)
+        hf = gen_fn(pol.lm, pol.tokenizer, emb, batch["attention_mask"], batch["token_type"] > 0, use_fast_path=False, **kw)
+    assert torch.equal(fast.sequences, hf.sequences)
+    torch.testing.assert_close(fast.hidden, hf.hidden, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(fast.token_logprobs, hf.token_logprobs, atol=1e-4, rtol=1e-4)
+    # left-padded batch = each row alone
+    for i, ex in enumerate(exs):
+        single = pol.generate(p.collate([ex], padding_side="left"), max_new_tokens=20)
+        n = int(single.token_mask[0].sum())
+        assert single.sequences[0, :n].tolist() == fast.sequences[i, :n].tolist()
+        torch.testing.assert_close(single.hidden[0, : n - 1], fast.hidden[i, : n - 1], atol=1e-4, rtol=1e-4)
+    outs = pol.act_batch([_obs(0), _obs(1)], [INSTR, "Go."])
+    assert len(outs) == 2 and outs[0].raw == TARGET
+
+
+def test_sampling_is_seeded_and_logprobs_are_the_models(trained):
+    pol, _ = trained
+    prompt = pol.processor.collate([pol.processor.encode(_obs(), INSTR)] * 4, padding_side="left")
+    g1 = pol.generate(prompt, sample=True, temperature=1.5, top_p=0.95, generator=torch.Generator().manual_seed(3), max_new_tokens=30)
+    g2 = pol.generate(prompt, sample=True, temperature=1.5, top_p=0.95, generator=torch.Generator().manual_seed(3), max_new_tokens=30)
+    assert torch.equal(g1.sequences, g2.sequences)
+    # teacher-force the sampled rows: per-token log-probs agree (what GRPO's ratio needs)
+    p = pol.processor
+    for b in range(4):
+        n = int(g1.token_mask[b].sum())
+        ex = p.encode(_obs(), INSTR)
+        ids = torch.cat([ex["input_ids"], g1.sequences[b, :n]])
+        ex.update(input_ids=ids, labels=torch.cat([torch.full_like(ex["labels"], IGNORE), g1.sequences[b, :n]]),
+                  token_type=torch.cat([ex["token_type"], torch.zeros(n, dtype=torch.long)]),
+                  reasoning_mask=torch.zeros(len(ids), dtype=torch.bool))
+        with torch.no_grad():
+            tf = pol(p.collate([ex]), run_decoder=False)
+        torch.testing.assert_close(tf["token_logprobs"][0, -n:], g1.token_logprobs[b, :n], atol=1e-4, rtol=1e-4)

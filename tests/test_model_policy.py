@@ -27,13 +27,17 @@ def _obs(seed=0, frames=3, size=80):
 
 @pytest.fixture(scope="module")
 def trained():
-    """The tiny preset, overfit on one step record so that greedy decoding reproduces it."""
+    """The tiny preset's code path at a smaller width (64, 2 layers: quick to overfit on two
+    CPU cores), overfit on one step record so that greedy decoding reproduces it."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny ops: one thread is faster on a shared 2-core machine
     torch.manual_seed(0)
-    cfg = load_config("tiny", overrides=["model.max_new_tokens=64"])
+    small = ["model.hidden_size=64", "model.num_layers=2", "model.num_heads=2", "model.intermediate_size=128"]
+    cfg = load_config("tiny", overrides=["model.max_new_tokens=64", *small])
     pol = MobileVLAPolicy.build(cfg, corpus=[TARGET, INSTR])
     ex = pol.processor.encode(_obs(), INSTR, target=TARGET, action=ACTION)
     batch = pol.processor.collate([ex])
-    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=3e-3)
+    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-2)
     pol.train()
     for _ in range(60):
         out = pol(batch)
@@ -42,7 +46,8 @@ def trained():
         loss.backward()
         opt.step()
     pol.eval()
-    return pol, batch
+    yield pol, batch
+    torch.set_num_threads(threads)
 
 
 def test_processor_layout_labels_and_masks(trained):

@@ -107,3 +107,29 @@ def test_write_then_read_round_trip(tmp_path):
     assert back.scene_seed == 900003 and back.start_yaw == pytest.approx(0.3)
     assert back.reference_path[-1] == pytest.approx((4.0, 6.0, 0.0)) and back.info["style"] == "r2r"
     assert load_vlnce_gt(b)["7"] == {"actions": [1, 0], "forward_steps": 1, "locations": [[1.0, 0.0, -2.0], [1.25, 0.0, -2.0]]}
+
+
+def test_generated_files_run_from_data_and_real_scenes_need_habitat(tmp_path):
+    from mobilevla.cli import main
+    from mobilevla.eval.runner import RunConfig, run_suite
+    from mobilevla.tasks.habitat_backend import HabitatVLNEnv, habitat_available, to_discrete
+    from mobilevla.tasks.suites import build_episodes
+    from mobilevla.types import TaskAction
+
+    assert main(["eval", "generate", "--suite", "r2r", "--split", "val_seen", "--episodes", "2", "--out", str(tmp_path / "d")]) == 0
+    from_files = build_episodes("r2r", "val_seen", 2, data=str(tmp_path / "d"))
+    generated = build_episodes("r2r", "val_seen", 2)
+    for a, b in zip(from_files, generated):
+        assert (a.episode_id, a.spec.scene_seed, a.spec.instruction, a.spec.scene_options) == (
+            b.episode_id, b.spec.scene_seed, b.spec.instruction, b.spec.scene_options)
+        assert a.spec.start.to_list() == pytest.approx(b.spec.start.to_list())
+        assert a.spec.goal_xy == pytest.approx(b.spec.goal_xy) and a.reference == b.reference
+    # a real Matterport3D episode cannot run in the MuJoCo scenes: the error says what is needed
+    p = tmp_path / "real.json.gz"
+    p.write_bytes(gzip.compress(json.dumps({"episodes": [REAL]}).encode()))
+    with pytest.raises(ValueError, match="habitat-sim"):
+        run_suite(RunConfig(policy="forward", suite="r2r", split="val_unseen", episodes=1, out=str(tmp_path / "o"), data=str(p)))
+    if not habitat_available():
+        with pytest.raises(RuntimeError, match="habitat-sim"):
+            HabitatVLNEnv("/nonexistent")
+    assert [to_discrete(a) for a in (TaskAction.stop(), TaskAction(1.0, 0, 0), TaskAction(0, 0, 1.05), TaskAction(0, 0, -1.05))] == [0, 1, 2, 3]

@@ -46,6 +46,8 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--dtw", choices=("exact", "fast"), default="fast")
     r.add_argument("--data", default=None, help="R2R-CE/RxR-CE episode file to run instead of generated episodes")
     r.add_argument("--max-steps", type=int, default=None, help="override the suite's step limit")
+    r.add_argument("--render", action="store_true", help="render RGB-D observations (model policies need them)")
+    r.add_argument("--image-size", type=int, default=64, help="square image size when rendering")
     r.set_defaults(func=_cmd_run)
 
     g = sub.add_parser("generate", help="write generated R2R-CE/RxR-CE-format episode files")
@@ -103,10 +105,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         dtw=args.dtw,
         data=args.data,
         max_steps=args.max_steps,
+        render=args.render,
+        image_size=args.image_size,
     )
     try:
         metrics = run_suite(cfg, progress=True)
-    except ValueError as e:
+    except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(metrics))

@@ -257,6 +257,8 @@ def quard_rates(results: Iterable[tuple[str, bool]], tasks: Sequence[str] | None
     return out
 
 
+QUARD_ORDER = ("distinguish", "go_to", "go_avoid", "go_through", "crawl", "unload")  # the paper's table order
+G1_ORDER = ("tabletop", "shelf", "cluttered")
 G1_FAILURES = ("grounding", "navigation", "grasping", "manipulation", "control")
 
 
@@ -341,7 +343,9 @@ def suite_metrics_from_logs(
     suite = suites.pop() if suites else ""
     if suite == "quard":
         pairs = [(_require(r, "task", str, w), _require(r, "success", bool, w)) for r, w in zip(records, where)]
-        out["QUARD"] = quard_rates(pairs)
+        present = {t for t, _ in pairs}
+        order = [t for t in QUARD_ORDER if t in present] + sorted(present - set(QUARD_ORDER))
+        out["QUARD"] = quard_rates(pairs, tasks=order)
     elif suite == "g1":
         outs = []
         for r, w in zip(records, where):
@@ -357,7 +361,8 @@ def suite_metrics_from_logs(
                     fail,
                 )
             )
-        out["G1"] = g1_rates(outs)
+        present = {o.scenario for o in outs}
+        out["G1"] = g1_rates(outs, [s for s in G1_ORDER if s in present] + sorted(present - set(G1_ORDER)))
     if suite:
         out["suite"] = suite
     return out

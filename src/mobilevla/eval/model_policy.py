@@ -117,6 +117,7 @@ class CheckpointPolicy:
         trace_dir: str | None = None,
         save_frames: bool = False,
         threads: int = 0,
+        modalities: Sequence[str] | None = None,
         model: Any = None,
     ):
         if model is None and not checkpoint:
@@ -133,6 +134,7 @@ class CheckpointPolicy:
         self.control_period_s = float(control_period_s)
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
+        self.modalities = tuple(modalities) if modalities is not None else None  # rgb, depth, point
         self.frames: deque = deque(maxlen=int(self.model.cfg.model.rgb_frames))
         self.history: list[dict[str, Any]] = []
         self.instruction = ""
@@ -162,8 +164,11 @@ class CheckpointPolicy:
 
         for f in observation.rgb:
             self.frames.append(f)
+        keep = self.modalities
         obs = Observation(
-            rgb=np.stack(list(self.frames)), depth=observation.depth, points=observation.points,
+            rgb=np.stack(list(self.frames)),
+            depth=observation.depth if keep is None or "depth" in keep else None,
+            points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
         )
         hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
@@ -194,6 +199,8 @@ class CheckpointPolicy:
             "timing_ms": {k: round(float(v), 3) for k, v in out.timing_ms.items()},
             "behavior_probs": {k: round(float(v), 4) for k, v in out.behavior_probs.items()},
         }
+        if self.t == 0:
+            row["instruction"] = self.instruction
         if self.save_frames:
             import imageio.v3 as iio
 

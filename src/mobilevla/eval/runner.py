@@ -19,14 +19,13 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
-from ..tasks.suites import EvalEpisode, build_episodes, make_env, score_episode
+from ..tasks.suites import EvalEpisode, after_reset, build_episodes, make_env, score_episode
 from ..tasks.vln import sim_to_r2r
 from .baselines import as_action, make_policy
 from .episode_log import append_jsonl, iter_logged_ids, read_jsonl, write_json_any
@@ -49,11 +48,21 @@ class RunConfig:
     max_steps: int | None = None
     policy_options: dict[str, Any] = field(default_factory=dict)
     image_size: int = 64
+    render: bool = False  # baselines read no pixels; a model policy needs rendering on
+
+    @classmethod
+    def from_eval_config(cls, cfg: Any, out: str, **overrides: Any) -> "RunConfig":
+        """From the composed config's ``EvalConfig`` (``mobilevla.eval.config``)."""
+        kw = dict(policy=cfg.policy, suite=cfg.suite, split=cfg.split, episodes=cfg.episodes, out=out,
+                  workers=cfg.workers, seed=cfg.seed, dtw=cfg.dtw, data=cfg.data, max_steps=cfg.max_steps)
+        kw.update(overrides)
+        return cls(**kw)
 
 
 def play_episode(env: Any, policy: Any, ep: EvalEpisode, max_steps: int | None = None) -> dict[str, Any]:
     """One closed-loop episode -> its log record (positions in the R2R-CE frame, y up)."""
     obs, info = env.reset(options={"episode": ep.spec})
+    after_reset(env)
     if getattr(policy, "needs_env", False):
         policy.bind(env)
     policy.reset(ep)
@@ -107,7 +116,7 @@ def _worker(cfg_dict: dict[str, Any], episodes: list[EvalEpisode], queue: Any) -
         for ep in episodes:
             env = envs.get(ep.robot)
             if env is None:
-                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size)
+                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size, cfg.render)
             policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
             queue.put(("ok", play_episode(env, policy, ep, cfg.max_steps)))
         for env in envs.values():
@@ -125,7 +134,7 @@ def _run_serial(cfg: RunConfig, todo: Sequence[EvalEpisode], log: Path, progress
         for k, ep in enumerate(todo):
             env = envs.get(ep.robot)
             if env is None:
-                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size)
+                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size, cfg.render)
             policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
             rec = play_episode(env, policy, ep, cfg.max_steps)
             append_jsonl(log, rec)

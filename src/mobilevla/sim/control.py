@@ -13,6 +13,7 @@ from .robots import RobotSpec, arm_ik
 from .scenes import Scene
 from .world import WorldIndex, yaw_quat
 
+DISCRETE_FORCE_SCALE = 6.0
 CHUNK_S = 0.025  # base commands are re-rotated into the world frame every 25 ms
 
 
@@ -130,6 +131,10 @@ class RobotBody:
         d.ctrl[idx.act_z] = self.z_target - self.robot.stand_z
         n = max(1, int(round(duration / m.opt.timestep)))
         collided = False
+        base_acts = [idx.act_x, idx.act_y, idx.act_yaw]
+        if target_pose is not None:  # discrete moves: the acceleration limit is lifted (habitat teleports)
+            saved = m.actuator_forcerange[base_acts].copy()
+            m.actuator_forcerange[base_acts] = saved * DISCRETE_FORCE_SCALE
         done = 0
         while done < n:
             k = min(self.chunk, n - done)
@@ -151,6 +156,7 @@ class RobotBody:
                 g = d.contact.geom[: d.ncon]
                 collided = bool(np.any(g == idx.robot_geom))
         if target_pose is not None:  # discrete actions end at rest
+            m.actuator_forcerange[base_acts] = saved
             for a in idx.dof_base[:3]:
                 d.qvel[a] = 0.0
             d.ctrl[idx.act_x] = d.ctrl[idx.act_y] = d.ctrl[idx.act_yaw] = 0.0

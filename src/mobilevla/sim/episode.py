@@ -109,63 +109,82 @@ def sample_episodes(
 ) -> list[EpisodeSpec]:
     """``n`` point-goal navigation episodes (goal next to a named piece of furniture) spread over
     ``n_scenes`` scenes of ``split`` (default: one scene per 5 episodes). Deterministic."""
-    from .navgrid import NavGrid
-    from .robots import get_robot
-    from .scenes import SPLITS, generate_scene, scene_seeds
+    from .scenes import SPLITS, scene_seeds
 
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; known: {list(SPLITS)}")
-    spec = get_robot(robot)
     n_scenes = n_scenes or max(1, math.ceil(n / 5))
-    seeds = scene_seeds(split, n_scenes)
     out: list[EpisodeSpec] = []
-    split_no = SPLITS.index(split)
-    k = 0
-    for s_i, scene_seed in enumerate(seeds):
+    for s_i, scene_seed in enumerate(scene_seeds(split, n_scenes)):
         want = n // n_scenes + (1 if s_i < n % n_scenes else 0)
-        if want == 0:
-            continue
-        scene = generate_scene(scene_seed, split, scene_options)
-        grid = NavGrid.for_scene(scene, spec.nav_radius, nav_resolution, z_range=spec.collision_z_range(spec.stand_z))
-        comp = grid.largest_component()
-        # starts leave room to turn on the spot (the Go2 is longer than it is wide)
-        turn_r = spec.collision_half_length + spec.collision_radius if spec.collision == "capsule_x" else spec.collision_radius
-        turn_grid = NavGrid.for_scene(scene, max(turn_r + 0.03, spec.nav_radius), nav_resolution, z_range=spec.collision_z_range(spec.stand_z))
-        start_mask = comp & turn_grid.free
-        if not start_mask.any():
-            start_mask = comp
-        rng = np.random.default_rng([seed, split_no, scene_seed])
-        targets = [o for o in scene.objects if o.kind in ("furniture", "obstacle")]
-        got, tries = 0, 0
-        while got < want and tries < 200 * want:
-            tries += 1
-            start = grid.sample_free(rng, start_mask)
-            if targets and rng.random() < 0.8:
-                obj = targets[int(rng.integers(len(targets)))]
-                goal = grid.nearest_free(obj.position[:2])
-                if not comp[grid.cell(goal)]:
-                    continue
-                instr = f"Walk to the {obj.color} {obj.category.replace('_', ' ')} in the {obj.room.replace('_', ' ')} and stop there."
-            else:
-                goal = grid.sample_free(rng, comp)
-                room = scene.room_at(*goal)
-                instr = f"Go into the {room.type.replace('_', ' ')} and stop." if room else "Go to the goal and stop."
-            d = grid.geodesic_distance(start, goal)
-            if not (min_geodesic_m <= d <= max_geodesic_m):
-                continue
-            path = grid.shortest_path(start, goal)
-            yaw = float(rng.uniform(-math.pi, math.pi))
-            out.append(
-                EpisodeSpec(
-                    episode_id=f"{split}-{scene_seed}-{k}", scene_seed=scene_seed, robot=robot, split=split,
-                    start=Pose2D(float(start[0]), float(start[1]), yaw), goal_xy=(float(goal[0]), float(goal[1])),
-                    goal_radius_m=goal_radius_m, instruction=instr, task="nav", max_steps=max_steps,
-                    scene_options=dict(scene_options or {}), reference_path=[[round(x, 4), round(y, 4)] for x, y in path],
-                )
-            )
-            got += 1
-            k += 1
+        if want:
+            out += sample_episodes_in_scene(scene_seed, want, robot, split=split, seed=seed, scene_options=scene_options,
+                                            min_geodesic_m=min_geodesic_m, max_geodesic_m=max_geodesic_m,
+                                            goal_radius_m=goal_radius_m, max_steps=max_steps, nav_resolution=nav_resolution)
     return out
 
 
-__all__ = ["EpisodeSpec", "sample_episodes"]
+def sample_episodes_in_scene(
+    scene_seed: int,
+    n: int,
+    robot: str = "go2",
+    *,
+    split: str = "train",
+    seed: int = 0,
+    scene_options: dict[str, Any] | None = None,
+    min_geodesic_m: float = 1.5,
+    max_geodesic_m: float = 12.0,
+    goal_radius_m: float = 3.0,
+    max_steps: int = 500,
+    nav_resolution: float = 0.05,
+) -> list[EpisodeSpec]:
+    """``n`` navigation episodes in one scene (fewer if the scene is too small for the distance range)."""
+    from .navgrid import NavGrid
+    from .robots import get_robot
+    from .scenes import SPLITS, generate_scene
+
+    spec = get_robot(robot)
+    scene = generate_scene(scene_seed, split if split in SPLITS else None, scene_options)
+    grid = NavGrid.for_scene(scene, spec.nav_radius, nav_resolution, z_range=spec.collision_z_range(spec.stand_z))
+    comp = grid.largest_component()
+    # starts leave room to turn on the spot (the Go2 is longer than it is wide)
+    turn_r = spec.collision_half_length + spec.collision_radius if spec.collision == "capsule_x" else spec.collision_radius
+    turn_grid = NavGrid.for_scene(scene, max(turn_r + 0.03, spec.nav_radius), nav_resolution, z_range=spec.collision_z_range(spec.stand_z))
+    start_mask = comp & turn_grid.free
+    if not start_mask.any():
+        start_mask = comp
+    split_no = SPLITS.index(split) if split in SPLITS else len(SPLITS)
+    rng = np.random.default_rng([seed, split_no, scene_seed])
+    targets = [o for o in scene.objects if o.kind in ("furniture", "obstacle")]
+    out: list[EpisodeSpec] = []
+    tries = 0
+    while len(out) < n and tries < 200 * n:
+        tries += 1
+        start = grid.sample_free(rng, start_mask)
+        if targets and rng.random() < 0.8:
+            obj = targets[int(rng.integers(len(targets)))]
+            goal = grid.nearest_free(obj.position[:2])
+            if not comp[grid.cell(goal)]:
+                continue
+            instr = f"Walk to the {obj.color} {obj.category.replace('_', ' ')} in the {obj.room.replace('_', ' ')} and stop there."
+        else:
+            goal = grid.sample_free(rng, comp)
+            room = scene.room_at(*goal)
+            instr = f"Go into the {room.type.replace('_', ' ')} and stop." if room else "Go to the goal and stop."
+        d = grid.geodesic_distance(start, goal)
+        if not (min_geodesic_m <= d <= max_geodesic_m):
+            continue
+        path = grid.shortest_path(start, goal)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        out.append(
+            EpisodeSpec(
+                episode_id=f"{split}-{scene_seed}-{len(out)}", scene_seed=int(scene_seed), robot=robot, split=split,
+                start=Pose2D(float(start[0]), float(start[1]), yaw), goal_xy=(float(goal[0]), float(goal[1])),
+                goal_radius_m=goal_radius_m, instruction=instr, task="nav", max_steps=max_steps,
+                scene_options=dict(scene_options or {}), reference_path=[[round(float(x), 4), round(float(y), 4)] for x, y in path],
+            )
+        )
+    return out
+
+
+__all__ = ["EpisodeSpec", "sample_episodes", "sample_episodes_in_scene"]

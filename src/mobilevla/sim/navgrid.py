@@ -212,9 +212,15 @@ class NavGrid:
         out[self._cells[:, 0], self._cells[:, 1]] = d
         return out
 
-    def geodesic_distance(self, a: Sequence[float], b: Sequence[float]) -> float:
+    def geodesic_distance(self, a: Sequence[float], b: Sequence[float], smooth: bool = False) -> float:
         """Geodesic metres from ``a`` to ``b`` (inf when unreachable). A point in a blocked cell is
-        first moved to the nearest free cell and the straight offset is added."""
+        first moved to the nearest free cell and the straight offset is added. Default: the
+        16-connected distance field (O(1) per query once the goal's field is cached);
+        ``smooth=True``: the length of the string-pulled path (closer to the continuous
+        shortest path, about 1-10 ms per query)."""
+        if smooth:
+            p = self.shortest_path(a, b)
+            return path_length(p) if p else math.inf
         d, _, _ = self._field(b)
         fa = self.nearest_free(a)
         node = int(self._ids[self.cell(fa)])

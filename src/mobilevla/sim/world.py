@@ -26,6 +26,7 @@ G_WORLD, G_SMALL, G_ROBOT, G_COLLISION, G_CEILING = 0, 1, 2, 3, 4
 _BOX, _CYL, _SPH, _CAP = mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE
 _SPECULAR = {"wood": 0.15, "metal": 0.6, "fabric": 0.02, "plastic": 0.35}
 ARM_JOINTS = ("yaw", "pitch", "elbow")
+YAW_ARMATURE = 50.0  # kg m^2 on the base yaw joint
 
 
 @dataclass
@@ -222,12 +223,13 @@ def _add_robot(spec: mujoco.MjSpec, robot: RobotSpec, mats: _Materials) -> None:
                               ("base_yaw", (0, 0, 1), mujoco.mjtJoint.mjJNT_HINGE)):
         j = base.add_joint()
         j.name, j.type, j.axis = name, type_, list(axis)
-        j.armature = 0.0
+        # a large yaw armature: contact torques barely turn the base (VLN-CE's agent does not spin on walls)
+        j.armature = YAW_ARMATURE if name == "base_yaw" else 0.0
     trunk = base.add_body()
     trunk.name = "robot_trunk"
     trunk.pos = [0, 0, robot.stand_z]
     trunk.mass = robot.mass_kg - 1.0
-    trunk.inertia = [0.5, 0.5, 0.05 * robot.mass_kg]
+    trunk.inertia = [0.05 * robot.mass_kg, 0.05 * robot.mass_kg, 0.05 * robot.mass_kg]
     jz = trunk.add_joint()
     jz.name, jz.type, jz.axis = "base_z", mujoco.mjtJoint.mjJNT_SLIDE, [0, 0, 1]
     low = min(robot.sit_z, robot.crawl_z or robot.sit_z) - robot.stand_z - 0.02
@@ -241,6 +243,7 @@ def _add_robot(spec: mujoco.MjSpec, robot: RobotSpec, mats: _Materials) -> None:
     if robot.collision == "capsule_x":
         g.quat = _mat_quat(np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0]]))  # capsule z axis -> body x
     g.contype, g.conaffinity, g.condim, g.group = 0, 1, 1, G_COLLISION
+    g.priority = 1  # its condim (1 = frictionless) wins over the obstacle's
     g.solref = [0.01, 1.0]
     g.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
     g.rgba = [0, 1, 0, 0.2]
@@ -262,8 +265,9 @@ def _add_robot(spec: mujoco.MjSpec, robot: RobotSpec, mats: _Materials) -> None:
     s.group = 5
     # base actuators: velocity servos, force-limited (the base accelerates like a real one)
     m = robot.mass_kg
+    I = YAW_ARMATURE + 0.05 * m
     for jn, kv, f in (("base_x", m / 0.03, m * robot.accel_limit), ("base_y", m / 0.03, m * robot.accel_limit),
-                      ("base_yaw", 1.0 / 0.03, robot.yaw_accel_limit)):
+                      ("base_yaw", I / 0.03, I * robot.yaw_accel_limit)):
         a = spec.add_actuator()
         a.name = f"act_{jn[5:]}"
         a.target = jn
@@ -354,6 +358,8 @@ def _add_arm(spec, trunk, robot: RobotSpec, side: str, sy: float, mats: _Materia
 def build_spec(scene: Scene, robot: RobotSpec, *, timestep: float = 0.005, offscreen: int = 640) -> mujoco.MjSpec:
     spec = mujoco.MjSpec()
     spec.modelname = f"{scene.scene_id}_{robot.name}"
+    spec.compiler.degree = False  # joint ranges in radians
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE  # masses as specified, not from visuals
     spec.option.timestep = timestep
     spec.option.gravity = [0.0, 0.0, 0.0]  # base and arms are servo-driven; small objects are mocap
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST

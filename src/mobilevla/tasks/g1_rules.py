@@ -132,7 +132,9 @@ def evaluate_g1(goal: G1Goal, trace: Sequence[G1Step], final_object_xy: tuple[fl
     # attribution
     if wrong_object:
         failure = "grounding"
-    elif not nav and any(at_site(goal, s, site, site) for s in trace[-5:] for site in goal.distractor_sites):
+    elif not nav and trace and any(
+        math.dist((s.x, s.y), site) <= goal.site_tol_m for s in trace[-5:] for site in goal.distractor_sites
+    ):
         failure = "grounding"
     elif any(s.control_fault for s in trace) or sum(
         s.collided for s in (trace if nav_step is None else trace[:nav_step])

@@ -3,9 +3,9 @@
 =============  ===============================================  ==============================
 scenario       scene                                            site tolerance (m / degrees)
 =============  ===============================================  ==============================
-tabletop       1-2 furnished rooms; targets on table/desk/       0.50 / 30
+tabletop       2-3 furnished rooms; targets on table/desk/       0.50 / 30
                counter tops (near-field manipulation)
-shelf          1-2 rooms; targets on shelf levels and cabinet    0.35 / 20 (manipulation-site
+shelf          2-3 rooms; targets on shelf levels and cabinet    0.35 / 20 (manipulation-site
                tops                                              alignment)
 cluttered      3-4 rooms, obstacles, more objects per surface;   0.45 / 25
                any reachable surface
@@ -15,7 +15,7 @@ Four tasks per scenario, ``TRIALS`` (10) trials each by default:
 
 * ``pick``: navigate, approach, grasp and lift the named object;
 * ``search_pick``: the same, starting facing away from it (search first);
-* ``pick_place``: pick, transport and place it on another surface of the same room;
+* ``pick_place``: pick, transport and place it on the nearest other surface;
 * ``long_horizon``: pick, transport to a surface in another room (farthest available), place.
 
 The target is always a small graspable object the G1's arm can reach from a free standing
@@ -44,10 +44,14 @@ SUPPORTS = {
 }
 PLACE_SUPPORTS = ("table", "desk", "counter", "cabinet", "nightstand", "sink")
 SCENE_OPTS = {
-    "tabletop": {"min_rooms": 1, "max_rooms": 2, "obstacles": False, "max_small_per_surface": 2},
-    "shelf": {"min_rooms": 1, "max_rooms": 2, "obstacles": False, "max_small_per_surface": 2},
+    "tabletop": {"min_rooms": 2, "max_rooms": 3, "obstacles": False, "max_small_per_surface": 2},
+    "shelf": {"min_rooms": 2, "max_rooms": 3, "obstacles": False, "max_small_per_surface": 2},
     "cluttered": {"min_rooms": 3, "max_rooms": 4, "obstacles": True, "max_small_per_surface": 3},
 }
+REACH_MARGIN_M = 0.10  # the live arm must end within the grasp radius: keep away from full stretch
+LIFT_CHECK_M = 0.17  # the lift skill raises the object 15 cm: that must be reachable too
+PLACE_CLEARANCE_M = 0.11  # one lift raises 0.15 m: a higher destination needs a second lift
+LIFT_M = 0.15
 STAND_DIST = (0.42, 0.47, 0.52, 0.57)
 SHOULDER_Z = 1.05  # G1 shoulder height when standing (sim.robots.G1: stand_z 0.70 + 0.35)
 _SEED_OFFSET = {"tabletop": 10_000, "shelf": 20_000, "cluttered": 30_000}  # inside the split's 50K seed range
@@ -94,7 +98,8 @@ def _reachable(stand: tuple[float, float], yaw: float, xyz) -> bool:
         dx, dy, dz = xyz[0] - sx_w, xyz[1] - sy_w, xyz[2] - SHOULDER_Z
         local = (c * dx + s * dy, -s * dx + c * dy, dz)
         # keep a margin: the live arm must also end within the grasp radius
-        if arm_ik(arm, local) is not None and math.dist((0, 0, 0), local) < arm.reach_m - 0.05:
+        lifted = (local[0], local[1], local[2] + LIFT_CHECK_M)
+        if all(arm_ik(arm, q) is not None and math.dist((0, 0, 0), q) < arm.reach_m - REACH_MARGIN_M for q in (local, lifted)):
             return True
     return False
 
@@ -132,7 +137,7 @@ def g1_episode(scenario: str, task: str, split: str, index: int):
     t_no = G1_TASKS[scenario].index(task)
     if not 0 <= index < 100:
         raise ValueError(f"G1 trial index must be in 0..99, got {index}")
-    for attempt in range(25):
+    for attempt in range(40):
         seed = scene_seeds(base_split, 1)[0] + _SEED_OFFSET[scenario] + 2500 * t_no + 25 * index + attempt
         made = _try_episode(scenario, task, base_split, seed, index)
         if made is not None:
@@ -168,28 +173,18 @@ def _try_episode(scenario: str, task: str, split: str, seed: int, index: int):
         cands.append((o, sup, site))
     if not cands:
         return None
-    o, sup, (site, site_yaw) = cands[int(rng.integers(len(cands)))]
     tol_m, tol_deg = SITE_TOL[scenario]
-    place_xy, place_site, place_yaw, place_sup = None, None, None, None
-    if task in ("pick_place", "long_horizon"):
-        room = scene.room_at(*site)
-        options = []
-        for p in scene.objects:
-            if p.kind != "furniture" or p.category not in PLACE_SUPPORTS or p.object_id == sup.object_id:
-                continue
-            pp = _place_point(p)
-            ps = _site_for(grid, p, pp)
-            if ps is None or not comp[grid.cell(ps[0])]:
-                continue
-            same = room is not None and scene.room_at(*ps[0]) is room
-            if (task == "pick_place") != same:
-                continue
-            options.append((grid.geodesic_distance(site, ps[0]), p, pp, ps))
-        if not options:
-            return None
-        options.sort(key=lambda t: t[0])
-        _, place_sup, pp, (place_site, place_yaw) = options[-1] if task == "long_horizon" else options[0]
-        place_xy = (pp[0], pp[1])
+    order = [int(i) for i in rng.permutation(len(cands))]
+    chosen = None
+    for ci in order:
+        o, sup, (site, site_yaw) = cands[ci]
+        place = _choose_place(scene, grid, comp, task, o, sup, site) if task in ("pick_place", "long_horizon") else (None, None, None, None)
+        if place is not None:
+            chosen = (o, sup, site, site_yaw, place)
+            break
+    if chosen is None:
+        return None
+    o, sup, site, site_yaw, (place_xy, place_site, place_yaw, place_sup) = chosen
     # start: free, reachable, 2.5-8 m (geodesic) from the site
     start = None
     for _ in range(300):
@@ -225,21 +220,51 @@ def _try_episode(scenario: str, task: str, split: str, seed: int, index: int):
         instr = (f"Go to the {_words(sup.room)}, pick up the {name} {where}, carry it to the "
                  f"{_words(place_sup.room)} and put it on the {place_sup.color} {_words(place_sup.category)}.")
     plan: list[dict[str, Any]] = [
-        {"kind": "goto", "xy": goal.site_xy, "tol": 0.3},
+        {"kind": "goto", "xy": goal.site_xy, "tol": 0.5},
         {"kind": "goto", "xy": goal.site_xy, "tol": 0.03, "precise": True, "final_yaw": site_yaw},
+        {"kind": "wait", "tol": 2},
         {"kind": "skill", "name": "reach"},
         {"kind": "skill", "name": "grasp"},
         {"kind": "skill", "name": "lift"},
     ]
     if place_xy is not None:
+        if place_sup is not None and _place_point(place_sup)[2] > o.z_min + PLACE_CLEARANCE_M:
+            # lift again to clear the higher destination (a new lift raises another 15 cm)
+            plan += [{"kind": "skill", "name": "transport"}, {"kind": "skill", "name": "lift"}]
         plan += [
-            {"kind": "goto", "xy": tuple(place_site), "tol": 0.3},
+            {"kind": "goto", "xy": tuple(place_site), "tol": 0.5},
             {"kind": "goto", "xy": place_xy, "tol": 0.03, "precise": True, "final_yaw": place_yaw,
              "extra": {"carry_offset": "hand"}},
+            {"kind": "wait", "tol": 2},
             {"kind": "skill", "name": "place"},
         ]
     plan.append({"kind": "stop"})
     return goal, (float(start[0]), float(start[1]), float(yaw)), plan, instr, o.object_id
+
+
+def _choose_place(scene, grid, comp, task, o, sup, site):
+    """(place_xy, stand point, yaw, support) for carrying ``o``: the nearest other surface
+    (pick_place) or the farthest one in another room (long_horizon); None when none fits."""
+    room = scene.room_at(*site)
+    options = []
+    for p in scene.objects:
+        if p.kind != "furniture" or p.category not in PLACE_SUPPORTS or p.object_id == sup.object_id:
+            continue
+        pp = _place_point(p)
+        if pp[2] > o.z_min + 2 * LIFT_M - 0.04:  # two lifts must clear the destination surface
+            continue
+        ps = _site_for(grid, p, pp)
+        if ps is None or not comp[grid.cell(ps[0])]:
+            continue
+        same = room is not None and scene.room_at(*ps[0]) is room
+        if task == "long_horizon" and same:
+            continue
+        options.append((grid.geodesic_distance(site, ps[0]), p, pp, ps))
+    if not options:
+        return None
+    options.sort(key=lambda t: t[0])
+    _, p, pp, (ps, yaw) = options[-1] if task == "long_horizon" else options[0]
+    return (pp[0], pp[1]), ps, yaw, p
 
 
 def goal_from_dict(d: dict[str, Any]) -> G1Goal:

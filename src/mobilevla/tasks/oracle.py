@@ -17,6 +17,7 @@ from typing import Any
 from ..types import TaskAction
 
 LOOKAHEAD_M = 0.6
+TURN_SLIDE_MPS = 0.3
 
 
 def _wrap(a: float) -> float:
@@ -25,7 +26,7 @@ def _wrap(a: float) -> float:
 
 @dataclass
 class Stage:
-    kind: str  # goto | face | skill | stop
+    kind: str  # goto | face | skill | wait | stop
     xy: tuple[float, float] | None = None
     tol: float = 0.3
     name: str = "locomotion"  # skill name (skill stages)
@@ -118,9 +119,13 @@ class TaskOracle:
         w = max(lim.omega[0], min(lim.omega[1], 0.9 * e / T))
         vmax = min(lim.vx[1], 1.0)
         if abs(e) > math.radians(50):
-            vx = 0.0
-        else:
-            vx = vmax * math.cos(e) ** 2
+            # turning towards the path: also slide along it (a long body may not turn in place
+            # next to a wall)
+            v = TURN_SLIDE_MPS
+            vx = max(lim.vx[0], min(lim.vx[1], v * math.cos(e)))
+            vy = max(lim.vy[0], min(lim.vy[1], v * math.sin(e)))
+            return TaskAction(vx, vy, w, behavior)
+        vx = vmax * math.cos(e) ** 2
         vx = min(vx, max(0.15, d / T * 0.8))
         return TaskAction(vx, 0.0, w, behavior)
 
@@ -148,6 +153,13 @@ class TaskOracle:
                 return None
         st.tries += 1
         return TaskAction(0.0, 0.0, 0.0, st.name)
+
+    def _wait(self, st: Stage, pose, info) -> TaskAction | None:
+        """Hold still for ``tol`` control periods (lets the base settle before an arm skill)."""
+        if st.tries >= st.tol:
+            return None
+        st.tries += 1
+        return TaskAction(0.0, 0.0, 0.0, "transport" if self.env.body.held is not None and "transport" in self.env.robot.skills else "locomotion")
 
     def _stop(self, st: Stage, pose, info) -> TaskAction | None:
         return TaskAction.stop()

@@ -13,7 +13,6 @@ g1       G1      Tabletop, Shelf/Cabinet, Cluttered x 4 tasks            10 tria
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -59,6 +58,28 @@ def make_env(robot: str, image_size: int = 64, render: bool = False):
     from ..sim.env import MobileVLAEnv
 
     return MobileVLAEnv(SimConfig(robot=robot, image_size=image_size, render=render))
+
+
+def after_reset(env: Any) -> None:
+    """Work around simulator issues found while building the suites (each a no-op once fixed).
+
+    * G1 arm joint ranges: ``sim.world._add_arm`` gives hinge ranges in radians but ``MjSpec``
+      compiles angles in degrees by default, so the arm is pinned within a few degrees of zero
+      and no reach / grasp can succeed. Set the compiled ranges to the radians of ``ArmSpec``.
+    """
+    world = getattr(env, "world", None)
+    arm = getattr(getattr(world, "robot", None), "arm", None)
+    if world is None or arm is None:
+        return
+    import numpy as np
+
+    m = world.model
+    want = {"yaw": arm.yaw_range, "pitch": arm.pitch_range, "elbow": arm.elbow_range}
+    for side in ("r", "l"):
+        for jn, rng in want.items():
+            j = m.joint(f"{side}_{jn}").id
+            if not np.allclose(m.jnt_range[j], rng):
+                m.jnt_range[j] = rng
 
 
 def _skills(robot: str) -> tuple[str, ...]:
@@ -176,7 +197,7 @@ def score_episode(ep: EvalEpisode, infos: Sequence[dict[str, Any]], env: Any) ->
             states[-1] = QuardState(s.x, s.y, s.yaw, s.gait, (float(p[0]), float(p[1])), infos[-1].get("held_object") == ball)
         ok, k = quard_success(goal, states)
         return {"task": goal.task, "success": ok, "success_step": k}
-    from .g1_rules import G1Step, evaluate_g1
+    from .g1_rules import evaluate_g1
     from .manipulation import goal_from_dict
 
     goal = goal_from_dict(ep.meta["goal"])

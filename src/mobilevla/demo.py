@@ -1,0 +1,525 @@
+"""``mobilevla demo [--preset smoke|quick] [--out DIR]``: the whole pipeline, end to end.
+
+Stages (each resumable: a finished stage leaves ``<stage dir>/DONE.json`` and is skipped when
+the command is run again; the training stages also resume from their own checkpoints)::
+
+    1 episodes   tiny R2R-/RxR-style episodes (1-2 rooms, goals a few metres away) and
+                 QUARD episodes, train split; the simulator's expert rolls them out
+    2 data       the CoT data engine (template teacher -> 4-stage QC) -> MobileVLA-CoT JSONL
+    3 sft-long   SFT stage 1 (episode + nav records, L_CoT)
+    4 sft-action SFT stage 2 (step records, L_CoT + L_loc + L_beh, the action decoder)
+    5 grpo       offline GRPO from the stage-2 checkpoint (decoder frozen)
+    6 eval       closed-loop evaluation on val_unseen: the trained policy (learned decoder
+                 and deterministic parsing) beside the random, forward-only and oracle
+                 baselines, over ``folds`` disjoint episode sets (seeds 0..folds-1)
+    7 report     report.md, metrics.json, BEV maps, per-episode HTML pages
+
+Everything is seeded; the resolved configuration is written to ``DIR/demo_config.json``.
+``smoke`` is the test-sized run (under 3 minutes on 2 cores); ``quick`` (the default) is the
+README's main command. Only ``argparse`` is imported at module level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+# --------------------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class DemoPreset:
+    name: str
+    # episodes (train split) and the tiny VLN suite's shape
+    vln_train: dict[str, int] = field(default_factory=lambda: {"r2r": 4})
+    quard_train_per_task: int = 0
+    min_rooms: int = 1
+    max_rooms: int = 2
+    min_geodesic_m: float = 3.5
+    max_geodesic_m: float = 6.0
+    vln_max_steps: int = 80  # 20 s at 4 Hz: a generous budget for 3.5-6 m
+    image_size: int = 64
+    # data engine: per-trajectory granularity weights (every step of every trajectory is used)
+    mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
+    # training
+    sft_long_steps: int = 4
+    sft_action_steps: int = 8
+    batch_size: int = 8
+    sft_lr: float = 2e-4
+    grpo_steps: int = 2
+    grpo_generations: int = 4
+    grpo_inputs: int = 2
+    grpo_lr: float = 1e-5
+    max_new_tokens: int = 160
+    bf16: bool = True
+    model_overrides: list[str] = field(default_factory=list)
+    # evaluation
+    folds: int = 1  # disjoint val_unseen episode sets, seeds 0..folds-1
+    eval_episodes: int = 2  # per fold, R2R-style
+    rxr_episodes: int = 0
+    quard_per_task: int = 0  # model + baselines
+    g1_per_task: int = 0  # baselines only unless g1_model
+    g1_model: bool = False
+    model_max_steps: int | None = 8  # cap the model's steps (smoke); None: the suite's budget
+    interfaces: tuple[str, ...] = ("decoder", "parsing")
+    workers: int = 1
+    html_pages: int = 4
+    seed: int = 0
+
+
+PRESETS: dict[str, DemoPreset] = {
+    "smoke": DemoPreset(name="smoke"),
+    "quick": DemoPreset(
+        name="quick",
+        vln_train={"r2r": 48, "rxr": 12},
+        quard_train_per_task=0,
+        sft_long_steps=30,
+        sft_action_steps=450,
+        grpo_steps=12,
+        grpo_generations=4,
+        grpo_inputs=4,
+        folds=3,
+        eval_episodes=10,
+        rxr_episodes=6,
+        quard_per_task=0,
+        g1_per_task=0,
+        model_max_steps=None,
+        workers=2,
+        html_pages=6,
+    ),
+}
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help="the whole pipeline on the embedded tiny default (resumable)",
+                              description="Simulator episodes -> CoT data engine -> SFT stage 1 and 2 -> GRPO -> "
+                              "closed-loop evaluation -> report. Re-running skips finished stages.")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="smoke (< 3 min) | quick (default, <= 20 min)")
+    p.add_argument("--out", default=None, help="run folder (default runs/demo-<preset>)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, help="evaluation worker processes")
+    p.add_argument("--quiet", action="store_true", help="no per-step progress bars")
+    p.set_defaults(func=_cmd_demo)
+    return p
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    preset = PRESETS[args.preset]
+    if args.seed is not None:
+        preset = replace(preset, seed=args.seed)
+    if args.workers is not None:
+        preset = replace(preset, workers=args.workers)
+    out = Path(args.out or f"runs/demo-{preset.name}")
+    res = run_demo(preset, out, progress=not args.quiet)
+    print(res["tables_md"])
+    print(f"\nreport: {out / 'report.md'}\nmetrics: {out / 'metrics.json'}", file=sys.stderr)
+    return 0
+
+
+# --------------------------------------------------------------------------------------
+# Stage bookkeeping
+# --------------------------------------------------------------------------------------
+
+
+def key_of(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+class Stages:
+    """Stage folders with ``DONE.json`` markers; prints progress lines."""
+
+    def __init__(self, root: Path, total: int, progress: bool = True):
+        self.root = root
+        self.total = total
+        self.k = 0
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+
+    def say(self, msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    def run(self, name: str, folder: Path, fn: Callable[[Path], dict[str, Any]], inputs: Any = None) -> dict[str, Any]:
+        self.k += 1
+        done = folder / "DONE.json"
+        tag = f"[demo {self.k}/{self.total}] {name}"
+        if done.exists():
+            info = json.loads(done.read_text(encoding="utf-8"))
+            self.say(f"{tag}: done before ({folder}), skipped")
+            self.timings[name] = float(info.get("seconds", 0.0))
+            return info
+        self.say(f"{tag}: running -> {folder}")
+        folder.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        info = fn(folder) or {}
+        info["seconds"] = round(time.perf_counter() - t0, 2)
+        info["inputs"] = inputs
+        tmp = folder / ".DONE.json.tmp"
+        tmp.write_text(json.dumps(info, indent=1, default=str), encoding="utf-8")
+        os.replace(tmp, done)
+        self.timings[name] = info["seconds"]
+        self.say(f"{tag}: finished in {info['seconds']:.1f} s")
+        return info
+
+
+# --------------------------------------------------------------------------------------
+# Episodes
+# --------------------------------------------------------------------------------------
+
+
+def vln_options(p: DemoPreset):
+    from .tasks.vln_suite import VLNSuiteOptions
+
+    return VLNSuiteOptions(episodes_per_scene=2, min_rooms=p.min_rooms, max_rooms=p.max_rooms,
+                           min_geodesic_m=p.min_geodesic_m, max_geodesic_m=p.max_geodesic_m)
+
+
+def tiny_vln_episodes(suite: str, split: str, n: int, p: DemoPreset, offset: int = 0) -> list:
+    """The tiny VLN suite: ``EvalEpisode`` objects like ``tasks.suites`` builds them, on small
+    scenes with short goals. Episodes ``offset .. offset+n-1`` of the split (disjoint folds)."""
+    from .tasks.suites import EvalEpisode, _skills, vln_to_spec
+    from .tasks.vln import sim_to_r2r
+    from .tasks.vln_suite import generate_vln_suite
+
+    eps, gt = generate_vln_suite(suite, split, offset + n, vln_options(p))
+    out = []
+    for e in eps[offset:]:
+        spec = vln_to_spec(e, split, max_steps=p.vln_max_steps)
+        ref = gt.get(e.episode_id, {}).get("locations") or [sim_to_r2r(q) for q in e.reference_path]
+        plan = [{"kind": "goto", "xy": spec.goal_xy, "tol": 0.4}, {"kind": "stop"}]
+        out.append(EvalEpisode(f"{suite}-{e.episode_id}", suite, split, replace(spec, episode_id=f"{suite}-{e.episode_id}"),
+                               p.vln_max_steps, spec.robot, _skills(spec.robot), reference=ref,
+                               meta={"geodesic_distance": e.geodesic_distance, "tiny": True}, plan=plan))
+    return out
+
+
+def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str, Any]:
+    from .sim.expert import record_expert_trajectory
+    from .tasks.suites import make_env
+
+    specs: list[tuple[str, Any]] = []
+    for suite, n in p.vln_train.items():
+        for ep in tiny_vln_episodes(suite, "train", n, p):
+            specs.append((suite, ep.spec))
+    if p.quard_train_per_task:
+        from .tasks.quard import quard_episode
+        from .tasks.quard_rules import QUARD_TASKS
+
+        for task in QUARD_TASKS:
+            for i in range(p.quard_train_per_task):
+                specs.append(("quard", quard_episode(task, "train", i)))
+    env = None
+    ok, steps, folders = 0, 0, []
+    try:
+        for k, (suite, spec) in enumerate(specs, 1):
+            d = folder / f"{suite}-{spec.episode_id}".replace("/", "_")
+            if not (d / "trajectory.json").exists():
+                env = env or make_env("go2", p.image_size, render=True)
+                record_expert_trajectory(env, spec, d, suite=suite)
+            from .trajectory import Trajectory
+
+            t = Trajectory.load(d)
+            ok += bool(t.success)
+            steps += len(t.steps)
+            folders.append(str(d))
+            if progress and (k % 10 == 0 or k == len(specs)):
+                print(f"  expert rollouts {k}/{len(specs)}", file=sys.stderr, flush=True)
+    finally:
+        if env is not None:
+            env.close()
+    return {"trajectories": folders, "expert_success": ok, "steps": steps}
+
+
+# --------------------------------------------------------------------------------------
+# Data variants (ablations of the rationale)
+# --------------------------------------------------------------------------------------
+
+NO_COT = "I act on the instruction and the current observation."  # constant rationale: no information
+
+
+def rewrite_rationale(src: Path, dst: Path, keep: tuple[str, ...] | None, modalities: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Copy a dataset, replacing the rationale of records whose granularity is not in ``keep``
+    with the constant ``NO_COT`` (answers and action targets untouched: the paper's No-CoT),
+    and dropping observation modalities not in ``modalities``."""
+    from .schema import format_output, parse_output
+
+    n, replaced = 0, 0
+    with open(src, encoding="utf-8") as fi, open(dst, "w", encoding="utf-8") as fo:
+        for line in fi:
+            if not line.strip():
+                continue
+            r = json.loads(line)
+            n += 1
+            if keep is not None and r["granularity"] not in keep:
+                _, ans = parse_output(r["output"])
+                r["output"] = format_output(NO_COT, ans)
+                replaced += 1
+            if modalities is not None:
+                r["observation"] = {m: v for m, v in r["observation"].items() if m in modalities}
+            fo.write(json.dumps(r, separators=(",", ":")) + "\n")
+    return {"records": n, "rationale_replaced": replaced}
+
+
+# --------------------------------------------------------------------------------------
+# The pipeline
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Variant:
+    """What an ablation changes. ``cfg`` overrides apply to every training stage."""
+
+    name: str = "default"
+    cfg: list[str] = field(default_factory=list)  # dotted MobileVLAConfig overrides
+    rationale: tuple[str, ...] | None = None  # granularities whose rationale is kept (None: all)
+    modalities: tuple[str, ...] | None = None  # observation modalities kept (None: all)
+    objective: str | None = "grpo"  # grpo | ppo | reward_sft | None (SFT only)
+    interfaces: tuple[str, ...] | None = None  # evaluated action interfaces (None: the preset's)
+
+
+def build_config(p: DemoPreset, v: Variant, stage_overrides: list[str] = ()):
+    from .config import load_config
+
+    ov = [
+        f"seed={p.seed}", f"sim.image_size={p.image_size}", f"model.image_size={p.image_size}",
+        f"model.max_new_tokens={p.max_new_tokens}",
+        f"sft.batch_size={p.batch_size}", f"sft.lr={p.sft_lr}", f"sft.bf16={str(p.bf16).lower()}",
+        "sft.tensorboard=false", "sft.log_every=5", "sft.save_every=0", "sft.keep_last=1",
+        f"grpo.steps={p.grpo_steps}", f"grpo.num_generations={p.grpo_generations}", f"grpo.inputs_per_update={p.grpo_inputs}",
+        f"grpo.lr={p.grpo_lr}", f"grpo.max_new_tokens={p.max_new_tokens}", f"grpo.bf16={str(p.bf16).lower()}",
+        "grpo.tensorboard=false", "grpo.save_every=0", "grpo.keep_last=1", "grpo.epochs_per_batch=2",
+        *p.model_overrides, *v.cfg, *stage_overrides,
+    ]
+    return load_config("tiny", overrides=ov), ov
+
+
+class Pipeline:
+    """The demo's stages for one preset and variant; stage folders are keyed by their inputs,
+    so variants that share a prefix (data, SFT stage 1, ...) share its folders."""
+
+    def __init__(self, preset: DemoPreset, out: Path, variant: Variant | None = None, progress: bool = True, shared: Path | None = None):
+        self.p = preset
+        self.v = variant or Variant()
+        self.out = Path(out)
+        self.shared = Path(shared) if shared else self.out
+        self.progress = progress
+        self.stages = Stages(self.out, 7, progress)
+
+    # ---------------------------------------------------------------- stages
+    def episodes(self) -> dict[str, Any]:
+        p = self.p
+        inputs = {"vln_train": p.vln_train, "quard": p.quard_train_per_task, "rooms": [p.min_rooms, p.max_rooms],
+                  "geo": [p.min_geodesic_m, p.max_geodesic_m], "steps": p.vln_max_steps, "img": p.image_size}
+        folder = self.shared / "trajectories"
+        return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
+
+    def data(self, traj: dict[str, Any]) -> Path:
+        from .data.config import DataConfig
+
+        p = self.p
+        base = self.shared / "data"
+
+        def gen(d: Path) -> dict[str, Any]:
+            from .data.engine import generate, load_sources
+
+            res = generate(load_sources(traj["trajectories"]), d, DataConfig(mix=dict(p.mix), seed=p.seed), progress=self.progress)
+            return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
+
+        info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, {"mix": p.mix})
+        ds = Path(info["dataset"])
+        if self.v.rationale is None and self.v.modalities is None:
+            return ds
+        vk = key_of([self.v.rationale, self.v.modalities])
+        vdir = base / f"variant-{vk}"
+        vdir.mkdir(parents=True, exist_ok=True)
+        dst = vdir / ds.name
+        if not dst.exists():
+            # observation paths are relative to the JSONL folder: link the obs folder
+            obs = vdir / "obs"
+            if not obs.exists():
+                os.symlink(os.path.relpath(ds.parent / "obs", vdir), obs)
+            tmp = vdir / (ds.name + ".tmp")
+            rewrite_rationale(ds, tmp, self.v.rationale, self.v.modalities)
+            os.replace(tmp, dst)
+        return dst
+
+    def sft(self, dataset: Path) -> Path:
+        from .train.sft import train_sft
+
+        p = self.p
+        cfg1, ov1 = build_config(p, self.v, [f"sft.max_steps={p.sft_long_steps}", f"sft.progress={str(self.progress).lower()}"])
+        k1 = key_of([str(dataset), ov1])
+        d1 = self.shared / f"sft-long-{k1}"
+
+        def s1(d: Path) -> dict[str, Any]:
+            r = train_sft(cfg1, [dataset], d, stage="long", resume="auto")
+            return {"final": str(r.final), "steps": r.steps, "last": r.history[-1] if r.history else {}}
+
+        self.stages.run("SFT stage 1 (episode + nav, L_CoT)", d1, s1, ov1)
+        cfg2, ov2 = build_config(p, self.v, [f"sft.max_steps={p.sft_action_steps}", f"sft.progress={str(self.progress).lower()}"])
+        k2 = key_of([k1, ov2])
+        d2 = self.shared / f"sft-action-{k2}"
+
+        def s2(d: Path) -> dict[str, Any]:
+            r = train_sft(cfg2, [dataset], d, stage="action", init=d1 / "final", resume="auto")
+            return {"final": str(r.final), "steps": r.steps, "last": r.history[-1] if r.history else {}}
+
+        self.stages.run("SFT stage 2 (step + action decoder)", d2, s2, ov2)
+        self._sft_key = k2
+        return d2 / "final"
+
+    def rl(self, dataset: Path, init: Path) -> Path:
+        if self.v.objective is None:
+            self.stages.k += 1
+            self.stages.say(f"[demo {self.stages.k}/{self.stages.total}] GRPO: not part of this variant (SFT only)")
+            return init
+        from .train.grpo import train_grpo
+
+        p = self.p
+        cfg, ov = build_config(p, self.v, [f"grpo.objective={self.v.objective}", f"grpo.progress={str(self.progress).lower()}"])
+        k = key_of([self._sft_key, ov])
+        d = self.shared / f"{self.v.objective}-{k}"
+
+        def g(dd: Path) -> dict[str, Any]:
+            r = train_grpo(cfg, [dataset], dd, init=init, resume="auto")
+            keep = ("reward", "reward_mov", "reward_beh", "reward_fmt", "kl", "adv_contrib_mov", "adv_contrib_beh", "adv_contrib_fmt")
+            mean = {kk: sum(h[kk] for h in r.history if kk in h) / max(1, sum(1 for h in r.history if kk in h)) for kk in keep}
+            return {"final": str(r.final), "steps": r.steps, "mean": mean, "first": r.history[0] if r.history else {},
+                    "last": r.history[-1] if r.history else {}}
+
+        self.rl_info = self.stages.run(f"{self.v.objective.upper()} (offline, decoder frozen)", d, g, ov)
+        return d / "final"
+
+    def evaluate(self, ckpt: Path, baselines: bool = True) -> dict[str, Any]:
+        """All evaluation runs; returns ``{"runs": {run_name: metrics}}``."""
+        p = self.p
+        ev = self.out / "eval"
+        interfaces = self.v.interfaces or p.interfaces
+        plan: list[tuple[str, str, Any, Callable[[Path], dict[str, Any]]]] = []
+
+        def add_model(tag: str, suite: str, eps: list, fold: int, iface: str, max_steps: int | None):
+            def fn(d: Path, eps=eps, iface=iface, fold=fold) -> dict[str, Any]:
+                from .eval.model_policy import run_checkpoint
+
+                m = run_checkpoint(ckpt, suite=suite, split="val_unseen", out=d, episodes=eps, action_interface=iface,
+                                   workers=p.workers, seed=fold, max_steps=max_steps, image_size=p.image_size,
+                                   save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities)
+                return {"metrics": m}
+            plan.append((f"model-{iface}", tag, fold, fn))
+
+        def add_base(policy: str, tag: str, eps: list, fold: int):
+            def fn(d: Path, eps=eps, policy=policy, fold=fold) -> dict[str, Any]:
+                from .eval.runner import RunConfig, run_suite
+
+                cfg = RunConfig(policy=policy, suite=eps[0].suite, split="val_unseen", out=str(d), workers=1, seed=fold,
+                                image_size=p.image_size)
+                return {"metrics": run_suite(cfg, episodes=eps)}
+            plan.append((policy, tag, fold, fn))
+
+        for fold in range(p.folds):
+            eps = tiny_vln_episodes("r2r", "val_unseen", p.eval_episodes, p, offset=fold * p.eval_episodes)
+            for iface in interfaces:
+                add_model(iface, "r2r", eps, fold, iface, p.model_max_steps)
+            if baselines:
+                for b in ("random", "forward", "oracle"):
+                    add_base(b, "r2r", eps, fold)
+        if p.rxr_episodes:
+            eps = tiny_vln_episodes("rxr", "val_unseen", p.rxr_episodes, p)
+            for iface in interfaces:
+                add_model(iface, "rxr", eps, 0, iface, p.model_max_steps)
+            if baselines:
+                for b in ("random", "forward", "oracle"):
+                    add_base(b, "rxr", eps, 0)
+        if p.quard_per_task:
+            from .tasks.suites import build_episodes
+
+            eps = build_episodes("quard", "val_unseen", p.quard_per_task)
+            add_model("decoder", "quard", eps, 0, "decoder", p.model_max_steps)
+            if baselines:
+                for b in ("random", "forward", "oracle"):
+                    add_base(b, "quard", eps, 0)
+        if p.g1_per_task:
+            from .tasks.suites import build_episodes
+
+            eps = build_episodes("g1", "val_unseen", p.g1_per_task)
+            if p.g1_model:
+                add_model("decoder", "g1", eps, 0, "decoder", p.model_max_steps)
+            if baselines:
+                for b in ("random", "forward", "oracle"):
+                    add_base(b, "g1", eps, 0)
+
+        self.stages.k += 1
+        self.stages.say(f"[demo {self.stages.k}/{self.stages.total}] closed-loop evaluation: {len(plan)} runs -> {ev}")
+        runs: dict[str, Any] = {}
+        t0 = time.perf_counter()
+        for i, (policy, suite, fold, fn) in enumerate(plan, 1):
+            name = f"{policy}-{suite}-f{fold}"
+            d = ev / name
+            done = d / "DONE.json"
+            if done.exists():
+                runs[name] = json.loads(done.read_text(encoding="utf-8"))["metrics"]
+                continue
+            t = time.perf_counter()
+            m = fn(d)["metrics"]
+            runs[name] = m
+            done.write_text(json.dumps({"metrics": m}, default=str), encoding="utf-8")
+            self.stages.say(f"  eval {i}/{len(plan)} {name}: SR={m.get('SR', m.get('average', float('nan')))} "
+                            f"({time.perf_counter() - t:.1f} s)")
+        self.stages.timings["eval"] = round(time.perf_counter() - t0, 2)
+        return {"runs": runs}
+
+    # ---------------------------------------------------------------- all
+    def train(self) -> tuple[Path, Path]:
+        traj = self.episodes()
+        self.traj_info = traj
+        ds = self.data(traj)
+        ck = self.sft(ds)
+        ck = self.rl(ds, ck)
+        return ds, ck
+
+
+def run_demo(preset: DemoPreset, out: Path, progress: bool = True) -> dict[str, Any]:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    (out / "demo_config.json").write_text(json.dumps({"preset": asdict(preset)}, indent=1), encoding="utf-8")
+    pipe = Pipeline(preset, out, progress=progress)
+    ds, ckpt = pipe.train()
+    from .configuration import save_config
+
+    cfg, _ = build_config(preset, pipe.v)
+    save_config(cfg, out / "config.yaml")
+    ev = pipe.evaluate(ckpt)
+    pipe.stages.k += 1
+    pipe.stages.say(f"[demo {pipe.stages.k}/{pipe.stages.total}] report")
+    from .eval.report import build_demo_report
+
+    data_stats = json.loads((ds.parent / "stats.json").read_text(encoding="utf-8")) if (ds.parent / "stats.json").exists() else {}
+    res = build_demo_report(
+        out, ev["runs"], preset=asdict(preset), checkpoint=str(ckpt), data_stats=data_stats,
+        training=_training_summary(out), timings={**pipe.stages.timings, "total": round(time.perf_counter() - t0, 2)},
+        html_pages=preset.html_pages,
+    )
+    return res
+
+
+def _training_summary(out: Path) -> dict[str, Any]:
+    s: dict[str, Any] = {}
+    for d in sorted(out.iterdir()):
+        done = d / "DONE.json"
+        if d.is_dir() and done.exists() and d.name.split("-")[0] in ("sft", "grpo", "ppo", "reward_sft"):
+            info = json.loads(done.read_text(encoding="utf-8"))
+            s[d.name] = {k: info.get(k) for k in ("steps", "seconds", "last", "mean") if k in info}
+    return s
+
+
+__all__ = ["add_parser", "run_demo", "PRESETS", "DemoPreset", "Pipeline", "Variant", "tiny_vln_episodes", "rewrite_rationale"]

@@ -1,0 +1,89 @@
+"""The expert: reaches its goal in >= 99% of generated episodes; trajectories on disk; the CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mobilevla.sim.config import SimConfig
+from mobilevla.sim.env import MobileVLAEnv
+from mobilevla.sim.episode import EpisodeSpec, sample_episodes
+from mobilevla.sim.expert import ExpertPolicy, record_expert_trajectory, run_expert
+from mobilevla.trajectory import Trajectory
+from mobilevla.types import NavCommand, Pose2D
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["go2", "g1"])
+def test_expert_reaches_goal_in_99_percent_of_episodes(robot):
+    eps = sample_episodes("train", 100, robot, n_scenes=25, scene_options={"max_rooms": 3})
+    env = MobileVLAEnv(SimConfig(render=False))
+    ok = 0
+    for ep in eps:
+        r = run_expert(env, ep)
+        ok += bool(r["success"] and r["geodesic_distance_m"] < 0.5)
+    env.close()
+    assert ok >= 99, f"{robot}: expert reached {ok}/100 goals"
+
+
+def test_expert_discrete_actions_reach_goal():
+    ep = sample_episodes("val_seen", 1, "go2", scene_options={"max_rooms": 2})[0]
+    env = MobileVLAEnv(SimConfig(render=False))
+    env.reset(options={"episode": ep})
+    ex = ExpertPolicy(env)
+    ex.reset()
+    for _ in range(400):
+        a = ex.act_discrete()
+        _, _, term, _, info = env.step_discrete(a)
+        if term:
+            break
+    env.close()
+    assert info["stopped"] and info["geodesic_distance_m"] < 0.5
+
+
+def test_g1_expert_pick_and_place():
+    table = {"object_id": "table", "category": "table", "color": "brown", "position": [2.5, 3.6, 0.375], "size": [1.0, 0.6, 0.75], "surfaces": [0.75]}
+    shelf = {"object_id": "cabinet", "category": "cabinet", "color": "white", "position": [0.6, 1.0, 0.45], "size": [0.6, 0.45, 0.9], "surfaces": [0.9]}
+    cup = {"object_id": "cup", "category": "cup", "color": "red", "position": [2.5, 3.45, 0.8], "size": [0.08, 0.08, 0.1],
+           "shape": "cylinder", "graspable": True, "collides": False, "kind": "small", "on_surface": "table"}
+    opts = {"n_rooms": 1, "room_size": [5.0, 5.0], "furniture": False, "obstacles": False, "extra_objects": [table, shelf, cup]}
+    ep = EpisodeSpec(episode_id="pp", scene_seed=0, robot="g1", start=Pose2D(3.5, 1.5, 0.0), goal_object_id="cup", task="pick_place",
+                     params={"target_object_id": "cabinet"}, scene_options=opts, max_steps=200)
+    env = MobileVLAEnv(SimConfig(render=False))
+    r = run_expert(env, ep)
+    env.close()
+    names = [l.skill["name"] for l in r["labels"] if l.skill]
+    assert r["success"], names
+    for s in ("reach", "grasp", "lift", "transport", "place"):
+        assert s in names
+
+
+def test_record_expert_trajectory_writes_the_folder_format(tmp_path):
+    ep = sample_episodes("train", 1, "go2", scene_options={"max_rooms": 2}, max_geodesic_m=5.0)[0]
+    env = MobileVLAEnv(SimConfig(image_size=64, n_points=128))
+    traj = record_expert_trajectory(env, ep, tmp_path / "ep")
+    env.close()
+    back = Trajectory.load(tmp_path / "ep")
+    assert back.success and back.episode_id == ep.episode_id and len(back.steps) == len(traj.steps) > 3
+    from PIL import Image
+
+    for st in back.steps:
+        assert np.asarray(Image.open(tmp_path / "ep" / f"rgb/{st.step_index:04d}.png")).shape == (64, 64, 3)
+        assert np.load(tmp_path / "ep" / f"depth/{st.step_index:04d}.npy").dtype == np.float32
+        assert np.load(tmp_path / "ep" / f"points/{st.step_index:04d}.npy").shape == (128, 6)
+        NavCommand.parse(st.nav_action)
+        assert 0.0 <= st.progress <= 1.0
+    assert back.steps[-1].action.behavior == "stop" and back.steps[-1].distance_to_goal_m < 0.35
+    assert any(st.objects_in_view for st in back.steps)
+    assert json.loads((tmp_path / "ep" / "semantic_map.json").read_text())["scene_id"] == back.scene_id
+
+
+def test_cli_render_writes_pictures(tmp_path):
+    out = tmp_path / "render"
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "sim", "render", "--robot", "g1", "--scene-seed", "2", "--size", "64",
+                        "--steps", "30", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for f in ("topdown.png", "ego_rgb.png", "ego_depth.png", "ego.gif", "semantic_map.json", "chase.png"):
+        assert (out / f).stat().st_size > 0

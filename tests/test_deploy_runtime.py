@@ -1,8 +1,14 @@
 """The robot-side runtime against a real server on loopback: the real tiny model driving the
-kinematic twin, safety on scripted commands, the server killed mid-episode (the watchdog
-stops the robot) and reconnection with backoff."""
+MuJoCo simulator (in-process and through ``mobilevla robot run --robot sim``), safety on
+scripted commands, the server killed mid-episode (the watchdog stops the robot) and
+reconnection with backoff."""
 
+import json
+import math
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -19,12 +25,31 @@ from mobilevla.deploy.testing import build_tiny_checkpoint
 from mobilevla.types import TaskAction
 
 
-def test_real_model_drives_the_sim_twin(tmp_path):
-    backend = MobileVLABackend.from_checkpoint(str(build_tiny_checkpoint(tmp_path / "ckpt")))
+pytest.importorskip("mujoco")
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    return str(build_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "ckpt"))
+
+
+def test_real_model_drives_the_simulator(tiny_ckpt):
+    backend = MobileVLABackend.from_checkpoint(tiny_ckpt)
+    seen = []
     with run_server_in_thread(backend, ServerConfig(port=0)) as h:
         ctl = make_controller("sim", robot="go2")
+        orig = ctl.get_observation
+        ctl.get_observation = lambda: seen.append(orig()) or seen[-1]
         res = RobotRuntime(ctl, PolicyClient(h.url), "walk to the door", RuntimeConfig(control_rate_hz=0, max_steps=6)).run()
-    assert res.steps == 6 and res.ended_by == "max_steps" and len(ctl.commands) == 6
+    # an episode in the simulator: 6 decisions, or fewer when the policy said stop (episode over)
+    assert res.ended_by in ("max_steps", "episode_done") and 1 <= res.steps <= 6 and len(ctl.commands) == res.steps
+    assert res.ended_by == "max_steps" or ctl.commands[-1].behavior == "stop"
+    assert ctl.last_info["step"] == res.steps  # every command stepped the simulator once
+    # the runtime saw the simulator's rendered RGB-D frames (no precomputed points) with intrinsics
+    obs = seen[0]
+    assert obs.points is None and obs.intrinsics is not None and obs.depth.shape == obs.rgb.shape[:3]
+    assert obs.rgb.std() > 1 and (obs.depth > 0).mean() > 0.5
+    assert ctl.robot_T_camera[2, 3] == pytest.approx(0.30, abs=0.02)  # the Go2 camera mount the sim reports
     for rec, sent in zip(res.records, ctl.commands):
         assert rec.action == sent and ctl.limits.contains(sent) and sent.behavior in ctl.behaviors | {"stop"}
         assert set(rec.latency.stages) == set(STAGES)
@@ -32,15 +57,57 @@ def test_real_model_drives_the_sim_twin(tmp_path):
     assert res.latency.summary()["inference"]["mean"] > 0
 
 
+def test_preprocessing_runs_on_rendered_frames():
+    """depth -> points with the intrinsics and the mount the simulator reports gives the
+    simulator's own robot-frame point cloud."""
+    from mobilevla.deploy.preprocess import depth_to_points
+    from mobilevla.sim import MobileVLAEnv, SimConfig
+
+    ctl = make_controller("sim", robot="go2")
+    ctl.connect()
+    try:
+        ctl.send_command(TaskAction(0.5, 0.0, 0.3))
+        ours = depth_to_points(ctl.get_observation().depth[-1], ctl.get_observation().intrinsics, ctl.robot_T_camera)
+        env = MobileVLAEnv(SimConfig(image_size=64))
+        obs, _ = env.reset(options={"episode": ctl.episode})
+        env.step(TaskAction(0.5, 0.0, 0.3))
+        sim_pts = env.step(TaskAction(0.0, 0.0, 0.0))[0]  # a frame with the sim's own points
+        env.close()
+    finally:
+        ctl.disconnect()
+    ref = depth_to_points(sim_pts.depth[-1], sim_pts.intrinsics, sim_pts.extras["cam_to_robot"])
+    assert len(ours) > 1000 and len(ref) > 1000
+    lo, hi = sim_pts.points[:, :3].min(0), sim_pts.points[:, :3].max(0)
+    assert ref.min(0) == pytest.approx(lo, abs=0.05) and ref.max(0) == pytest.approx(hi, abs=0.05)
+
+
+def test_cli_robot_run_sim_against_a_real_server(tiny_ckpt, tmp_path):
+    backend = MobileVLABackend.from_checkpoint(tiny_ckpt)
+    lat = tmp_path / "latency.json"
+    with run_server_in_thread(backend, ServerConfig(port=0)) as h:
+        env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+        p = subprocess.run([sys.executable, "-c", "import sys; from mobilevla.cli import main; sys.exit(main())", "robot", "run",
+                            "--server", h.url, "--robot", "sim", "--instruction", "walk to the door", "--steps", "5",
+                            "--rate", "0", "--latency-out", str(lat)],
+                           capture_output=True, text=True, timeout=90, env=env)
+    assert p.returncode == 0, p.stdout + p.stderr
+    out = json.loads(lat.read_text())
+    assert out["ended_by"] in ("max_steps", "episode_done") and 1 <= out["decisions"] <= 5
+    info = out["robot_info"]
+    assert info["sim_steps"] == out["decisions"] and math.isfinite(info["geodesic_distance_m"])
+    assert "step    0" in p.stdout and "robot: " in p.stdout
+
+
 def test_safety_applies_to_scripted_commands():
     script = [TaskAction(5.0, 0.0, 0.0), TaskAction(float("nan"), 0.0, 0.0), TaskAction(0.2, 0.0, 0.0, "grasp"),
               TaskAction(0.2, 0.1, 0.3, "crawl")]
     with run_server_in_thread(ScriptedBackend(script), ServerConfig(port=0)) as h:
-        ctl = make_controller("sim", robot="go2")
+        ctl = make_controller("sim", robot="go2", end_on_stop=False)  # the safety stops do not end the episode
         res = RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=4)).run()
     lim = ctl.limits
     assert ctl.commands == [TaskAction(lim.vx[1], 0.0, 0.0), TaskAction.stop(), TaskAction.stop(), TaskAction(0.2, 0.1, 0.3, "crawl")]
     assert res.safety_counts == {"clamped": 1, "non_finite": 1, "unsupported_behavior": 1}
+    assert ctl.last_info["step"] == 4 and ctl.last_info["skill"]["name"] == "crawl"  # the simulator crawled
 
 
 class _StopLog:
@@ -79,7 +146,10 @@ def test_server_killed_mid_episode_stops_the_robot_then_reconnects():
         time.sleep(1.0)
         assert len(ctl.commands) == n_before  # no command without a server
         assert stops.times and stops.times[0] - t_kill < cfg.watchdog_s + 0.5
-        assert ctl.twin.state.vx == 0.0  # the twin is standing still
+        pose_after_stop = ctl.pose
+        assert ctl.base_speed() == 0.0  # the simulated base is at rest
+        time.sleep(0.3)
+        assert ctl.pose == pose_after_stop and len(ctl.commands) == n_before  # and stays there
         second = ServerHandle(PolicyServer(backend, ServerConfig(port=port))).start()
         try:
             for _ in range(300):

@@ -96,9 +96,11 @@ def test_loads_navila_layout_with_real_classes(policy, navila_dir):
 def test_trainable_parameters_are_lora_projectors_and_decoder(policy):
     policy.set_stage("action_sft")
     names = policy.trainable_parameter_names()
-    assert names and all("lora_" in n or n.split(".")[0] in {"projectors", "type_embed", "frame_embed", "decoder"} for n in names)
+    assert names and all("lora_" in n or n.split(".")[0] in {"projectors", "type_embed", "frame_embed", "decoder"} or n.startswith("encoders.point") for n in names)
     assert any("lora_" in n and "down_proj" in n for n in names)
-    assert not any(n.startswith("encoders.") for n in names)
+    # frozen pretrained encoders; the built-in point transformer (random init) trains
+    assert not any(n.startswith(("encoders.rgb", "encoders.depth")) for n in names)
+    assert any(n.startswith("encoders.point") for n in names)
     policy.set_stage("grpo")
     assert not any(n.startswith("decoder.") for n in policy.trainable_parameter_names())
     policy.set_stage("action_sft")
@@ -116,6 +118,8 @@ def test_train_step_and_act(policy):
     out = policy(batch)
     (out["loss_cot"] + out["loss_loc"] + out["loss_beh"]).backward()
     assert all(p.grad is not None for n, p in policy.named_parameters() if "lora_B" in n)
+    assert all(p.grad is None for p in policy.encoders["rgb"].parameters())
+    assert all(p.grad is None for p in policy.encoders["depth"].parameters())
     policy.zero_grad(set_to_none=True)
     o = policy.act(_obs(), "go to the chair")
     assert np.isfinite(o.action.velocity).all() and o.action.behavior in policy.vocab

@@ -155,21 +155,6 @@ def test_gradients_per_stage(trained, stage, trains):
         pol.set_stage("action_sft")
 
 
-def test_frozen_encoders_get_no_gradient(trained):
-    pol, batch = trained
-    pol.cfg.model.freeze_encoders = True
-    try:
-        pol.set_stage("action_sft")
-        out = pol(batch)
-        (out["loss_cot"] + out["loss_loc"]).backward()
-        assert all(p.grad is None for p in pol.encoders.parameters())
-        assert all(p.grad is not None for p in pol.projectors.parameters())
-    finally:
-        pol.cfg.model.freeze_encoders = False
-        pol.zero_grad(set_to_none=True)
-        pol.set_stage("action_sft")
-
-
 def test_act_reproduces_the_trained_output(trained):
     pol, _ = trained
     out = pol.act(_obs(), INSTR)

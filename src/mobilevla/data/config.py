@@ -90,8 +90,9 @@ class DataConfig:
             raise ValueError(f"data.mix weights must be >= 0 with at least one > 0, got {self.mix}")
 
 
-# `mobilevla data generate --preset NAME`: simulator episodes per suite and the sim image size.
+# `mobilevla data generate --preset NAME`: train-split episodes per suite (QUARD: in all, cycling
+# the tasks the expert demonstrates), the sim image size and the step cap per episode.
 DATA_PRESETS: dict[str, dict] = {
-    "smoke": {"episodes": 3, "suites": ["r2r", "quard"], "image_size": 64, "max_steps": 40},
-    "quick": {"episodes": 12, "suites": ["r2r", "rxr", "quard"], "image_size": 96, "max_steps": 120},
+    "smoke": {"suites": {"r2r": 3, "quard": 1}, "image_size": 64, "max_steps": 120},
+    "quick": {"suites": {"r2r": 24, "rxr": 12, "quard": 20}, "image_size": 64, "max_steps": 200},
 }

@@ -13,6 +13,7 @@ plans the same ids. Only train-split trajectories are accepted (``SplitError`` o
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import random
 from dataclasses import dataclass, field
@@ -42,8 +43,46 @@ class SourceTrajectory:
     def load(cls, folder: str | Path) -> "SourceTrajectory":
         folder = Path(folder)
         t = Trajectory.load(folder)
-        key = _slug(f"{t.suite}-{t.episode_id}")
+        resolve_semantic_map(t, folder)
+        eid = t.episode_id
+        key = _slug(eid if eid.startswith(f"{t.suite}-") else f"{t.suite}-{eid}")  # "quard-quard-go_to-..." -> "quard-go_to-..."
         return cls(folder, t, key)
+
+
+SEMANTIC_MAP_FILE = "semantic_map.json"
+
+
+def resolve_semantic_map(t: Trajectory, folder: str | Path) -> None:
+    """Put the scene's objects into ``t.extras["semantic_map"]`` as ``[{category, color, room}]``.
+
+    The simulator's expert writes the whole map (``Scene.semantic_map()``: rooms, doors, walls,
+    objects) to ``semantic_map.json`` beside ``trajectory.json`` and stores the file name in
+    ``extras["semantic_map"]``; importers may store the list itself. Both are accepted; the
+    rooms of a whole map go to ``extras["rooms"]``. A named file that is missing or broken is an
+    error (the hallucination check would otherwise run against an empty map).
+    """
+    sm = t.extras.get("semantic_map")
+    if sm is None and (Path(folder) / SEMANTIC_MAP_FILE).exists():
+        sm = SEMANTIC_MAP_FILE
+    if isinstance(sm, str):
+        p = Path(folder) / sm
+        try:
+            sm = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{folder}: extras.semantic_map: cannot read {p}: {e}") from None
+    if isinstance(sm, dict):
+        if isinstance(sm.get("rooms"), list) and not t.extras.get("rooms"):
+            t.extras["rooms"] = [r.get("type", "") if isinstance(r, dict) else str(r) for r in sm["rooms"]]
+        sm = sm.get("objects", [])
+    if sm is None:
+        return
+    if not isinstance(sm, list):
+        raise ValueError(f"{folder}: extras.semantic_map: expected a list of objects, a map or a file name, got {type(sm).__name__}")
+    t.extras["semantic_map"] = [
+        {"category": str(o["category"]), "color": str(o.get("color") or ""), "room": str(o.get("room") or "")}
+        if isinstance(o, dict) and o.get("category") else o
+        for o in sm if isinstance(o, (dict, str))
+    ]
 
 
 @dataclass
@@ -113,7 +152,8 @@ def scene_vocabulary(t: Trajectory) -> tuple[list[str], list[str]]:
     objs: set[str] = set()
     rooms: set[str] = set()
     for key in ("semantic_map", "scene_objects"):
-        for o in t.extras.get(key, []) or []:
+        items = t.extras.get(key, []) or []
+        for o in items if isinstance(items, list) else []:  # a file name: see resolve_semantic_map
             if isinstance(o, str):
                 objs.add(canonical(o))
             elif isinstance(o, dict):
@@ -135,7 +175,8 @@ def scene_vocabulary(t: Trajectory) -> tuple[list[str], list[str]]:
 
 def scene_colors(t: Trajectory) -> dict[str, list[str]]:
     out: dict[str, set[str]] = {}
-    items = [o for key in ("semantic_map", "scene_objects") for o in (t.extras.get(key, []) or []) if isinstance(o, dict)]
+    items = [o for key in ("semantic_map", "scene_objects") if isinstance(t.extras.get(key), list)
+             for o in t.extras[key] if isinstance(o, dict)]
     items += [{"category": o.category, "color": o.color} for s in t.steps for o in s.objects_in_view]
     for o in items:
         if o.get("category") and o.get("color"):

@@ -1,21 +1,44 @@
 """Simulator expert trajectories for ``mobilevla data generate --preset smoke|quick``.
 
-Episodes come from the benchmark suites (``mobilevla.tasks``, train split only) and are rolled
-out by the simulator's expert (``mobilevla.sim.expert.record_expert_trajectory``) into
-``OUT/trajectories/<suite>-<episode>/``. A folder whose ``trajectory.json`` exists is reused,
-so an interrupted recording resumes where it stopped.
+Episodes come from the benchmark suites of ``mobilevla.tasks`` on the **train split only**:
+R2R-CE / RxR-CE-style navigation (``tasks.suites.build_episodes``, whose instructions are
+written by the suites' generator ``tasks.instructions.generate_instruction`` from the reference
+path and the scene's semantic map) and QUARD tasks (``tasks.quard.quard_episode``, QUARD's
+phrasing). Each ``EpisodeSpec`` is rolled out by the simulator's expert
+(``mobilevla.sim.expert.record_expert_trajectory``) into ``OUT/trajectories/<suite>-<episode>/``
+(``mobilevla.trajectory`` folder format plus ``semantic_map.json``).
+
+Resumable: a folder whose ``trajectory.json`` exists is reused (the file is written last, so a
+folder interrupted mid-recording is simply recorded again). Which trajectories are annotated is
+a pure function of the preset: episodes whose expert run did not succeed are kept on disk but
+left out of the dataset (the engine learns from successful demonstrations only).
+
+QUARD tasks the simulator's expert can demonstrate are used: go-to, go-avoid, go-through,
+crawl and distinguish. Go-to / go-avoid / distinguish put the goal at the centre of a solid
+target object, which the shortest-path expert can never reach within its stop distance, so the
+goal becomes the free approach point in front of the target (``params["approach_xy"]``).
+Unload is left out: the expert only walks to the tray (it has no unload sequencing).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import json
+import math
+import sys
 from pathlib import Path
+from typing import Any
 
 from .config import DATA_PRESETS
 
+# QUARD tasks the simulator's expert demonstrates correctly, in the order presets cycle them.
+QUARD_EXPERT_TASKS = ("crawl", "go_to", "go_through", "go_avoid", "distinguish")
+APPROACH_MARGIN_M = 0.45  # approach point: this far from the target's surface (Go2 half length 0.35 m + clearance)
+
 
 class SimulatorUnavailable(RuntimeError):
-    """The simulator or the suites' episode generators are not importable (not built yet)."""
+    """The simulator or the suites' episode generators are not importable."""
 
 
 def _need(module: str, attr: str):
@@ -25,50 +48,104 @@ def _need(module: str, attr: str):
         raise SimulatorUnavailable(f"--preset needs {module} ({e}); annotate existing folders with --trajectories instead") from None
     fn = getattr(mod, attr, None)
     if fn is None:
-        raise SimulatorUnavailable(f"--preset needs {module}.{attr}, which does not exist yet; use --trajectories instead")
+        raise SimulatorUnavailable(f"--preset needs {module}.{attr}, which does not exist; use --trajectories instead")
     return fn
 
 
-def _episodes(suite: str, n: int, seed: int) -> list:
-    """``n`` train-split episodes of one suite, as the simulator's ``EpisodeSpec``."""
-    if suite in ("r2r", "rxr"):
-        gen = _need("mobilevla.tasks.vln_suite", "generate_vln_suite")
-        episodes, _gt = gen(suite, "train", n)
-        to_spec = getattr(importlib.import_module("mobilevla.tasks.vln_suite"), "to_episode_spec", None)
-        return [to_spec(e) if to_spec else e for e in episodes]
-    if suite == "quard":
-        one = _need("mobilevla.tasks.quard", "quard_episode")
-        tasks = _need("mobilevla.tasks.quard_rules", "QUARD_TASKS")
-        return [one(tasks[k % len(tasks)], "train", k) for k in range(n)]
-    raise ValueError(f"unknown suite {suite!r} (expected r2r, rxr or quard)")
+def _approach_goal(spec) -> Any:
+    """Move a QUARD goal that sits inside a solid target object to the free point in front of it."""
+    task = spec.task.removeprefix("quard_")
+    if task not in ("go_to", "go_avoid", "distinguish"):
+        return spec
+    tx, ty = spec.goal_xy
+    target = next((o for o in spec.scene_options.get("extra_objects", [])
+                   if math.dist(o["position"][:2], (tx, ty)) < 1e-6 and o.get("collides", True)), None)
+    if target is None:
+        return spec
+    dx, dy = tx - spec.start.x, ty - spec.start.y
+    n = math.hypot(dx, dy)
+    if n < 1e-6:
+        return spec
+    back = 0.5 * max(target["size"][:2]) + APPROACH_MARGIN_M
+    ax, ay = tx - dx / n * back, ty - dy / n * back
+    params = dict(spec.params, approach_xy=[round(ax, 4), round(ay, 4)])
+    return dataclasses.replace(spec, goal_xy=(ax, ay), params=params)
 
 
-def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = None, seed: int = 0, progress: bool = True) -> list[Path]:
-    """Record (or reuse) the preset's expert trajectories; returns their folders."""
+def preset_episodes(preset: str, episodes: int | None = None, max_steps: int | None = None) -> list[tuple[str, Any]]:
+    """``(suite, EpisodeSpec)`` pairs of a preset, train split, deterministic.
+
+    ``episodes`` overrides every suite's count (QUARD: episodes in all, cycling the tasks).
+    """
     if preset not in DATA_PRESETS:
         raise ValueError(f"unknown data preset {preset!r}; expected one of {sorted(DATA_PRESETS)}")
     p = DATA_PRESETS[preset]
-    n = episodes or p["episodes"]
+    cap = max_steps or p["max_steps"]
+    out: list[tuple[str, Any]] = []
+    for suite, n in p["suites"].items():
+        n = int(episodes or n)
+        if n <= 0:
+            continue
+        if suite in ("r2r", "rxr"):
+            build = _need("mobilevla.tasks.suites", "build_episodes")
+            specs = [e.spec for e in build(suite, "train", n)]
+        elif suite == "quard":
+            one = _need("mobilevla.tasks.quard", "quard_episode")
+            specs = [_approach_goal(one(QUARD_EXPERT_TASKS[k % len(QUARD_EXPERT_TASKS)], "train", k // len(QUARD_EXPERT_TASKS)))
+                     for k in range(n)]
+        else:
+            raise ValueError(f"unknown suite {suite!r} in preset {preset!r} (expected r2r, rxr or quard)")
+        for s in specs:
+            if s.split != "train":
+                raise ValueError(f"suite {suite} returned a {s.split!r} episode ({s.episode_id}) for the train split")
+            out.append((suite, dataclasses.replace(s, max_steps=min(int(s.max_steps), cap))))
+    return out
+
+
+def _folder_name(suite: str, episode_id: str) -> str:
+    eid = episode_id if episode_id.startswith(f"{suite}-") else f"{suite}-{episode_id}"
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in eid)
+
+
+def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = None, seed: int = 0, progress: bool = True,
+                  include_failed: bool = False) -> list[Path]:
+    """Record (or reuse) the preset's expert trajectories; returns the folders to annotate.
+
+    ``seed`` is not used: the suites' episodes are deterministic from (suite, split, index).
+    """
+    p = DATA_PRESETS.get(preset)
+    todo = preset_episodes(preset, episodes)
     env_cls = _need("mobilevla.sim.env", "MobileVLAEnv")
     sim_config = _need("mobilevla.sim.config", "SimConfig")
     record = _need("mobilevla.sim.expert", "record_expert_trajectory")
     out = Path(out_dir)
     folders: list[Path] = []
+    failed: list[str] = []
     from tqdm import tqdm
 
-    todo = [(suite, ep) for suite in p["suites"] for ep in _episodes(suite, n, seed)]
     env = None
     try:
-        for suite, ep in tqdm(todo, desc="expert rollouts", disable=not progress):
-            if getattr(ep, "split", "train") != "train":
-                raise ValueError(f"suite {suite} returned a {ep.split!r} episode for the train split")
-            folder = out / f"{suite}-{ep.episode_id}".replace("/", "_")
-            if not (folder / "trajectory.json").exists():
+        for suite, ep in tqdm(todo, desc="expert rollouts", disable=not progress, dynamic_ncols=True):
+            folder = out / _folder_name(suite, ep.episode_id)
+            tj = folder / "trajectory.json"
+            if tj.exists():
+                ok = bool(json.loads(tj.read_text(encoding="utf-8")).get("success"))
+            else:
                 if env is None:
-                    env = env_cls(sim_config(image_size=p["image_size"], max_steps=p["max_steps"]))
-                record(env, ep, folder)
-            folders.append(folder)
+                    env = env_cls(sim_config(robot="go2", image_size=p["image_size"], max_steps=p["max_steps"]))
+                ok = bool(record(env, ep, folder, suite=suite).success)
+            if ok or include_failed:
+                folders.append(folder)
+            else:
+                failed.append(folder.name)
     finally:
         if env is not None and hasattr(env, "close"):
             env.close()
+    if failed:
+        print(f"expert rollouts: {len(failed)} of {len(todo)} did not succeed and are not annotated: {', '.join(failed)}", file=sys.stderr)
+    if not folders:
+        raise RuntimeError(f"preset {preset}: no successful expert trajectory out of {len(todo)}")
     return folders
+
+
+__all__ = ["record_preset", "preset_episodes", "SimulatorUnavailable", "QUARD_EXPERT_TASKS"]

@@ -81,10 +81,13 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--api-key", default=None, help="or env MOBILEVLA_API_KEY")
     r.add_argument("--interface", default="eth0", help="go2/g1: the network interface wired to the robot (lo for the twin)")
     r.add_argument("--domain", type=int, default=0, help="go2/g1: DDS domain id (real robots: 0)")
-    r.add_argument("--sim-backend", choices=["kinematic", "mujoco"], default="kinematic",
-                   help="sim: numpy twin or the MuJoCo simulator")
+    r.add_argument("--sim-robot", choices=["go2", "g1"], default="go2", help="sim: the simulated embodiment")
+    r.add_argument("--episode", default=None, help="sim: an EpisodeSpec JSON file (default: a sampled val_unseen episode)")
+    r.add_argument("--image-size", type=int, default=64, help="sim: camera resolution (square)")
     r.add_argument("--camera", choices=["realsense", "twin"], default="realsense",
-                   help="go2/g1: RGB-D source (twin: render the simulated room from the robot's odometry)")
+                   help="go2/g1: RGB-D source (twin: the simulator twin's rendered camera, see 'robot twin')")
+    r.add_argument("--twin-frames", default=None,
+                   help="go2/g1 with --camera twin: the twin's frame file (default: derived from robot and domain)")
     r.add_argument("--rate", type=float, default=4.0, help="decisions per second (0: as fast as possible)")
     r.add_argument("--watchdog", type=float, default=0.75, help="stop when no fresh command within this many seconds")
     r.add_argument("--steps", type=int, default=0, help="stop after N decisions (0: no limit)")
@@ -100,6 +103,10 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--interface", default="lo")
     t.add_argument("--log", default=None)
     t.add_argument("--duration", type=float, default=0.0)
+    t.add_argument("--episode", default=None, help="an EpisodeSpec JSON file (scene + start pose)")
+    t.add_argument("--frames", default=None, help="where to publish the camera frames")
+    t.add_argument("--camera-hz", type=float, default=10.0)
+    t.add_argument("--image-size", type=int, default=64)
     t.set_defaults(func=_run_twin)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
@@ -108,8 +115,10 @@ def _run_twin(args: argparse.Namespace) -> int:
     from .dds_twin import main
 
     argv = ["--robot", args.robot, "--domain", str(args.domain), "--interface", args.interface, "--duration", str(args.duration)]
-    if args.log:
-        argv += ["--log", args.log]
+    for flag, val in (("--log", args.log), ("--episode", args.episode), ("--frames", args.frames)):
+        if val:
+            argv += [flag, val]
+    argv += ["--camera-hz", str(args.camera_hz), "--image-size", str(args.image_size)]
     return main(argv)
 
 
@@ -124,14 +133,20 @@ def _run_robot(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     if args.robot == "sim":
-        ctl = make_controller("sim", backend=args.sim_backend)
+        episode = None
+        if args.episode:
+            from .twin import load_episode
+
+            episode = load_episode(args.episode)
+        ctl = make_controller("sim", robot=args.sim_robot, episode=episode, image_size=args.image_size)
     else:
         camera = None
         if args.camera == "realsense":
             from .robots.cameras import RealSenseCamera
 
             camera = RealSenseCamera()
-        ctl = make_controller(args.robot, network_interface=args.interface, domain_id=args.domain, camera=camera)
+        ctl = make_controller(args.robot, network_interface=args.interface, domain_id=args.domain, camera=camera,
+                              twin_frames=args.twin_frames)
     cfg = RuntimeConfig(watchdog_s=args.watchdog, control_rate_hz=args.rate, max_steps=args.steps,
                         max_duration_s=args.duration, give_up_after_s=args.give_up_after,
                         stop_on_stop_behavior=args.stop_on_stop)
@@ -155,9 +170,13 @@ def _run_robot(args: argparse.Namespace) -> int:
         return 130
     print(f"\nended by: {res.ended_by}; decisions {res.steps}; reconnects {res.reconnects}; "
           f"watchdog stops {res.watchdog_trips}; safety {res.safety_counts}")
+    info = ctl.info()
+    if info:
+        print("robot: " + json.dumps(info, default=str))
     if res.steps:
         print(res.latency.table(f"{args.robot} ({args.server})"))
     if args.latency_out:
         with open(args.latency_out, "w", encoding="utf-8") as fh:
-            json.dump({"robot": args.robot, "decisions": res.steps, "summary": res.latency.summary()}, fh, indent=2)
+            json.dump({"robot": args.robot, "decisions": res.steps, "ended_by": res.ended_by, "robot_info": info,
+                       "summary": res.latency.summary()}, fh, indent=2, default=str)
     return 0 if res.steps else 1

@@ -13,8 +13,13 @@ Run it in its own process (DDS then really goes over the loopback interface)::
 
     python -m mobilevla.deploy.dds_twin --robot go2 --domain 1 --interface lo --log twin.jsonl
 
-The twin's physics is ``twin.KinematicTwin``: a Move is held for 1 s like on the real Go2,
-then the base stops by itself. Every handled request is appended to ``--log`` as JSON.
+The twin's physics is the MuJoCo simulator (``twin.RealtimeTwin`` over ``mobilevla.sim``),
+stepped in real time: a Move is held for 1 s like on the real Go2, then the base stops by
+itself; posture calls map onto the simulator's skills (StandDown -> sit height, StaticWalk ->
+crawl, Euler pitch -> unload). The simulated camera is published as a frame file
+(``--frames``, default ``twin.default_frames_path(robot, domain)``) that the robot side reads
+with ``--camera twin``. Every handled request is appended to ``--log`` as JSON with the
+simulator pose; on SIGTERM a last ``close`` record carries the final pose.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import threading
 import time
 from typing import Any, Callable
 
-from .twin import KinematicTwin
+from .twin import RealtimeTwin, default_frames_path, load_episode
 
 # Go2 sport api ids (unitree_sdk2py.go2.sport.sport_api)
 GO2_POSTURE_APIS = {
@@ -43,7 +48,6 @@ GO2_POSTURE_APIS = {
     1062: "stand",  # TrotRun
     2049: "stand",  # ClassicWalk
 }
-BODY_HEIGHT = {"stand": 0.32, "crawl": 0.22, "down": 0.08, "sit": 0.15, "damp": 0.05, "unload": 0.30}
 G1_FSM_POSTURE = {0: "zero_torque", 1: "damp", 3: "sit", 200: "stand", 500: "stand", 702: "stand", 706: "stand", 801: "stand"}
 
 
@@ -76,37 +80,35 @@ def _make_server(name: str, api_version: str, handlers: dict[int, Callable[[str]
 
 
 class DDSTwin:
-    """Answers the SDK services for one robot (``go2`` or ``g1``) backed by a ``KinematicTwin``."""
+    """Answers the SDK services for one robot (``go2`` or ``g1``) backed by the MuJoCo simulator."""
 
-    def __init__(self, robot: str = "go2", log_path: str | None = None, physics_hz: float = 100.0, state_hz: float = 50.0):
+    def __init__(self, robot: str = "go2", log_path: str | None = None, control_hz: float = 50.0, state_hz: float = 50.0,
+                 episode: Any = None, frames_path: str | None = None, camera_hz: float = 10.0, image_size: int = 64):
         if robot not in ("go2", "g1"):
             raise ValueError(f"robot must be go2 or g1, got {robot!r}")
         self.robot = robot
-        self.twin = KinematicTwin(hold_s=1.0)
-        self.twin.state.posture = "down" if robot == "go2" else "damp"
+        self.twin = RealtimeTwin(robot, episode, hold_s=1.0, control_hz=control_hz, camera_hz=camera_hz,
+                                 image_size=image_size, frames_path=frames_path,
+                                 posture="down" if robot == "go2" else "damp", on_tick=self._on_tick)
         self.events = _EventLog(log_path)
-        self.physics_dt = 1.0 / physics_hz
         self.state_dt = 1.0 / state_hz
+        self._next_pub = 0.0
+        self._pub = None
         self.fsm_id = 1
         self.euler = [0.0, 0.0, 0.0]
-        self._stop = threading.Event()
         self._servers: list = []
 
     # ------------------------------------------------------------------ handlers
     def _log(self, service: str, api_id: int, parameter: str, code: int = 0) -> None:
-        s = self.twin.state
+        s = self.twin.snapshot()
         self.events.write(
             t=time.time(), service=service, api_id=api_id, parameter=parameter, code=code,
-            posture=s.posture, pose=[s.x, s.y, s.yaw],
+            posture=s.posture, pose=s.pose.to_list(), sim_t=s.t,
         )
 
     def _posture(self, service: str, api_id: int, posture: str) -> Callable[[str], tuple[int, str]]:
         def h(parameter: str) -> tuple[int, str]:
-            t = self.twin
-            with t.lock:
-                t.halt()
-                t.state.posture = posture
-                t.state.body_height = BODY_HEIGHT.get(posture, 0.3)
+            self.twin.set_posture(posture)
             self._log(service, api_id, parameter)
             return 0, ""
 
@@ -119,7 +121,7 @@ class DDSTwin:
         if not all(math.isfinite(v) for v in (vx, vy, vyaw)):
             code = 3204  # RPC_ERR_SERVER_API_PARAMETER
         elif self.twin.state.posture in ("stand", "crawl"):
-            self.twin.command(vx, vy, vyaw, "crawl" if self.twin.state.posture == "crawl" else "locomotion")
+            self.twin.command(vx, vy, vyaw)
         self._log("sport", 1008, parameter, code)
         return code, ""
 
@@ -133,7 +135,7 @@ class DDSTwin:
         self.euler = [float(p["x"]), float(p["y"]), float(p["z"])]
         with self.twin.lock:
             if self.twin.state.posture in ("stand", "unload"):
-                self.twin.state.posture = "unload" if abs(self.euler[1]) > 0.05 else "stand"
+                self.twin.set_posture("unload" if abs(self.euler[1]) > 0.05 else "stand")
         self._log("sport", 1007, parameter)
         return 0, ""
 
@@ -141,9 +143,7 @@ class DDSTwin:
     def _g1_set_fsm(self, parameter: str) -> tuple[int, str]:
         fsm = int(json.loads(parameter)["data"])
         self.fsm_id = fsm
-        with self.twin.lock:
-            self.twin.halt()
-            self.twin.state.posture = G1_FSM_POSTURE.get(fsm, f"fsm{fsm}")
+        self.twin.set_posture(G1_FSM_POSTURE.get(fsm, f"fsm{fsm}"))
         self._log("loco", 7101, parameter)
         return 0, ""
 
@@ -159,7 +159,7 @@ class DDSTwin:
         if not all(math.isfinite(v) for v in (vx, vy, om, duration)):
             code = 3204
         elif self.twin.state.posture == "stand":
-            self.twin.command(vx, vy, om, "locomotion", hold_s=min(duration, 1.0e6))
+            self.twin.command(vx, vy, om, hold_s=min(duration, 1.0e6))
         self._log("loco", 7105, parameter, code)
         return code, ""
 
@@ -175,8 +175,7 @@ class DDSTwin:
         from unitree_sdk2py.g1.arm.g1_arm_action_client import action_map
 
         names = {v: k for k, v in action_map.items()}
-        with self.twin.lock:
-            self.twin.state.posture = "stand" if action_id == 99 else f"arm:{names.get(action_id, action_id)}"
+        self.twin.set_posture("stand" if action_id == 99 else f"arm:{names.get(action_id, action_id)}")
         self._log("arm", 7106, parameter)
         return 0, ""
 
@@ -223,39 +222,34 @@ class DDSTwin:
 
         self._pub = ChannelPublisher(topic, SportModeState_)
         self._pub.Init()
-        self._thread = threading.Thread(target=self._loop, name="twin-physics", daemon=True)
-        self._thread.start()
+        self.twin.start()  # the simulator thread: steps MuJoCo in real time, publishes the state
         return self
 
     def _state_msg(self):
         from unitree_sdk2py.idl.default import unitree_go_msg_dds__SportModeState_
 
-        s = self.twin.state
+        s = self.twin.snapshot()
         m = unitree_go_msg_dds__SportModeState_()
-        m.position = [float(s.x), float(s.y), float(s.body_height)]
-        c, sn = math.cos(s.yaw), math.sin(s.yaw)
-        m.velocity = [float(c * s.vx - sn * s.vy), float(sn * s.vx + c * s.vy), 0.0]  # world frame, like the Go2
-        m.yaw_speed = float(s.omega)
+        m.position = [float(s.pose.x), float(s.pose.y), float(s.body_height)]
+        m.velocity = [float(s.vel_world[0]), float(s.vel_world[1]), 0.0]  # world frame, like the Go2
+        m.yaw_speed = float(s.yaw_rate)
         m.body_height = float(s.body_height)
-        m.imu_state.rpy = [float(self.euler[0]), float(self.euler[1]), float(s.yaw)]
+        m.imu_state.rpy = [float(self.euler[0]), float(self.euler[1]), float(s.pose.yaw)]
         m.mode = {"damp": 0, "stand": 1, "down": 5, "sit": 10, "crawl": 3}.get(s.posture, 2)
         m.progress = float(s.t)
         return m
 
-    def _loop(self) -> None:
-        next_pub = time.monotonic()
-        while not self._stop.is_set():
-            t0 = time.monotonic()
-            self.twin.advance(self.physics_dt)
-            if t0 >= next_pub:
-                with self.twin.lock:
-                    msg = self._state_msg()
-                self._pub.Write(msg)
-                next_pub = t0 + self.state_dt
-            time.sleep(max(self.physics_dt - (time.monotonic() - t0), 0.0))
+    def _on_tick(self, twin: RealtimeTwin) -> None:  # the simulator thread, after each step
+        now = time.monotonic()
+        if self._pub is not None and now >= self._next_pub:
+            self._pub.Write(self._state_msg())
+            self._next_pub = now + self.state_dt
 
     def close(self) -> None:
-        self._stop.set()
+        self.twin.close()
+        s = self.twin.snapshot()
+        self.events.write(t=time.time(), service="twin", api_id=0, parameter="close", code=0, posture=s.posture,
+                          pose=s.pose.to_list(), sim_t=s.t, moves=s.moves, ticks=s.ticks, frames=s.frames)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,16 +259,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interface", default="lo", help="network interface for DDS (lo: loopback only)")
     ap.add_argument("--log", default=None, help="append every handled request to this JSONL file")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: run until killed)")
+    ap.add_argument("--episode", default=None, help="an EpisodeSpec JSON file (scene + start pose); default: a sampled val_unseen episode")
+    ap.add_argument("--frames", default=None, help="camera frame file (default: twin.default_frames_path(robot, domain))")
+    ap.add_argument("--camera-hz", type=float, default=10.0)
+    ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--control-hz", type=float, default=50.0, help="simulator steps per second (real time)")
     args = ap.parse_args(argv)
+    import signal
+
     from unitree_sdk2py.core.channel import ChannelFactoryInitialize
 
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     ChannelFactoryInitialize(args.domain, args.interface)
-    twin = DDSTwin(args.robot, args.log).start()
-    print(f"READY {args.robot} domain={args.domain} interface={args.interface}", flush=True)
+    frames = args.frames or default_frames_path(args.robot, args.domain)
+    episode = load_episode(args.episode) if args.episode else None
+    twin = DDSTwin(args.robot, args.log, control_hz=args.control_hz, episode=episode, frames_path=frames,
+                   camera_hz=args.camera_hz, image_size=args.image_size).start()
+    p = twin.twin.pose()
+    print(f"READY {args.robot} domain={args.domain} interface={args.interface} frames={frames} "
+          f"pose={p.x:.3f},{p.y:.3f},{p.yaw:.3f} scene={twin.twin.episode.scene_seed}", flush=True)
     t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
     try:
-        while time.monotonic() < t_end:
-            time.sleep(0.1)
+        while time.monotonic() < t_end and not stop.is_set():
+            stop.wait(0.1)
     except KeyboardInterrupt:
         pass
     twin.close()

@@ -133,7 +133,12 @@ class MobileVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ stages
     def set_stage(self, stage: str) -> None:
-        """requires_grad per training stage (the paper's SFT and GRPO recipes)."""
+        """requires_grad per training stage (the paper's SFT and GRPO recipes).
+
+        long_sft: encoders (pretrained ones only when ``freeze_encoders`` is false), projectors,
+        modality/frame embeddings, backbone (LoRA parameters only when LoRA is enabled).
+        action_sft: the same plus the decoder. grpo: as long_sft (the decoder stays fixed).
+        inference: nothing."""
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
         self.stage = stage
@@ -141,9 +146,12 @@ class MobileVLAPolicy(nn.Module):
             p.requires_grad_(False)
         if stage == "inference":
             return
-        if not self.cfg.model.freeze_encoders:
-            for p in self.encoders.parameters():
-                p.requires_grad_(True)
+        for enc in self.encoders.values():
+            # freeze_encoders freezes pretrained encoders; one initialised at random (the tiny
+            # ones, the built-in point transformer without weights) always trains
+            if not (self.cfg.model.freeze_encoders and getattr(enc, "pretrained", False)):
+                for p in enc.parameters():
+                    p.requires_grad_(True)
         for mod in (self.projectors, self.type_embed, self.frame_embed):
             for p in mod.parameters():
                 p.requires_grad_(True)

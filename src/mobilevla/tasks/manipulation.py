@@ -139,7 +139,7 @@ def g1_episode(scenario: str, task: str, split: str, index: int):
         raise ValueError(f"G1 trial index must be in 0..99, got {index}")
     for attempt in range(40):
         seed = scene_seeds(base_split, 1)[0] + _SEED_OFFSET[scenario] + 2500 * t_no + 25 * index + attempt
-        made = _try_episode(scenario, task, base_split, seed, index)
+        made = _try_episode(scenario, task, base_split, seed, index, salt=7 if split == "val_seen" else 3)
         if made is not None:
             break
     else:
@@ -155,9 +155,9 @@ def g1_episode(scenario: str, task: str, split: str, index: int):
     return spec, plan, asdict(goal)
 
 
-def _try_episode(scenario: str, task: str, split: str, seed: int, index: int):
+def _try_episode(scenario: str, task: str, split: str, seed: int, index: int, salt: int = 3):
     scene, grid = _scene_grid(seed, split, scenario, task)
-    rng = np.random.default_rng([seed, index, 5])
+    rng = np.random.default_rng([seed, index, 5, salt])  # val_seen: train scenes, other targets and starts
     objs = {o.object_id: o for o in scene.objects}
     comp = grid.largest_component()
     cands = []

@@ -201,3 +201,20 @@ def gather_completion(per_position: torch.Tensor, positions: torch.Tensor, compl
 
 
 __all__ = ["Rollout", "generate_candidates", "make_rollout", "scoring_batch", "gather_completion"]
+
+
+def evaluate_rewards(policy, examples: Sequence[dict[str, Any]], reward_cfg: RewardConfig, num_generations: int = 8, *, seed: int = 0, chunk: int = 8, **gen_kwargs: Any) -> dict[str, float]:
+    """Mean reward (and per term) of N sampled candidates per example, with a fixed sampling seed."""
+    gen = torch.Generator().manual_seed(seed)
+    per, tot = [], []
+    names: list[str] = []
+    for i in range(0, len(examples), chunk):
+        r = make_rollout(policy, list(examples[i : i + chunk]), reward_cfg, num_generations, generator=gen, **gen_kwargs)
+        per.append(r.per_func)
+        tot.append(r.rewards)
+        names = r.reward_names
+    pf, rw = torch.cat(per), torch.cat(tot)
+    out = {"reward": float(torch.nanmean(rw))}
+    for k, n in enumerate(names):
+        out[f"reward_{n}"] = float(torch.nanmean(pf[:, k]))
+    return out

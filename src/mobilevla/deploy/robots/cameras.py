@@ -2,30 +2,46 @@
 
 from __future__ import annotations
 
-from typing import Callable
+import time
 
 import numpy as np
 
-from ...types import CameraIntrinsics, Pose2D
+from ...types import CameraIntrinsics
 from .base import Camera
 
 
 class TwinCamera(Camera):
-    """Renders the kinematic twin's room from a pose (e.g. the odometry the robot publishes
-    over DDS): the robot-side stand-in for a camera when the robot is simulated."""
+    """The simulated robot's RGB-D camera: the frames the simulator twin (``dds_twin``)
+    renders and publishes (``twin.write_frame``), with their intrinsics and the camera mount
+    ``robot_T_camera`` the simulator reports. The robot-side stand-in for the RealSense when
+    the robot is simulated."""
 
-    def __init__(self, pose_fn: Callable[[], Pose2D | None], image_size: int = 64):
-        from ..twin import KinematicTwin
+    def __init__(self, frames_path: str, wait_s: float = 30.0):
+        from ..twin import read_frame
 
-        self._twin = KinematicTwin(image_size=image_size)
-        self._pose_fn = pose_fn
+        self.frames_path = frames_path
+        self._read = read_frame
+        deadline = time.monotonic() + wait_s
+        frame = read_frame(frames_path)
+        while frame is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+            frame = read_frame(frames_path)
+        if frame is None:
+            raise RuntimeError(f"no camera frame from the simulator twin at {frames_path} within {wait_s} s (is the twin running?)")
+        self._last = frame
+        self.robot_T_camera = np.asarray(frame.cam_to_robot, np.float64)
+        self.reads = 0
 
     def read(self):
-        p = self._pose_fn()
-        if p is not None:
-            s = self._twin.state
-            s.x, s.y, s.yaw = p.x, p.y, p.yaw
-        return self._twin.render()
+        frame = self._read(self.frames_path)
+        if frame is not None:
+            self._last = frame
+        self.reads += 1
+        return self._last.rgb, self._last.depth, self._last.intrinsics
+
+    @property
+    def last_frame(self):
+        return self._last
 
 
 class RealSenseCamera(Camera):

@@ -54,6 +54,7 @@ class G1Controller(Controller):
         network_interface: str = "eth0",
         domain_id: int = 0,
         camera: Camera | None = None,
+        twin_frames: str | None = None,
         limits: VelocityLimits = G1_SAFE_LIMITS,
         rpc_timeout_s: float = 1.0,
         move_duration_s: float = 0.75,
@@ -63,6 +64,7 @@ class G1Controller(Controller):
         self.network_interface = network_interface
         self.domain_id = domain_id
         self.camera = camera
+        self.twin_frames = twin_frames
         self.limits = limits
         self.rpc_timeout_s = rpc_timeout_s
         self.move_duration_s = move_duration_s
@@ -104,9 +106,12 @@ class G1Controller(Controller):
         self.arm.Init()
         self.state = StateSubscriber("rt/odommodestate")
         if self.camera is None:
+            from ..twin import default_frames_path
             from .cameras import TwinCamera
 
-            self.camera = TwinCamera(self.state.pose)
+            self.camera = TwinCamera(self.twin_frames or default_frames_path("g1", self.domain_id))
+        if getattr(self.camera, "robot_T_camera", None) is not None:  # the camera knows its own mount
+            self.robot_T_camera = self.camera.robot_T_camera
         if self.start_on_connect:
             self._checked(self.loco, "SetFsmId", 200)  # Start: the locomotion controller
 

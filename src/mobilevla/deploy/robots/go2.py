@@ -49,6 +49,7 @@ class Go2Controller(Controller):
         network_interface: str = "eth0",
         domain_id: int = 0,
         camera: Camera | None = None,
+        twin_frames: str | None = None,
         limits: VelocityLimits = GO2_SAFE_LIMITS,
         rpc_timeout_s: float = 1.0,
         crawl_max_speed: float = 0.3,
@@ -58,6 +59,7 @@ class Go2Controller(Controller):
         self.network_interface = network_interface
         self.domain_id = domain_id
         self.camera = camera
+        self.twin_frames = twin_frames
         self.limits = limits
         self.rpc_timeout_s = rpc_timeout_s
         self.crawl_max_speed = crawl_max_speed
@@ -94,9 +96,12 @@ class Go2Controller(Controller):
         self.client.Init()
         self.state = StateSubscriber("rt/sportmodestate")
         if self.camera is None:
+            from ..twin import default_frames_path
             from .cameras import TwinCamera
 
-            self.camera = TwinCamera(self.state.pose)
+            self.camera = TwinCamera(self.twin_frames or default_frames_path("go2", self.domain_id))
+        if getattr(self.camera, "robot_T_camera", None) is not None:  # the camera knows its own mount
+            self.robot_T_camera = self.camera.robot_T_camera
         if self.stand_on_connect:
             self._checked("StandUp")
             self._checked("BalanceStand")

@@ -1,0 +1,69 @@
+"""``mobilevla train sft|grpo``: the supervised stages and offline GRPO (and its baselines).
+
+Only argparse is imported at module level; torch and the model load inside the handlers.
+
+    mobilevla train sft --stage long   --data long.jsonl --out runs/sft1
+    mobilevla train sft --stage action --data step.jsonl --out runs/sft2 --init runs/sft1/final
+    mobilevla train grpo               --data step.jsonl --out runs/grpo --init runs/sft2/final
+    mobilevla train grpo ... --set grpo.objective=ppo          # the ablation baselines
+    accelerate launch -m mobilevla.cli train sft ...            # several GPUs
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", nargs="+", required=True, metavar="JSONL", help="MobileVLA-CoT JSONL file(s)")
+    p.add_argument("--out", required=True, help="run directory (logs, checkpoints, final/)")
+    p.add_argument("--config", default=None, help="YAML config (partial) applied over the preset")
+    p.add_argument("--preset", default="tiny", help="config preset (tiny, navila-8b)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="dotted config override, e.g. sft.lr=1e-4 (repeatable)")
+    p.add_argument("--init", default=None, metavar="CKPT", help="start from this policy (or training) checkpoint")
+    p.add_argument("--resume", default=None, metavar="CKPT|auto", help="continue a run exactly (optimizer, schedule, RNG, data position)")
+    p.add_argument("--root", default=None, help="folder observation paths resolve against (default: each JSONL's folder)")
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
+    p = subparsers.add_parser(name, help="supervised fine-tuning (two stages) and offline GRPO", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="train_command", metavar="{sft,grpo}")
+    sft = sub.add_parser("sft", help="supervised fine-tuning: stage 1 (long: episode+nav) or stage 2 (action: step + decoder)")
+    _common(sft)
+    sft.add_argument("--stage", choices=("long", "action"), default="action", help="long = L_CoT on episode/nav records; action = L_SFT on step records")
+    sft.set_defaults(func=_run_sft)
+    grpo = sub.add_parser("grpo", help="offline GRPO with the frozen decoder (or --set grpo.objective=ppo|reward_sft)")
+    _common(grpo)
+    grpo.set_defaults(func=_run_grpo)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _cfg(args):
+    from ..config import load_config
+
+    return load_config(preset=args.preset, path=args.config, overrides=args.overrides)
+
+
+def _run_sft(args) -> int:
+    from .sft import train_sft
+
+    cfg = _cfg(args)
+    r = train_sft(cfg, args.data, args.out, stage=args.stage, init=args.init, resume=args.resume, root=args.root)
+    last = r.history[-1] if r.history else {}
+    print(json.dumps({"out": str(r.out_dir), "final": str(r.final) if r.final else None, "steps": r.steps, "last": last}))
+    return 0
+
+
+def _run_grpo(args) -> int:
+    from .grpo import train_grpo
+
+    cfg = _cfg(args)
+    if args.init is None and args.resume is None:
+        print("mobilevla train grpo: error: --init CKPT (the stage-2 SFT checkpoint) or --resume is required", file=sys.stderr)
+        return 2
+    r = train_grpo(cfg, args.data, args.out, init=args.init, resume=args.resume, root=args.root)
+    last = r.history[-1] if r.history else {}
+    print(json.dumps({"out": str(r.out_dir), "final": str(r.final) if r.final else None, "steps": r.steps, "last": last}))
+    return 0

@@ -1,0 +1,144 @@
+"""The data engine on real simulator expert trajectories (``mobilevla data generate --preset``)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from mobilevla.data.config import DataConfig
+from mobilevla.data.engine import load_sources
+from mobilevla.data.lexicon import OBJECT_CATEGORIES, canonical
+from mobilevla.data.quality import check
+from mobilevla.data.requests import lexicon_for, plan_requests
+from mobilevla.types import BehaviorVocab
+
+
+def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """One CLI run of the smoke preset (a few seconds on 2 cores), shared by the tests below."""
+    out = tmp_path_factory.mktemp("cot") / "smoke"
+    t0 = time.monotonic()
+    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    return out, r, time.monotonic() - t0
+
+
+def test_smoke_preset_end_to_end_through_the_cli(smoke):
+    out, r, seconds = smoke
+    assert seconds < 60, f"smoke preset took {seconds:.1f} s"
+    assert "| Final |" in r.stdout
+    v = _cli("validate", str(out / "mobilevla_cot.jsonl"), "--check-files")
+    assert v.returncode == 0, v.stdout + v.stderr
+    trajs = sorted(p.name for p in (out / "trajectories").iterdir())
+    assert trajs == ["quard-crawl-train-000", "r2r-1", "r2r-2", "r2r-3"]
+    for name in trajs:
+        t = json.loads((out / "trajectories" / name / "trajectory.json").read_text())
+        assert t["split"] == "train" and t["success"] and t["source"] == "sim-expert"
+        assert (out / "trajectories" / name / "semantic_map.json").is_file()
+    recs = [json.loads(line) for line in (out / "mobilevla_cot.jsonl").read_text().splitlines()]
+    assert {r["granularity"] for r in recs} == {"episode", "step", "nav"}
+    assert {r["provenance"]["suite"] for r in recs} == {"r2r", "quard"}
+    assert all(r["split"] == "train" and r["provenance"]["source_split"] == "train" for r in recs)
+    assert all(r["provenance"]["source"] == "sim-expert" and r["provenance"]["teacher"] == "template" for r in recs)
+    assert any(r["action"]["behavior"] == "crawl" for r in recs if r["granularity"] == "step")
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["final"]["total"] == len(recs) == stats["rows"][-1]["retained"]
+    assert stats["generated"] == stats["planned"] == stats["rows"][0]["input"]
+    assert (out / "stats.md").read_text().startswith("| Filtering Stage |")
+    assert (out / "review" / "index.html").is_file()
+
+
+def test_smoke_preset_rerun_reuses_everything(smoke):
+    out, _, _ = smoke
+    before = (out / "mobilevla_cot.jsonl").read_bytes()
+    stamp = {p: p.stat().st_mtime_ns for p in (out / "trajectories").glob("*/trajectory.json")}
+    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "0 teacher calls" in r.stderr and "reused" in r.stderr
+    assert (out / "mobilevla_cot.jsonl").read_bytes() == before
+    assert {p: p.stat().st_mtime_ns for p in stamp} == stamp  # no trajectory was recorded again
+    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress", "--mix", "episode=1,step=1,nav=1")
+    assert r.returncode == 2 and "mix" in r.stderr  # resume with another plan refused
+
+
+def test_hallucination_check_reads_the_semantic_map_file(smoke):
+    out, _, _ = smoke
+    sources = load_sources([out / "trajectories"])
+    src = next(s for s in sources if s.key == "r2r-1")
+    sm = json.loads((src.folder / "semantic_map.json").read_text())
+    in_map = {canonical(o["category"]) for o in sm["objects"]}
+    assert src.traj.extras["semantic_map"] and all(isinstance(o, dict) for o in src.traj.extras["semantic_map"])
+    assert set(src.traj.extras["rooms"]) == {r["type"] for r in sm["rooms"]}
+    plan = plan_requests(sources, DataConfig())
+    req = next(r for r in plan if r.traj_key == "r2r-1" and r.granularity == "step")
+    assert set(req.scene_objects) >= in_map  # the whole map, not only what came into view
+    seen = {canonical(o.category) for s in src.traj.steps for o in s.objects_in_view}
+    named = {canonical(m) for m in lexicon_for(req.scene_objects, req.scene_rooms).mentions(req.instruction)}
+    only_in_map = sorted(in_map - seen - named)
+    absent = sorted(canonical(c) for c in OBJECT_CATEGORIES if canonical(c) not in in_map and canonical(c) not in ("door", "window"))
+    assert only_in_map and absent
+    target = req.targets[0] if req.targets else ""
+
+    def reply(obj: str) -> str:
+        return f"<think>I head for the {target} and pass the {obj} on my way.</think><answer>{req.expert_answer}</answer>"
+
+    vocab, qc = BehaviorVocab(), DataConfig().qc
+    ok = check(req, reply(only_in_map[0].replace("_", " ")), {}, vocab=vocab, qc=qc)
+    assert ok.failed_stage != "safety" or ok.reason != "hallucinated object", ok.detail
+    bad = check(req, reply(absent[0]), {}, vocab=vocab, qc=qc)
+    assert (bad.failed_stage, bad.reason) == ("safety", "hallucinated object") and absent[0] in bad.detail
+
+
+def test_preset_episodes_are_train_only(monkeypatch):
+    from mobilevla.data import simsource
+    from mobilevla.tasks import suites
+
+    eps = simsource.preset_episodes("smoke")
+    assert [s for s, _ in eps] == ["r2r", "r2r", "r2r", "quard"]
+    assert all(e.split == "train" and e.robot == "go2" and e.max_steps <= 120 for _, e in eps)
+    real = suites.build_episodes
+
+    def leaky(suite, split, n=None, data=None):
+        out = real(suite, split, n, data)
+        out[0].spec.split = "val_unseen"
+        return out
+
+    monkeypatch.setattr(suites, "build_episodes", leaky)
+    with pytest.raises(ValueError, match="val_unseen"):
+        simsource.preset_episodes("smoke")
+
+
+def test_quard_goal_inside_a_target_moves_to_its_approach_point():
+    import math
+
+    from mobilevla.data.simsource import _approach_goal
+    from mobilevla.tasks.quard import quard_episode
+
+    spec = quard_episode("go_to", "train", 0)
+    moved = _approach_goal(spec)
+    tgt = spec.scene_options["extra_objects"][0]
+    d = math.dist(moved.goal_xy, tgt["position"][:2])
+    assert 0.5 * tgt["size"][0] < d < 0.5 * tgt["size"][0] + 0.6
+    assert moved.params["approach_xy"] == [round(v, 4) for v in moved.goal_xy]
+    assert _approach_goal(quard_episode("crawl", "train", 0)).goal_xy == quard_episode("crawl", "train", 0).goal_xy
+
+
+def test_semantic_map_list_in_extras_still_works(tmp_path):
+    from mobilevla.data.synthetic import write_corridor_trajectory
+
+    write_corridor_trajectory(tmp_path / "ep0", "ep0")
+    (src,) = load_sources([tmp_path / "ep0"])
+    assert {o["category"] for o in src.traj.extras["semantic_map"]} >= {"chair", "sofa"}
+    t = json.loads((tmp_path / "ep0" / "trajectory.json").read_text())
+    t["extras"]["semantic_map"] = "missing.json"
+    (tmp_path / "ep0" / "trajectory.json").write_text(json.dumps(t))
+    with pytest.raises(ValueError, match="semantic_map"):
+        load_sources([tmp_path / "ep0"])

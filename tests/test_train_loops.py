@@ -1,0 +1,163 @@
+"""SFT and GRPO loops on the real (micro-sized) tiny model and a fixed small dataset:
+checkpoints, exact resume, the rollout/teacher-forcing alignment, the baselines, the CLI."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from mobilevla.config import load_config
+from mobilevla.train.loop_utils import list_checkpoints, read_log
+from mobilevla.train.toydata import corpus, make_toy_dataset
+
+# The tiny preset shrunk further so that every loop test runs in seconds on 2 shared cores.
+MICRO = [
+    "model.hidden_size=64", "model.num_layers=2", "model.num_heads=2", "model.intermediate_size=128",
+    "model.vocab_size=400", "model.image_size=32", "model.rgb_frames=1", "model.rgb_tokens=4",
+    "model.depth_tokens=2", "model.point_tokens=2", "model.num_points=64", "model.max_seq_len=192",
+    "sft.progress=false", "grpo.progress=false", "sft.tensorboard=false", "grpo.tensorboard=false",
+]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # 2 shared cores: one thread is faster and deterministic
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    return make_toy_dataset(tmp_path_factory.mktemp("toy"), per_family=2, image_size=32)
+
+
+@pytest.fixture(scope="module")
+def init_ckpt(tmp_path_factory):
+    from mobilevla.model import MobileVLAPolicy
+
+    torch.set_num_threads(1)
+    pol = MobileVLAPolicy.build(load_config(overrides=MICRO), corpus=corpus())
+    return pol.save_pretrained(tmp_path_factory.mktemp("init") / "policy")
+
+
+def _params(policy):
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+
+def test_sft_stage1_loss_falls_and_writes_outputs(toy, init_ckpt, tmp_path):
+    from mobilevla.model import MobileVLAPolicy
+    from mobilevla.train.losses import cot_loss
+    from mobilevla.train.sft import train_sft
+
+    cfg = load_config(overrides=MICRO + ["sft.batch_size=6", "sft.max_steps=24", "sft.log_every=4", "sft.lr=3e-3", "sft.save_every=12"])
+    r = train_sft(cfg, [toy["long"]], tmp_path / "run", stage="long", init=init_ckpt)
+    losses = [h["loss_cot"] for h in r.history]
+    assert losses[-1] < 0.7 * losses[0], losses
+    assert all("loss_loc" not in h for h in r.history)  # stage 1: L_CoT only
+    rows = read_log(tmp_path / "run" / "log.jsonl")
+    assert [row["step"] for row in rows] == [4, 8, 12, 16, 20, 24] and rows[0]["lr"] > 0
+    assert [p.name for p in list_checkpoints(tmp_path / "run" / "checkpoints")] == ["step-000012", "step-000024"]
+    pol = MobileVLAPolicy.from_pretrained(r.final)
+    for k, v in pol.state_dict().items():
+        assert torch.equal(v, r.policy.state_dict()[k]), k
+    # the model's L_CoT is our token CE on its logits
+    from mobilevla.train.data import EncodedDataset, load_stage_records
+
+    ds = EncodedDataset(load_stage_records([toy["long"]], "long_sft"), pol.processor)
+    batch = ds.batch([0, 1, 2])
+    out = pol(batch, return_logits=True, run_decoder=False)
+    assert out["loss_cot"].item() == pytest.approx(cot_loss(out["logits"], batch["labels"]).item(), rel=1e-5)
+
+
+def test_sft_resume_continues_exactly(toy, init_ckpt, tmp_path):
+    from mobilevla.train.sft import train_sft
+
+    over = MICRO + ["sft.batch_size=4", "sft.grad_accum=2", "sft.max_steps=6", "sft.log_every=1", "sft.lr=2e-3", "sft.save_every=100"]
+    cfg = load_config(overrides=over)
+    straight = train_sft(cfg, [toy["step"]], tmp_path / "a", stage="action", init=init_ckpt)
+    first = train_sft(cfg, [toy["step"]], tmp_path / "b", stage="action", init=init_ckpt, stop_at_step=3)
+    assert first.steps == 3 and first.final is None
+    resumed = train_sft(cfg, [toy["step"]], tmp_path / "b", stage="action", resume="auto")
+    assert resumed.steps == 6
+    pa, pb = _params(straight.policy), _params(resumed.policy)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    la = [h["loss"] for h in straight.history]
+    lb = [h["loss"] for h in first.history] + [h["loss"] for h in resumed.history]
+    assert la == lb  # same batches, same order, same values
+    assert "loss_loc" in straight.history[0] and "loss_beh" in straight.history[0]
+
+
+def test_teacher_forced_logprobs_match_generation(toy, init_ckpt):
+    """The re-scoring batch lines up with what was sampled (ratio = 1 before any update)."""
+    from mobilevla.model import MobileVLAPolicy
+    from mobilevla.train.data import EncodedDataset, load_stage_records
+    from mobilevla.train.rewards import RewardConfig
+    from mobilevla.train.rollout import gather_completion, make_rollout, scoring_batch
+
+    pol = MobileVLAPolicy.from_pretrained(init_ckpt)
+    ds = EncodedDataset(load_stage_records([toy["step"]], "grpo"), pol.processor, with_target=False)
+    exs = [ds[0], ds[3], ds[7]]
+    r = make_rollout(pol, exs, RewardConfig(), 4, max_new_tokens=12, generator=torch.Generator().manual_seed(0))
+    assert r.completion_ids.shape[0] == 12 and r.per_func.shape == (12, 3)
+    batch, pos = scoring_batch(pol.processor, r.examples, r.completion_ids, r.completion_mask, r.reasoning_mask)
+    with torch.no_grad():
+        lp = gather_completion(pol(batch, run_decoder=False)["token_logprobs"], pos, r.completion_mask)
+    torch.testing.assert_close(lp, r.gen_logprobs * r.completion_mask, atol=2e-4, rtol=1e-4)
+    # sequential sampling (the authors' way) gives rollouts of the same form
+    s = make_rollout(pol, exs, RewardConfig(), 4, max_new_tokens=12, generator=torch.Generator().manual_seed(0), batched=False)
+    assert s.completion_ids.shape[0] == 12 and len(s.texts) == 12 and s.rewards.shape == (12,)
+
+
+def _grpo_cfg(extra):
+    return load_config(overrides=MICRO + ["grpo.num_generations=4", "grpo.inputs_per_update=2", "grpo.max_new_tokens=12", "grpo.lr=1e-4", "grpo.save_every=0"] + extra)
+
+
+def test_grpo_resume_continues_exactly_and_logs(toy, init_ckpt, tmp_path):
+    from mobilevla.train.grpo import train_grpo
+
+    cfg = _grpo_cfg(["grpo.steps=3", "grpo.epochs_per_batch=2"])
+    straight = train_grpo(cfg, [toy["step"]], tmp_path / "a", init=init_ckpt)
+    first = train_grpo(cfg, [toy["step"]], tmp_path / "b", init=init_ckpt, stop_at_step=2)
+    resumed = train_grpo(cfg, [toy["step"]], tmp_path / "b", resume="auto")
+    pa, pb = _params(straight.policy), _params(resumed.policy)
+    for k in pa:
+        assert torch.equal(pa[k], pb[k]), k
+    assert [h["reward"] for h in straight.history] == [h["reward"] for h in first.history + resumed.history]
+    row = read_log(tmp_path / "a" / "log.jsonl")[-1]
+    for key in ("reward", "reward_mov", "reward_beh", "reward_fmt", "kl", "clip_frac", "adv_mean", "adv_std", "adv_min", "adv_max", "frac_zero_std_groups"):
+        assert key in row and not (isinstance(row[key], float) and math.isnan(row[key])), key
+    assert (tmp_path / "a" / "reference").is_dir() and (tmp_path / "a" / "final").is_dir()
+
+
+def test_ppo_and_reward_sft_baselines_run(toy, init_ckpt, tmp_path):
+    from mobilevla.train.grpo import train_grpo
+
+    ppo = train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.objective=ppo", "grpo.epochs_per_batch=2"]), [toy["step"]], tmp_path / "ppo", init=init_ckpt)
+    h = ppo.history[-1]
+    assert math.isfinite(h["value_loss"]) and math.isfinite(h["policy_loss"]) and "kl" in h
+    from safetensors.torch import load_file
+
+    state = load_file(str(list_checkpoints(tmp_path / "ppo" / "checkpoints")[-1] / "train_state.safetensors"))
+    assert state["module.value_head.out.weight"].abs().sum() > 0  # the value head learned and was saved
+    rs = train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.objective=reward_sft"]), [toy["step"]], tmp_path / "rs", init=init_ckpt)
+    assert rs.history[-1]["completion_len"] > 0 and math.isfinite(rs.history[-1]["loss"])
+    assert not (tmp_path / "rs" / "reference").exists()  # no KL, no reference
+    with pytest.raises(ValueError, match="objective"):
+        train_grpo(_grpo_cfg(["grpo.objective=dpo"]), [toy["step"]], tmp_path / "x", init=init_ckpt)
+
+
+def test_cli_train_sft_and_grpo(toy, init_ckpt, tmp_path, capsys):
+    from mobilevla.cli import main
+
+    sets = sum((["--set", s] for s in MICRO + ["sft.max_steps=2", "sft.batch_size=4", "grpo.steps=1", "grpo.num_generations=2", "grpo.inputs_per_update=2", "grpo.max_new_tokens=8"]), [])
+    assert main(["train", "sft", "--stage", "action", "--data", str(toy["step"]), "--out", str(tmp_path / "s"), "--init", str(init_ckpt), *sets]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["steps"] == 2 and out["final"].endswith("final")
+    assert main(["train", "grpo", "--data", str(toy["step"]), "--out", str(tmp_path / "g"), "--init", out["final"], *sets]) == 0
+    assert (tmp_path / "g" / "final" / "model.safetensors").exists()
+    assert main(["train", "grpo", "--data", str(toy["step"]), "--out", str(tmp_path / "g2"), *sets]) == 2
+    assert main(["train", "sft", "--data", str(toy["step"]), "--out", str(tmp_path / "s2"), "--set", "sft.lrr=1"]) == 2

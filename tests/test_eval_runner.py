@@ -84,6 +84,8 @@ def test_resume_skips_logged_episodes_and_survives_a_torn_line(tmp_path):
     assert len(lines) == 3 and log.read_text().startswith(first)
     assert [json.loads(x)["episode_id"] for x in lines] == ["1", "2", "3"]
     assert m["episodes"] == 3
+    with pytest.raises(ValueError, match="policy='forward'"):
+        run(tmp_path, "res", policy="random", suite="r2r", split="val_seen", episodes=3)
 
 
 def test_two_spawned_workers_give_the_same_episodes_as_one(tmp_path):
@@ -129,3 +131,32 @@ def test_oracle_succeeds_on_every_suite_and_split(tmp_path, suite, split):
     m, _ = run(tmp_path, "s", policy="oracle", suite=suite, split=split, episodes=2 if suite in ("r2r", "rxr") else 1)
     score = m["QUARD"]["Average"] if suite == "quard" else m["G1"]["Full Avg"] if suite == "g1" else m["SR"]
     assert score >= 0.9
+
+
+class _BatchedForward:
+    """A batched policy: one act_batch call per lockstep step."""
+
+    def __init__(self, seed=0):
+        self.calls = []
+
+    def reset(self, episode):
+        pass
+
+    def act_batch(self, observations, infos):
+        self.calls.append(len(observations))
+        return [TaskAction(1.0, 0.0, 0.0) if i["step"] < 3 + k else TaskAction.stop() for k, i in enumerate(infos)]
+
+
+def test_batched_policy_plays_episodes_in_lockstep(tmp_path):
+    from mobilevla.eval.runner import play_batch
+    from mobilevla.tasks.suites import build_episodes, make_env
+
+    eps = build_episodes("r2r", "val_unseen", 2)
+    pol = _BatchedForward()
+    envs = [make_env("go2"), make_env("go2")]
+    recs = play_batch(envs, pol, eps)
+    assert [r["steps"] for r in recs] == [4, 5]  # the second one stops a step later
+    assert pol.calls == [2, 2, 2, 2, 1]
+    register_policy("batched_forward", _BatchedForward)
+    m, out = run(tmp_path, "b", policy="batched_forward", suite="r2r", split="val_unseen", episodes=2, batch_envs=2)
+    assert [r["steps"] for _, r in read_jsonl(out / "episodes.jsonl")] == [4, 5] and m["episodes"] == 2

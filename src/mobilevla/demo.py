@@ -60,7 +60,7 @@ class DemoPreset:
     grpo_inputs: int = 2
     grpo_lr: float = 1e-5
     max_new_tokens: int = 160
-    bf16: bool = True
+    bf16: bool = False  # bf16 autocast measured 3-4x slower than fp32 on the shared 2-core CPU
     model_overrides: list[str] = field(default_factory=list)
     # evaluation
     folds: int = 1  # disjoint val_unseen episode sets, seeds 0..folds-1
@@ -72,28 +72,36 @@ class DemoPreset:
     model_max_steps: int | None = 8  # cap the model's steps (smoke); None: the suite's budget
     interfaces: tuple[str, ...] = ("decoder", "parsing")
     workers: int = 1
+    eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
     html_pages: int = 4
     seed: int = 0
 
 
+SMALL_MODEL = ["model.hidden_size=128", "model.num_layers=2", "model.num_heads=4", "model.intermediate_size=344",
+               "model.rgb_tokens=8", "model.vocab_size=1024"]
+
 PRESETS: dict[str, DemoPreset] = {
-    "smoke": DemoPreset(name="smoke"),
+    "smoke": DemoPreset(
+        name="smoke", vln_train={"r2r": 3}, sft_long_steps=2, sft_action_steps=4, batch_size=4, grpo_steps=1,
+        grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(SMALL_MODEL), folds=1, eval_episodes=2,
+        model_max_steps=4, html_pages=2,
+    ),
     "quick": DemoPreset(
         name="quick",
-        vln_train={"r2r": 48, "rxr": 12},
-        quard_train_per_task=0,
-        sft_long_steps=30,
-        sft_action_steps=450,
-        grpo_steps=12,
+        vln_train={"r2r": 40, "rxr": 10},
+        sft_long_steps=20,
+        sft_action_steps=160,
+        batch_size=8,
+        grpo_steps=6,
         grpo_generations=4,
-        grpo_inputs=4,
+        grpo_inputs=2,
+        max_new_tokens=160,
+        model_overrides=list(SMALL_MODEL),
         folds=3,
-        eval_episodes=10,
+        eval_episodes=8,
         rxr_episodes=6,
-        quard_per_task=0,
-        g1_per_task=0,
         model_max_steps=None,
-        workers=2,
+        eval_batch=32,
         html_pages=6,
     ),
 }
@@ -411,7 +419,8 @@ class Pipeline:
 
                 m = run_checkpoint(ckpt, suite=suite, split="val_unseen", out=d, episodes=eps, action_interface=iface,
                                    workers=p.workers, seed=fold, max_steps=max_steps, image_size=p.image_size,
-                                   save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities)
+                                   save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities,
+                                   batch=p.eval_batch)
                 return {"metrics": m}
             plan.append((f"model-{iface}", tag, fold, fn))
 

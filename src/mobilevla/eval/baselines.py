@@ -7,9 +7,11 @@ A policy is anything with::
 
 ``observation`` is what ``MobileVLAEnv`` returns (``mobilevla.types.Observation``), ``info``
 the env's info dict (pose, position, geodesic_distance_m, ...). Returning a ``PolicyOutput``
-lets the runner log the reasoning text and per-stage timings. A policy may also define
-``act_batch(observations, infos) -> list`` for batched inference over several envs; the runner
-uses it when present and ``batch_envs > 1``.
+lets the runner log the reasoning text. A policy may also define
+``act_batch(observations, infos) -> list`` for batched inference: with ``RunConfig.batch_envs
+> 1`` the runner plays that many episodes in lockstep (one env each, ``runner.play_batch``),
+calling ``reset(episode)`` for each first and ``act_batch`` once per step over the episodes
+still running, in a fixed order.
 
 Register a new policy (e.g. a trained checkpoint) with ``register_policy(name, factory)``;
 ``factory(seed: int, **options) -> policy``.

@@ -157,27 +157,38 @@ class CheckpointPolicy:
             self.trace_dir.mkdir(parents=True, exist_ok=True)
             self._trace_path().write_text("", encoding="utf-8")
 
-    def act(self, observation: Any, info: dict[str, Any]) -> PolicyOutput:
+    def prepare(self, observation: Any, info: dict[str, Any]) -> tuple[Any, str, Any]:
+        """(observation with the RGB history, instruction, history) for ``MobileVLAPolicy.act_batch``."""
         import numpy as np
 
         from ..types import Observation
 
         for f in observation.rgb:
             self.frames.append(f)
+        rgb = np.stack(list(self.frames))  # (T, H, W, 3), the current frame last
         keep = self.modalities
+        depth = None
+        if observation.depth is not None and (keep is None or "depth" in keep):
+            depth = np.repeat(observation.depth[-1:], len(rgb), axis=0)  # the processor reads the last one
         obs = Observation(
-            rgb=np.stack(list(self.frames)),
-            depth=observation.depth if keep is None or "depth" in keep else None,
+            rgb=rgb,
+            depth=depth,
             points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
         )
         hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
+        return obs, self.instruction, hist or None
+
+    def gen_kwargs(self) -> dict[str, Any]:
         kw: dict[str, Any] = {}
         if self.max_new_tokens:
             kw["max_new_tokens"] = int(self.max_new_tokens)
         if self.sample:
             kw.update(generator=self.generator, temperature=self.temperature)
-        out: PolicyOutput = self.model.act(obs, self.instruction, hist or None, sample=self.sample, **kw)
+        return kw
+
+    def finish(self, out: PolicyOutput, observation: Any, info: dict[str, Any]) -> PolicyOutput:
+        """Record the decision (history, trace); returns the output with a finite action."""
         action = _finite_action(out.action)
         if action is not out.action:
             out = PolicyOutput(out.reasoning, out.answer, action, out.raw, out.behavior_probs, out.timing_ms, False)
@@ -187,6 +198,11 @@ class CheckpointPolicy:
         self.history.append(history_entry(self.t, pose, action, nav_text(action, self.control_period_s)))
         self.t += 1
         return out
+
+    def act(self, observation: Any, info: dict[str, Any]) -> PolicyOutput:
+        obs, ins, hist = self.prepare(observation, info)
+        out = self.model.act(obs, ins, hist, sample=self.sample, **self.gen_kwargs())
+        return self.finish(out, observation, info)
 
     # ------------------------------------------------------------------ traces
     def _trace_path(self) -> Path:
@@ -255,21 +271,90 @@ register_policy("checkpoint", CheckpointPolicy)
 # --------------------------------------------------------------------------------------
 
 
-def _worker(cfg_dict: dict[str, Any], episodes: list, queue: Any) -> None:
-    """A spawned evaluation worker (importing this module registers ``checkpoint``)."""
-    from .runner import RunConfig, play_episode
+def play_batch(envs: Sequence[Any], policies: Sequence["CheckpointPolicy"], episodes: Sequence[Any], max_steps: int | None = None) -> list[dict[str, Any]]:
+    """Episodes in lockstep, one env each, with one batched ``act_batch`` call per step (the
+    generation loop costs about the same for 1 or 16 rows on a CPU). Each record is what
+    ``eval.runner.play_episode`` writes for the episode (``step_ms`` is the batch's decision
+    time, shared by its rows), plus ``batch`` (the rows decided together)."""
+    import time
 
-    cfg = RunConfig(**cfg_dict)
+    from ..tasks.suites import score_episode
+    from ..tasks.vln import sim_to_r2r
+    from .runner import _finite
+
+    model = policies[0].model
+    n = len(episodes)
+    obs, infos, done = [None] * n, [[] for _ in range(n)], [False] * n
+    actions: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+    step_ms: list[list[float]] = [[] for _ in range(n)]
+    reasoning: list[list[str]] = [[] for _ in range(n)]
+    limits = [ep.max_steps if max_steps is None else max_steps for ep in episodes]
+    for i, (env, pol, ep) in enumerate(zip(envs, policies, episodes)):
+        o, info = env.reset(options={"episode": ep.spec})
+        pol.reset(ep)
+        obs[i] = o
+        infos[i].append(info)
+    while not all(done):
+        live = [i for i in range(n) if not done[i]]
+        t0 = time.perf_counter()
+        prep = [policies[i].prepare(obs[i], infos[i][-1]) for i in live]
+        outs = model.act_batch([p[0] for p in prep], [p[1] for p in prep], [p[2] for p in prep],
+                               sample=policies[live[0]].sample, **policies[live[0]].gen_kwargs())
+        outs = [policies[i].finish(o, obs[i], infos[i][-1]) for i, o in zip(live, outs)]
+        ms = round((time.perf_counter() - t0) * 1000.0, 3)
+        for i, out in zip(live, outs):
+            step_ms[i].append(ms)
+            actions[i].append(out.action.to_dict())
+            reasoning[i].append(out.reasoning)
+            o, _, term, trunc, info = envs[i].step(out.action)
+            obs[i] = o
+            infos[i].append(info)
+            if term or trunc or len(actions[i]) >= limits[i]:
+                done[i] = True
+    recs = []
+    for i, ep in enumerate(episodes):
+        inf = infos[i]
+        rec: dict[str, Any] = {
+            "episode_id": ep.episode_id,
+            "positions": [sim_to_r2r((float(x["position"][0]), float(x["position"][1]), 0.0)) for x in inf],
+            "geodesic_distances": [_finite(x["geodesic_distance_m"]) for x in inf],
+            "stopped": bool(inf[-1].get("stopped", False)),
+            "suite": ep.suite, "split": ep.split, "steps": len(actions[i]), "actions": actions[i], "step_ms": step_ms[i],
+            "reasoning": reasoning[i], "batch": n,
+        }
+        rec.update(score_episode(ep, inf, envs[i]))
+        recs.append(rec)
+    return recs
+
+
+def _play_chunks(cfg_dict: dict[str, Any], todo: Sequence[Any], batch: int, emit) -> None:
+    envs: list[Any] = []
+    opts = cfg_dict["policy_options"]
     try:
-        envs: dict[str, Any] = {}
-        for ep in episodes:
-            env = envs.get(ep.robot)
-            if env is None:
-                env = envs[ep.robot] = make_render_env(ep.robot, cfg.image_size)
-            policy = CheckpointPolicy(seed=cfg.seed, **cfg.policy_options)
-            queue.put(("ok", play_episode(env, policy, ep, cfg.max_steps)))
-        for env in envs.values():
-            env.close()
+        for k in range(0, len(todo), batch):
+            chunk = list(todo[k:k + batch])
+            while len(envs) < len(chunk):
+                envs.append(make_render_env("go2", cfg_dict["image_size"]))
+            by_robot: dict[str, list[Any]] = {}
+            for ep in chunk:
+                by_robot.setdefault(ep.robot, []).append(ep)
+            for robot, eps in by_robot.items():
+                es = envs[:len(eps)] if robot == "go2" else [make_render_env(robot, cfg_dict["image_size"]) for _ in eps]
+                pols = [CheckpointPolicy(seed=cfg_dict["seed"], **opts) for _ in eps]
+                for rec in play_batch(es, pols, eps, cfg_dict["max_steps"]):
+                    emit(rec)
+                if robot != "go2":
+                    for e in es:
+                        e.close()
+    finally:
+        for e in envs:
+            e.close()
+
+
+def _worker(cfg_dict: dict[str, Any], episodes: list, batch: int, queue: Any) -> None:
+    """A spawned evaluation worker (importing this module registers ``checkpoint``)."""
+    try:
+        _play_chunks(cfg_dict, episodes, batch, lambda rec: queue.put(("ok", rec)))
     except BaseException as e:  # report, then let the parent fail loudly
         import traceback
 
@@ -301,14 +386,15 @@ def run_checkpoint(
     save_frames: bool = True,
     progress: bool = False,
     dtw: str = "fast",
+    batch: int = 16,
     **options: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint closed-loop; ``episodes`` is a count or a list of ``EvalEpisode``.
 
     Writes what ``eval.runner.run_suite`` writes (``config.json``, ``episodes.jsonl``,
     ``gt.json.gz``, ``metrics.json``; resumable, seeded, ``workers`` spawned processes) plus
-    ``traces/``. It uses the runner's ``play_episode`` and the suites' scoring unchanged, with
-    a rendering env (see ``make_render_env``)."""
+    ``traces/``. Episodes are played ``batch`` at a time in lockstep (``play_batch``), scored by
+    the suites' ``score_episode`` unchanged, on rendering envs (see ``make_render_env``)."""
     import multiprocessing as mp
     import sys
     from dataclasses import asdict
@@ -316,7 +402,7 @@ def run_checkpoint(
     from ..tasks.suites import build_episodes
     from .episode_log import append_jsonl, iter_logged_ids, read_jsonl, write_json_any
     from .metrics import suite_metrics_from_logs
-    from .runner import LOG_NAME, RunConfig, _drop_torn_tail, play_episode
+    from .runner import LOG_NAME, RunConfig, _drop_torn_tail
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -351,27 +437,23 @@ def run_checkpoint(
     def short(k: int, rec: dict[str, Any]) -> str:
         return f"[{k}/{len(todo)}] {rec['episode_id']}: steps={rec['steps']} stopped={rec['stopped']} success={rec.get('success')}"
 
+    k = [0]
+
+    def emit(rec: dict[str, Any]) -> None:
+        k[0] += 1
+        append_jsonl(log, rec)
+        say(short(k[0], rec))
+
     if todo and workers == 1:
-        envs: dict[str, Any] = {}
-        try:
-            for k, ep in enumerate(todo, 1):
-                env = envs.get(ep.robot)
-                if env is None:
-                    env = envs[ep.robot] = make_render_env(ep.robot, image_size)
-                rec = play_episode(env, CheckpointPolicy(seed=seed, **opts), ep, max_steps)
-                append_jsonl(log, rec)
-                say(short(k, rec))
-        finally:
-            for env in envs.values():
-                env.close()
+        _play_chunks(asdict(cfg), todo, batch, emit)
     elif todo:
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         n = min(workers, len(todo))
-        procs = [ctx.Process(target=_worker, args=(asdict(cfg), list(todo[i::n]), queue), daemon=True) for i in range(n)]
+        procs = [ctx.Process(target=_worker, args=(asdict(cfg), list(todo[i::n]), batch, queue), daemon=True) for i in range(n)]
         for p in procs:
             p.start()
-        done, k, error = 0, 0, None
+        done, error = 0, None
         while done < n:
             kind, payload = queue.get()
             if kind == "done":
@@ -379,9 +461,7 @@ def run_checkpoint(
             elif kind == "error":
                 error = error or payload
             else:
-                k += 1
-                append_jsonl(log, payload)
-                say(short(k, payload))
+                emit(payload)
         for p in procs:
             p.join()
         if error:

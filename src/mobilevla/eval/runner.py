@@ -18,6 +18,7 @@ be forked). Only the parent writes the log.
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import sys
 import time
@@ -32,6 +33,7 @@ from .episode_log import append_jsonl, iter_logged_ids, read_jsonl, write_json_a
 from .metrics import suite_metrics_from_logs
 
 LOG_NAME = "episodes.jsonl"
+RESUME_KEYS = ("policy", "suite", "split", "seed", "data", "max_steps", "policy_options")  # must match to resume
 
 
 @dataclass
@@ -49,6 +51,7 @@ class RunConfig:
     policy_options: dict[str, Any] = field(default_factory=dict)
     image_size: int = 64
     render: bool = False  # baselines read no pixels; a model policy needs rendering on
+    batch_envs: int = 1  # > 1: play this many episodes in lockstep when the policy has act_batch
 
     @classmethod
     def from_eval_config(cls, cfg: Any, out: str, **overrides: Any) -> "RunConfig":
@@ -59,49 +62,106 @@ class RunConfig:
         return cls(**kw)
 
 
+class _Rollout:
+    """One episode being played: its env, the steps so far, and its log record at the end."""
+
+    def __init__(self, env: Any, ep: EvalEpisode, max_steps: int | None):
+        self.env, self.ep = env, ep
+        self.obs, info = env.reset(options={"episode": ep.spec})
+        after_reset(env)
+        self.info = info
+        self.infos = [info]
+        self.actions: list[dict[str, Any]] = []
+        self.step_ms: list[float] = []
+        self.reasoning: list[str] = []
+        self.limit = ep.max_steps if max_steps is None else max_steps
+        self.done = self.limit <= 0
+
+    def apply(self, out: Any, ms: float) -> None:
+        action, po = as_action(out)
+        self.step_ms.append(round(ms, 3))
+        self.actions.append(action.to_dict())
+        if po is not None and po.reasoning:
+            self.reasoning.append(po.reasoning)
+        self.obs, _, terminated, truncated, self.info = self.env.step(action)
+        self.infos.append(self.info)
+        self.done = terminated or truncated or len(self.actions) >= self.limit
+
+    def record(self) -> dict[str, Any]:
+        ep, infos, env = self.ep, self.infos, self.env
+        rec: dict[str, Any] = {
+            "episode_id": ep.episode_id,
+            "positions": [sim_to_r2r((float(i["position"][0]), float(i["position"][1]), 0.0)) for i in infos],
+            "geodesic_distances": [_finite_geodesic(env, i) for i in infos],
+            "stopped": bool(infos[-1].get("stopped", False)),
+            "suite": ep.suite,
+            "split": ep.split,
+            "steps": len(self.actions),
+            "actions": self.actions,
+            "step_ms": self.step_ms,
+        }
+        if self.reasoning:
+            rec["reasoning"] = self.reasoning
+        rec.update(score_episode(ep, infos, env))
+        return rec
+
+
 def play_episode(env: Any, policy: Any, ep: EvalEpisode, max_steps: int | None = None) -> dict[str, Any]:
     """One closed-loop episode -> its log record (positions in the R2R-CE frame, y up)."""
-    obs, info = env.reset(options={"episode": ep.spec})
-    after_reset(env)
+    ro = _Rollout(env, ep, max_steps)
     if getattr(policy, "needs_env", False):
         policy.bind(env)
     policy.reset(ep)
-    infos = [info]
-    actions: list[dict[str, Any]] = []
-    step_ms: list[float] = []
-    reasoning: list[str] = []
-    limit = ep.max_steps if max_steps is None else max_steps
-    for _ in range(limit):
+    while not ro.done:
         t0 = time.perf_counter()
-        action, out = as_action(policy.act(obs, info))
-        step_ms.append(round((time.perf_counter() - t0) * 1000.0, 3))
-        actions.append(action.to_dict())
-        if out is not None and out.reasoning:
-            reasoning.append(out.reasoning)
-        obs, _, terminated, truncated, info = env.step(action)
-        infos.append(info)
-        if terminated or truncated:
+        out = policy.act(ro.obs, ro.info)
+        ro.apply(out, (time.perf_counter() - t0) * 1000.0)
+    return ro.record()
+
+
+def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max_steps: int | None = None) -> list[dict[str, Any]]:
+    """Several episodes in lockstep, one env each, with one ``policy.act_batch(observations,
+    infos)`` call per step over the episodes still running (batched model inference).
+    ``policy.reset(ep)`` is called for every episode first; ``step_ms`` is the batch time
+    divided by the batch size."""
+    if len(envs) < len(eps):
+        raise ValueError(f"play_batch needs one env per episode: {len(envs)} envs for {len(eps)} episodes")
+    rollouts = [_Rollout(env, ep, max_steps) for env, ep in zip(envs, eps)]
+    for ep in eps:
+        policy.reset(ep)
+    while True:
+        live = [r for r in rollouts if not r.done]
+        if not live:
             break
-    rec: dict[str, Any] = {
-        "episode_id": ep.episode_id,
-        "positions": [sim_to_r2r((float(i["position"][0]), float(i["position"][1]), 0.0)) for i in infos],
-        "geodesic_distances": [_finite(i["geodesic_distance_m"]) for i in infos],
-        "stopped": bool(infos[-1].get("stopped", False)),
-        "suite": ep.suite,
-        "split": ep.split,
-        "steps": len(actions),
-        "actions": actions,
-        "step_ms": step_ms,
-    }
-    if reasoning:
-        rec["reasoning"] = reasoning
-    rec.update(score_episode(ep, infos, env))
-    return rec
+        t0 = time.perf_counter()
+        outs = list(policy.act_batch([r.obs for r in live], [r.info for r in live]))
+        if len(outs) != len(live):
+            raise ValueError(f"act_batch returned {len(outs)} actions for {len(live)} observations")
+        ms = (time.perf_counter() - t0) * 1000.0 / len(live)
+        for r, out in zip(live, outs):
+            r.apply(out, ms)
+    return [r.record() for r in rollouts]
 
 
-def _finite(v: Any) -> float:
-    v = float(v)
-    return v if v == v and v != float("inf") else 1e6  # unreachable -> a large finite distance
+def _finite_geodesic(env: Any, info: dict[str, Any]) -> float:
+    """The step's geodesic distance to the goal. Where the simulator reports infinity (the robot
+    stands in free space the inflated grid does not connect to the goal, e.g. after sliding into
+    a pocket), use the distance from the nearest grid cell connected to the goal plus the
+    straight offset to it, so that NE stays a distance in metres."""
+    v = float(info["geodesic_distance_m"])
+    if math.isfinite(v):
+        return v
+    import numpy as np
+
+    grid = env.navgrid
+    field = grid.distance_field(env.goal_xy)  # [H, W] metres, inf where unconnected
+    ok = np.argwhere(np.isfinite(field))
+    if len(ok) == 0:
+        raise RuntimeError(f"episode {info.get('episode_id')}: the goal is unreachable from everywhere")
+    x, y = float(info["position"][0]), float(info["position"][1])
+    centres = np.stack([grid.origin[0] + (ok[:, 1] + 0.5) * grid.resolution, grid.origin[1] + (ok[:, 0] + 0.5) * grid.resolution], 1)
+    k = int(np.argmin(np.hypot(centres[:, 0] - x, centres[:, 1] - y)))
+    return float(field[ok[k, 0], ok[k, 1]] + math.hypot(centres[k, 0] - x, centres[k, 1] - y))
 
 
 # --------------------------------------------------------------------------------------
@@ -129,20 +189,37 @@ def _worker(cfg_dict: dict[str, Any], episodes: list[EvalEpisode], queue: Any) -
 
 
 def _run_serial(cfg: RunConfig, todo: Sequence[EvalEpisode], log: Path, progress: bool) -> None:
-    envs: dict[str, Any] = {}
+    envs: dict[str, list[Any]] = {}
+    done = 0
+
+    def get_envs(robot: str, n: int) -> list[Any]:
+        have = envs.setdefault(robot, [])
+        while len(have) < n:
+            have.append(make_env(robot, cfg.image_size, cfg.render))
+        return have[:n]
+
     try:
-        for k, ep in enumerate(todo):
-            env = envs.get(ep.robot)
-            if env is None:
-                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size, cfg.render)
-            policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
-            rec = play_episode(env, policy, ep, cfg.max_steps)
-            append_jsonl(log, rec)
-            if progress:
-                print(f"[{k + 1}/{len(todo)}] {ep.episode_id}: {_short(rec)}", file=sys.stderr)
+        policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
+        batched = cfg.batch_envs > 1 and hasattr(policy, "act_batch")
+        step = cfg.batch_envs if batched else 1
+        for k in range(0, len(todo), step):
+            chunk = list(todo[k:k + step])
+            if batched and len({e.robot for e in chunk}) == 1:
+                recs = play_batch(get_envs(chunk[0].robot, len(chunk)), policy, chunk, cfg.max_steps)
+            else:
+                recs = []
+                for e in chunk:
+                    policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
+                    recs.append(play_episode(get_envs(e.robot, 1)[0], policy, e, cfg.max_steps))
+            for rec in recs:
+                append_jsonl(log, rec)
+                done += 1
+                if progress:
+                    print(f"[{done}/{len(todo)}] {rec['episode_id']}: {_short(rec)}", file=sys.stderr)
     finally:
-        for env in envs.values():
-            env.close()
+        for group in envs.values():
+            for env in group:
+                env.close()
 
 
 def _run_parallel(cfg: RunConfig, todo: Sequence[EvalEpisode], log: Path, progress: bool) -> None:
@@ -192,7 +269,16 @@ def run_suite(cfg: RunConfig, progress: bool = False, episodes: Sequence[EvalEpi
     ids = [e.episode_id for e in episodes]
     if len(set(ids)) != len(ids):
         raise ValueError("episode ids must be unique within a run")
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n", encoding="utf-8")
+    prev = out / "config.json"
+    if prev.exists() and (out / LOG_NAME).exists():
+        old = json.loads(prev.read_text(encoding="utf-8"))
+        diff = [k for k in RESUME_KEYS if old.get(k) != asdict(cfg).get(k)]
+        if diff:
+            raise ValueError(
+                f"{out} holds a run with different {', '.join(f'{k}={old.get(k)!r}' for k in diff)}; "
+                "use another --out (resuming would mix two runs in one log)"
+            )
+    prev.write_text(json.dumps(asdict(cfg), indent=2) + "\n", encoding="utf-8")
     gt = {e.episode_id: {"locations": e.reference} for e in episodes if e.reference is not None}
     if gt:
         write_json_any(out / "gt.json.gz", gt)

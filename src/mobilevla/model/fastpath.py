@@ -49,11 +49,14 @@ class FastLlama:
         cos, sin = m.rotary_emb(dummy, pos)  # (1, max_len, hd)
         self.cos, self.sin = cos[0].to(dtype), sin[0].to(dtype)  # (max_len, hd)
         self.len = 0
+        self.all_ok = True
         self.w = _fused_weights(base)
         self.key_ok = torch.zeros(batch, max_len, dtype=torch.bool, device=device)  # valid cache slots
 
     @staticmethod
     def _rms(x, w, eps):
+        if x.dtype == torch.float32:
+            return F.rms_norm(x, (x.shape[-1],), w, eps)  # one kernel; same math in fp32
         xf = x.float()
         return w * (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)
 
@@ -69,8 +72,9 @@ class FastLlama:
         g = nh // self.nkv
         qg = q.view(B, self.nkv, g * T, hd)
         att = torch.matmul(qg, k.transpose(-1, -2)) * self.scale  # (B, nkv, g*T, e)
-        att = att.view(B, self.nkv, g, T, -1).masked_fill(~mask[:, :, None], float("-inf"))
-        att = att.softmax(-1).view(B, self.nkv, g * T, -1)
+        if mask is not None:
+            att = att.view(B, self.nkv, g, T, -1).masked_fill(~mask[:, :, None], float("-inf")).view(B, self.nkv, g * T, -1)
+        att = att.softmax(-1)
         return torch.matmul(att, v).view(B, nh, T, hd)
 
     def _run(self, x: torch.Tensor, pos: torch.Tensor, new_ok: torch.Tensor) -> torch.Tensor:
@@ -81,8 +85,9 @@ class FastLlama:
         cos, sin = self.cos[pos][:, None], self.sin[pos][:, None]  # (B, 1, T, hd)
         keys_ok = self.key_ok[:, :e]  # (B, e)
         if T == 1:
-            mask = keys_ok[:, None, None, :]  # (B, 1, 1, e)
+            mask = None if self.all_ok else keys_ok[:, None, None, :]  # (B, 1, 1, e)
         else:
+            self.all_ok = bool(new_ok.all())
             causal = torch.ones(T, e, dtype=torch.bool, device=x.device).tril(s)  # (T, e)
             mask = causal[None, None] & keys_ok[:, None, None, :]  # (B, 1, T, e)
             # a padding query row would see nothing: let it see itself to avoid NaN
@@ -94,10 +99,9 @@ class FastLlama:
             w_qkv, w_o, w_gu, w_down, n1, n2 = self.w[i]
             h = self._rms(x, n1, self.eps)
             qkv = F.linear(h, w_qkv)  # (B, T, nq + 2 nk)
-            q = qkv[..., :nq].view(B, T, self.nh, self.hd).transpose(1, 2)
-            k = qkv[..., nq : nq + nk].view(B, T, self.nkv, self.hd).transpose(1, 2)
+            qk = self._rot(qkv[..., : nq + nk].view(B, T, self.nh + self.nkv, self.hd).transpose(1, 2), cos, sin)
+            q, k = qk[:, : self.nh], qk[:, self.nh :]  # (B, nh, T, hd), (B, nkv, T, hd)
             v = qkv[..., nq + nk :].view(B, T, self.nkv, self.hd).transpose(1, 2)
-            q, k = self._rot(q, cos, sin), self._rot(k, cos, sin)
             self.k[i, :, :, s:e], self.v[i, :, :, s:e] = k, v
             o = self._attend(q, self.k[i, :, :, :e], self.v[i, :, :, :e], mask)  # (B, nh, T, hd)
             x = x + F.linear(o.transpose(1, 2).reshape(B, T, -1), w_o)

@@ -154,7 +154,7 @@ def generate(
     for t in range(max_new_tokens):
         nxt = _sample(logits, temp, top_p, generator)  # (B,)
         nxt = torch.where(done, torch.full_like(nxt, pad_id), nxt)
-        lp = logits.log_softmax(-1).gather(-1, nxt[:, None])[:, 0]
+        lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)
         ids[:, t], lps[:, t], valid[:, t] = nxt, torch.where(done, 0.0, lp), ~done
         T = t + 1
         if stop.single is None:

@@ -291,11 +291,11 @@ class MobileVLAPolicy(nn.Module):
         return self.decoder(g.obs_hidden, g.obs_mask, h_rea, rmask)
 
     # ------------------------------------------------------------------ acting
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, observation: Observation, instruction: str, history: Any = None, sample: bool = False, granularity: str = "step", **gen_kwargs) -> PolicyOutput:
         return self.act_batch([observation], [instruction], [history], sample=sample, granularity=granularity, **gen_kwargs)[0]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[Any] | None = None, sample: bool = False, granularity: str = "step", **gen_kwargs) -> list[PolicyOutput]:
         if len(observations) != len(instructions):
             raise ValueError(f"act_batch: {len(observations)} observations but {len(instructions)} instructions")

@@ -36,6 +36,7 @@ class TwinCamera(Camera):
         frame = self._read(self.frames_path)
         if frame is not None:
             self._last = frame
+            self.robot_T_camera = np.asarray(frame.cam_to_robot, np.float64)
         self.reads += 1
         return self._last.rgb, self._last.depth, self._last.intrinsics
 

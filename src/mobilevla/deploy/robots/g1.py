@@ -20,6 +20,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Union
 
+import numpy as np
+
 from ...types import Observation, TaskAction, VelocityLimits
 from ..preprocess import camera_mount
 from ._dds import StateSubscriber, init_dds
@@ -111,13 +113,16 @@ class G1Controller(Controller):
 
             self.camera = TwinCamera(self.twin_frames or default_frames_path("g1", self.domain_id))
         if getattr(self.camera, "robot_T_camera", None) is not None:  # the camera knows its own mount
-            self.robot_T_camera = self.camera.robot_T_camera
+            self.robot_T_camera = np.array(self.camera.robot_T_camera, np.float64)
         if self.start_on_connect:
             self._checked(self.loco, "SetFsmId", 200)  # Start: the locomotion controller
 
     def get_observation(self) -> Observation:
         assert self.camera is not None, "connect() first"
         rgb, depth, K = self.camera.read()
+        T = getattr(self.camera, "robot_T_camera", None)
+        if T is not None:  # a camera that reports its mount per frame (the twin: posture moves it); in place,
+            self.robot_T_camera[...] = T  # so the runtime's preprocessor uses the current one
         pose = self.state.pose() if self.state is not None else None
         return Observation(rgb=rgb[None], depth=None if depth is None else depth[None], intrinsics=K, pose=pose, timestamp=time.time())
 

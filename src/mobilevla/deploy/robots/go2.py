@@ -24,6 +24,8 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from ...types import Observation, TaskAction, VelocityLimits
 from ..preprocess import camera_mount
 from ._dds import StateSubscriber, init_dds
@@ -101,7 +103,7 @@ class Go2Controller(Controller):
 
             self.camera = TwinCamera(self.twin_frames or default_frames_path("go2", self.domain_id))
         if getattr(self.camera, "robot_T_camera", None) is not None:  # the camera knows its own mount
-            self.robot_T_camera = self.camera.robot_T_camera
+            self.robot_T_camera = np.array(self.camera.robot_T_camera, np.float64)
         if self.stand_on_connect:
             self._checked("StandUp")
             self._checked("BalanceStand")
@@ -110,6 +112,9 @@ class Go2Controller(Controller):
     def get_observation(self) -> Observation:
         assert self.camera is not None, "connect() first"
         rgb, depth, K = self.camera.read()
+        T = getattr(self.camera, "robot_T_camera", None)
+        if T is not None:  # a camera that reports its mount per frame (the twin: posture moves it); in place,
+            self.robot_T_camera[...] = T  # so the runtime's preprocessor uses the current one
         pose = self.state.pose() if self.state is not None else None
         return Observation(
             rgb=rgb[None], depth=None if depth is None else depth[None], intrinsics=K, pose=pose, timestamp=time.time()

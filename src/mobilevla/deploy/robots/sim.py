@@ -21,7 +21,6 @@ import threading
 import time
 from typing import Any
 
-import numpy as np
 
 from ...types import Observation, Pose2D, TaskAction
 from ..preprocess import camera_mount
@@ -79,12 +78,12 @@ class SimController(Controller):
             obs, info = self.env.reset(seed=self.seed, options={"episode": self.episode})
             self._accept(obs, info)
             self.start_pose = info["pose"]
-            T = obs.extras.get("cam_to_robot")
-            if T is not None:
-                self.robot_T_camera = np.asarray(T, np.float64)
 
     def _accept(self, obs: Observation, info: dict) -> None:
         self.last_info = info
+        T = obs.extras.get("cam_to_robot")
+        if T is not None and self.robot_T_camera is not None:
+            self.robot_T_camera[...] = T  # in place: the runtime's preprocessor holds this array (posture moves the camera)
         self._obs = Observation(rgb=obs.rgb, depth=obs.depth, points=None, intrinsics=obs.intrinsics, pose=obs.pose,
                                 timestamp=time.time(), extras={"sim_time_s": obs.timestamp})
 

@@ -20,6 +20,10 @@ import sys
 import time
 from pathlib import Path
 
+# On a shared CPU, spinning OpenMP workers cost 10-50x per small op; passive waiting is what a
+# robot-side deployment should use too. Set before torch loads; an explicit setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import numpy as np
 import torch
 
@@ -194,6 +198,7 @@ def main():
         "| batch | prompt tokens | ours: generate | HF generate | speed-up | ours: decision | HF decision (+2nd pass) | speed-up | decisions/s (ours) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    cpu0, wall0 = time.process_time(), time.perf_counter()
     for B in (1, 8):
         r, L = bench_latency(pol, B, a.tokens, a.reps)
         og, hg, od, hd = r["ours_generate"], r["hf_generate"], r["ours_decision"], r["hf_decision"]
@@ -202,6 +207,9 @@ def main():
             f"{od[0]:.1f} ({od[1]:.1f}) | {hd[0]:.1f} ({hd[1]:.1f}) | {hd[0] / od[0]:.1f}x | {1000 * B / od[0]:.1f} |"
         )
         print(lines[-1], flush=True)
+    share = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    lines.insert(1, f"CPU time this process got during the latency runs: {share:.2f} cores on average (of {a.threads} "
+                    "threads asked for; below 1 means other jobs held the cores, and every number above is slower by about that factor).")
     # one act() for the timing breakdown
     from mobilevla.types import Observation  # noqa: F401
 
@@ -220,12 +228,23 @@ def main():
     rows, weights, infer, notes, G = full_preset_memory()
     lines += ["### Full preset (navila-8b) memory, bf16, computed", "", "| item | GiB |", "|---|---|"]
     lines += [f"| {k} | {v / G:.2f} |" for k, v in rows]
+    sft = weights + rows[10][1] + rows[11][1]
+    sft_nockpt = weights + rows[10][1] + rows[12][1]
+    grpo = weights + rows[10][1] + rows[8][1] + rows[11][1]
+
+    def gpu(b):  # smallest common card with 2 GiB of slack
+        for gb, name in ((24, "24 GB (RTX 4090, L4)"), (48, "48 GB (A6000, L40S)"), (80, "80 GB (A100/H100)"), (96, "96 GB (H20)"), (141, "141 GB (H200)")):
+            if b / G + 2 <= gb * 1e9 / G:
+                return name
+        return "more than one GPU"
+
     lines += [
-        f"| **inference total** (weights + KV cache + prefill activations, one robot) | **{infer / G:.1f}** |",
-        f"| **LoRA SFT total** (weights + LoRA state + checkpointed activations, batch 4) | **{(weights + rows[10][1] + rows[11][1]) / G:.1f}** |",
+        f"| **inference total** (weights + KV cache + prefill activations, one robot) | **{infer / G:.1f}** -> {gpu(infer)} |",
+        f"| **LoRA SFT, batch 4 x 2048, gradient checkpointing** | **{sft / G:.1f}** -> {gpu(sft)} |",
+        f"| **LoRA SFT, same, no checkpointing** | **{sft_nockpt / G:.1f}** -> {gpu(sft_nockpt)} |",
+        f"| **GRPO** (policy + 8-sample KV cache + checkpointed update; the frozen reference shares the base via adapter toggling) | **{grpo / G:.1f}** -> {gpu(grpo)} |",
         "",
-        f"Method: {notes} Inference fits a 24 GB GPU (RTX 4090 / L4); LoRA SFT at batch 4 with gradient "
-        "checkpointing needs a 40-48 GB GPU (A6000, L40S, A100-40G) or batch 1-2 on 24 GB; without checkpointing, 80 GB or more.",
+        f"Method: {notes}",
     ]
     body = "\n".join(lines)
     print(body)

@@ -226,11 +226,7 @@ def test_sampling_is_seeded_and_logprobs_are_the_models(trained):
     p = pol.processor
     for b in range(4):
         n = int(g1.token_mask[b].sum())
-        ex = p.encode(_obs(), INSTR)
-        ids = torch.cat([ex["input_ids"], g1.sequences[b, :n]])
-        ex.update(input_ids=ids, labels=torch.cat([torch.full_like(ex["labels"], IGNORE), g1.sequences[b, :n]]),
-                  token_type=torch.cat([ex["token_type"], torch.zeros(n, dtype=torch.long)]),
-                  reasoning_mask=torch.zeros(len(ids), dtype=torch.bool))
+        ex = p.with_completion(p.encode(_obs(), INSTR), g1.sequences[b, :n], g1.reasoning_mask[b, :n])
         with torch.no_grad():
             tf = pol(p.collate([ex]), run_decoder=False)
         torch.testing.assert_close(tf["token_logprobs"][0, -n:], g1.token_logprobs[b, :n], atol=1e-4, rtol=1e-4)

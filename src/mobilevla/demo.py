@@ -42,11 +42,14 @@ class DemoPreset:
     # episodes (train split) and the tiny VLN suite's shape
     vln_train: dict[str, int] = field(default_factory=lambda: {"r2r": 4})
     quard_train_per_task: int = 0
-    min_rooms: int = 1
-    max_rooms: int = 2
-    min_geodesic_m: float = 3.5
-    max_geodesic_m: float = 6.0
-    vln_max_steps: int = 80  # 20 s at 4 Hz: a generous budget for 3.5-6 m
+    # 2-3 rooms, goals 5-9 m away: the goal is usually in another room, so that the 3 m success
+    # radius is not reached by chance (with 1-2 rooms and 3.5-6 m, forward-only scored SR 0.21 and
+    # random 0.17 on 24 val_unseen episodes; with these settings 0.12 and 0.00)
+    min_rooms: int = 2
+    max_rooms: int = 3
+    min_geodesic_m: float = 5.0
+    max_geodesic_m: float = 9.0
+    vln_max_steps: int = 100  # 25 s at 4 Hz; the expert needs 25-45 steps
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
@@ -66,11 +69,13 @@ class DemoPreset:
     folds: int = 1  # disjoint val_unseen episode sets, seeds 0..folds-1
     eval_episodes: int = 2  # per fold, R2R-style
     rxr_episodes: int = 0
-    quard_per_task: int = 0  # model + baselines
-    g1_per_task: int = 0  # baselines only unless g1_model
+    quard_per_task: int = 0  # QUARD episodes per task (baselines; the model too with quard_model)
+    quard_model: bool = False  # the demo trains on VLN only, so by default the model is not run on QUARD
+    g1_per_task: int = 0  # G1 trials per task (baselines; the model too with g1_model)
     g1_model: bool = False
     model_max_steps: int | None = 8  # cap the model's steps (smoke); None: the suite's budget
     interfaces: tuple[str, ...] = ("decoder", "parsing")
+    parsing_folds: int = 1  # the parsing interface is evaluated on the first folds only (time)
     workers: int = 1
     eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
     html_pages: int = 4
@@ -88,9 +93,9 @@ PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick",
-        vln_train={"r2r": 40, "rxr": 10},
+        vln_train={"r2r": 48},
         sft_long_steps=20,
-        sft_action_steps=160,
+        sft_action_steps=140,
         batch_size=8,
         grpo_steps=6,
         grpo_generations=4,
@@ -99,7 +104,9 @@ PRESETS: dict[str, DemoPreset] = {
         model_overrides=list(SMALL_MODEL),
         folds=3,
         eval_episodes=8,
-        rxr_episodes=6,
+        rxr_episodes=0,
+        quard_per_task=2,
+        g1_per_task=1,
         model_max_steps=None,
         eval_batch=32,
         html_pages=6,
@@ -309,6 +316,11 @@ def build_config(p: DemoPreset, v: Variant, stage_overrides: list[str] = ()):
     return load_config("tiny", overrides=ov), ov
 
 
+def _sft_only(overrides: list[str]) -> list[str]:
+    """The overrides that matter to the SFT stages (GRPO settings do not: shared SFT folders)."""
+    return [o for o in overrides if not o.startswith("grpo.")]
+
+
 class Pipeline:
     """The demo's stages for one preset and variant; stage folders are keyed by their inputs,
     so variants that share a prefix (data, SFT stage 1, ...) share its folders."""
@@ -364,7 +376,7 @@ class Pipeline:
 
         p = self.p
         cfg1, ov1 = build_config(p, self.v, [f"sft.max_steps={p.sft_long_steps}", f"sft.progress={str(self.progress).lower()}"])
-        k1 = key_of([str(dataset), ov1])
+        k1 = key_of([str(dataset), _sft_only(ov1)])
         d1 = self.shared / f"sft-long-{k1}"
 
         def s1(d: Path) -> dict[str, Any]:
@@ -373,7 +385,7 @@ class Pipeline:
 
         self.stages.run("SFT stage 1 (episode + nav, L_CoT)", d1, s1, ov1)
         cfg2, ov2 = build_config(p, self.v, [f"sft.max_steps={p.sft_action_steps}", f"sft.progress={str(self.progress).lower()}"])
-        k2 = key_of([k1, ov2])
+        k2 = key_of([k1, _sft_only(ov2)])
         d2 = self.shared / f"sft-action-{k2}"
 
         def s2(d: Path) -> dict[str, Any]:
@@ -422,7 +434,7 @@ class Pipeline:
                                    save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities,
                                    batch=p.eval_batch)
                 return {"metrics": m}
-            plan.append((f"model-{iface}", tag, fold, fn))
+            plan.append((f"model-{iface}", suite, fold, fn))
 
         def add_base(policy: str, tag: str, eps: list, fold: int):
             def fn(d: Path, eps=eps, policy=policy, fold=fold) -> dict[str, Any]:
@@ -436,7 +448,8 @@ class Pipeline:
         for fold in range(p.folds):
             eps = tiny_vln_episodes("r2r", "val_unseen", p.eval_episodes, p, offset=fold * p.eval_episodes)
             for iface in interfaces:
-                add_model(iface, "r2r", eps, fold, iface, p.model_max_steps)
+                if iface == "decoder" or fold < p.parsing_folds:
+                    add_model(iface, "r2r", eps, fold, iface, p.model_max_steps)
             if baselines:
                 for b in ("random", "forward", "oracle"):
                     add_base(b, "r2r", eps, fold)
@@ -451,7 +464,8 @@ class Pipeline:
             from .tasks.suites import build_episodes
 
             eps = build_episodes("quard", "val_unseen", p.quard_per_task)
-            add_model("decoder", "quard", eps, 0, "decoder", p.model_max_steps)
+            if p.quard_model:
+                add_model("decoder", "quard", eps, 0, "decoder", p.model_max_steps)
             if baselines:
                 for b in ("random", "forward", "oracle"):
                     add_base(b, "quard", eps, 0)

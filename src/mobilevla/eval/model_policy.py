@@ -119,9 +119,15 @@ class CheckpointPolicy:
         threads: int = 0,
         modalities: Sequence[str] | None = None,
         model: Any = None,
+        _lane: bool = False,
     ):
         if model is None and not checkpoint:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
+        self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
+                          max_new_tokens=max_new_tokens, control_period_s=control_period_s, trace_dir=trace_dir,
+                          save_frames=save_frames, modalities=modalities)
+        self._lane = _lane
+        self.lanes: dict[str, "CheckpointPolicy"] = {}
         self.seed = int(seed)
         self.model = model if model is not None else load_checkpoint_policy(checkpoint, action_interface, threads)
         if model is not None:
@@ -156,6 +162,19 @@ class CheckpointPolicy:
         if self.trace_dir is not None:
             self.trace_dir.mkdir(parents=True, exist_ok=True)
             self._trace_path().write_text("", encoding="utf-8")
+        if not self._lane:  # per-episode state for the runner's batched play (act_batch)
+            lane = CheckpointPolicy(seed=self.seed, model=self.model, _lane=True, **self._opts)
+            lane.reset(episode)
+            self.lanes[self.episode_id] = lane
+
+    def act_batch(self, observations: Sequence[Any], infos: Sequence[dict[str, Any]]) -> list[PolicyOutput]:
+        """The runner's batched interface (``RunConfig.batch_envs > 1``): one generation call for
+        the episodes still running; each row's episode is ``info["episode_id"]``."""
+        lanes = [self.lanes[str(i.get("episode_id"))] for i in infos]
+        prep = [ln.prepare(o, i) for ln, o, i in zip(lanes, observations, infos)]
+        outs = self.model.act_batch([p[0] for p in prep], [p[1] for p in prep], [p[2] for p in prep],
+                                    sample=self.sample, **lanes[0].gen_kwargs())
+        return [ln.finish(out, o, i) for ln, out, o, i in zip(lanes, outs, observations, infos)]
 
     def prepare(self, observation: Any, info: dict[str, Any]) -> tuple[Any, str, Any]:
         """(observation with the RGB history, instruction, history) for ``MobileVLAPolicy.act_batch``."""
@@ -253,6 +272,11 @@ def _finite_action(a: TaskAction) -> TaskAction:
     return TaskAction(*(v if math.isfinite(v) else 0.0 for v in a.velocity), a.behavior)
 
 
+def _finite(v: Any) -> float:
+    v = float(v)
+    return v if math.isfinite(v) else 1e6  # unreachable -> a large finite distance (as the runner logs it)
+
+
 def _safe(s: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in s) or "episode"
 
@@ -280,8 +304,6 @@ def play_batch(envs: Sequence[Any], policies: Sequence["CheckpointPolicy"], epis
 
     from ..tasks.suites import score_episode
     from ..tasks.vln import sim_to_r2r
-    from .runner import _finite
-
     model = policies[0].model
     n = len(episodes)
     obs, infos, done = [None] * n, [[] for _ in range(n)], [False] * n
@@ -291,6 +313,7 @@ def play_batch(envs: Sequence[Any], policies: Sequence["CheckpointPolicy"], epis
     limits = [ep.max_steps if max_steps is None else max_steps for ep in episodes]
     for i, (env, pol, ep) in enumerate(zip(envs, policies, episodes)):
         o, info = env.reset(options={"episode": ep.spec})
+        _after_reset(env)
         pol.reset(ep)
         obs[i] = o
         infos[i].append(info)
@@ -325,6 +348,15 @@ def play_batch(envs: Sequence[Any], policies: Sequence["CheckpointPolicy"], epis
         rec.update(score_episode(ep, inf, envs[i]))
         recs.append(rec)
     return recs
+
+
+def _after_reset(env: Any) -> None:
+    """The suites' simulator work-arounds after a reset (as the runner applies them), if any."""
+    try:
+        from ..tasks.suites import after_reset
+    except ImportError:
+        return
+    after_reset(env)
 
 
 def _play_chunks(cfg_dict: dict[str, Any], todo: Sequence[Any], batch: int, emit) -> None:

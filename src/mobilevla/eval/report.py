@@ -479,9 +479,10 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     cmd = command or f"mobilevla demo --preset {preset.get('name')}" + (f" --out {out}" if str(out) != f"runs/demo-{preset.get('name')}" else "")
     md = [f"# MobileVLA-R1 2.0 demo report (`{preset.get('name')}` preset)", "",
           f"Command: `{cmd}`; finished {date}; checkpoint `{checkpoint}`.", "",
-          "Tiny scale: a 6M-parameter Llama trained from scratch on simulator expert data for minutes on a CPU, evaluated "
-          "closed-loop on *generated* val_unseen episodes (unseen scenes; 1-2 rooms, goals "
-          f"{preset.get('min_geodesic_m')}-{preset.get('max_geodesic_m')} m geodesic, {preset.get('vln_max_steps')} steps). "
+          f"Tiny scale: a {_params(checkpoint)} Llama trained from scratch on simulator expert data for minutes on a CPU, evaluated "
+          f"closed-loop on *generated* val_unseen episodes (unseen scenes; {preset.get('min_rooms')}-{preset.get('max_rooms')} rooms, goals "
+          f"{preset.get('min_geodesic_m')}-{preset.get('max_geodesic_m')} m geodesic, {preset.get('vln_max_steps')} steps; "
+          "success = STOP within 3 m, unchanged). "
           "The paper's rows are its 8B model on the real benchmarks: they are the layout's reference, not comparable numbers. "
           "SR/OS/SPL/nDTW in percent; `mean ± std` over the evaluation folds (disjoint episode sets, seeds 0..k-1); `n/r`: not run.", "",
           "## VLN-CE (tab. vlnce layout)", "", tables["vln"], ""]
@@ -492,8 +493,12 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
                        ("g1_failures", "G1 evaluation scale and failures (tab. g1_protocol layout)")):
         if key in tables:
             md += [f"## {title}", "", tables[key], ""]
+            suite = "g1" if key.startswith("g1") else key
+            if key != "g1_failures" and not any(split_run_name(n)[0].startswith("model") and split_run_name(n)[1] == suite for n in runs):
+                md += ["Ours: n/r (not run on this suite: the demo's policy is trained on VLN episodes only).", ""]
     md += ["## Decision latency and failures (tab. real_protocol layout)", "",
-           f"Per-step decision time in the simulator on this machine (the paper: {PAPER_DEPLOY_MS}). "
+           f"Per-step decision time in the simulator on this machine (the paper: {PAPER_DEPLOY_MS}); the model's episodes are "
+           "decided in lockstep by one batched call per step, whose time each of them logs. "
            "Failures: No-stop = step budget used up without STOP; Stop-far = STOP 3 m or more from the goal.", "",
            tables["deployment"], ""]
     if data_stats:
@@ -524,6 +529,15 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     if verdict.get("measured"):
         tables_md += "\n\n" + _claim_text(verdict)
     return {"tables": tables, "tables_md": tables_md, "metrics": metrics}
+
+
+def _params(checkpoint: str) -> str:
+    try:
+        meta = json.loads((Path(checkpoint) / "metadata.json").read_text(encoding="utf-8"))
+        n = meta["param_counts"]["total"]
+        return f"{n / 1e6:.1f}M-parameter"
+    except (OSError, KeyError, ValueError, TypeError):
+        return "small"
 
 
 def _json_default(o: Any) -> Any:

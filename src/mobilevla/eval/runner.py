@@ -151,6 +151,8 @@ def _finite_geodesic(env: Any, info: dict[str, Any]) -> float:
     v = float(info["geodesic_distance_m"])
     if math.isfinite(v):
         return v
+    if not hasattr(env, "navgrid"):  # the Habitat backend: no grid to fall back on
+        return float(info.get("euclidean_distance_m", 1e6))
     import numpy as np
 
     grid = env.navgrid

@@ -47,10 +47,13 @@ class FastLlama:
         pos = torch.arange(max_len, device=device)[None]
         dummy = torch.zeros(1, 1, self.hd, dtype=dtype, device=device)
         cos, sin = m.rotary_emb(dummy, pos)  # (1, max_len, hd)
-        self.cos, self.sin = cos[0].to(dtype), sin[0].to(dtype)  # (max_len, hd)
+        half = self.hd // 2
+        sign = torch.cat([-torch.ones(half), torch.ones(self.hd - half)]).to(device=device, dtype=dtype)
+        self.cos, self.sin = cos[0].to(dtype), sin[0].to(dtype) * sign  # (max_len, hd); sin carries rotate_half's sign
+        self.perm = torch.cat([torch.arange(half, self.hd), torch.arange(0, half)]).to(device)
         self.len = 0
         self.all_ok = True
-        self.w = _fused_weights(base)
+        self.w = _fused_weights(base, self.nh * self.hd, self.scale)
         self.key_ok = torch.zeros(batch, max_len, dtype=torch.bool, device=device)  # valid cache slots
 
     @staticmethod
@@ -60,10 +63,9 @@ class FastLlama:
         xf = x.float()
         return w * (xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + eps)).to(x.dtype)
 
-    @staticmethod
-    def _rot(x, cos, sin):  # x (B, h, T, hd); cos (B, 1, T, hd)
-        x1, x2 = x.chunk(2, -1)
-        return x * cos + torch.cat((-x2, x1), -1) * sin
+    def _rot(self, x, cos, sin):  # x (B, h, T, hd); cos (B, 1, T, hd)
+        # x * cos + rotate_half(x) * sin, with rotate_half(x) = x[..., perm] * sign
+        return torch.addcmul(x * cos, x.index_select(-1, self.perm), sin)
 
     def _attend(self, q, k, v, mask):
         """Plain masked attention with grouped KV heads (faster than CPU SDPA on strided
@@ -71,7 +73,8 @@ class FastLlama:
         B, nh, T, hd = q.shape
         g = nh // self.nkv
         qg = q.view(B, self.nkv, g * T, hd)
-        att = torch.matmul(qg, k.transpose(-1, -2)) * self.scale  # (B, nkv, g*T, e)
+        att = torch.matmul(qg, k.transpose(-1, -2))  # (B, nkv, g*T, e); q is pre-scaled
+
         if mask is not None:
             att = att.view(B, self.nkv, g, T, -1).masked_fill(~mask[:, :, None], float("-inf")).view(B, self.nkv, g * T, -1)
         att = att.softmax(-1)
@@ -104,10 +107,10 @@ class FastLlama:
             v = qkv[..., nq + nk :].view(B, T, self.nkv, self.hd).transpose(1, 2)
             self.k[i, :, :, s:e], self.v[i, :, :, s:e] = k, v
             o = self._attend(q, self.k[i, :, :, :e], self.v[i, :, :, :e], mask)  # (B, nh, T, hd)
-            x = x + F.linear(o.transpose(1, 2).reshape(B, T, -1), w_o)
+            x = torch.addmm(x.view(B * T, -1), o.transpose(1, 2).reshape(B * T, -1), w_o.t()).view(B, T, -1)
             h = self._rms(x, n2, self.eps)
             gate, up = F.linear(h, w_gu).chunk(2, -1)
-            x = x + F.linear(F.silu(gate) * up, w_down)
+            x = torch.addmm(x.view(B * T, -1), (F.silu(gate) * up).view(B * T, -1), w_down.t()).view(B, T, -1)
         self.len = e
         return self._rms(x, self.norm.weight, self.eps)
 
@@ -120,9 +123,10 @@ class FastLlama:
         return self._run(x, pos[:, None], torch.ones(ids.shape[0], 1, dtype=torch.bool, device=ids.device))
 
 
-def _fused_weights(base) -> list[tuple[torch.Tensor, ...]]:
-    """Per layer (W_qkv, W_o, W_gate_up, W_down, norm1, norm2), cached on the module and rebuilt
-    whenever any weight changed in place (``Tensor._version``) or was replaced."""
+def _fused_weights(base, nq: int, scale: float) -> list[tuple[torch.Tensor, ...]]:
+    """Per layer (W_qkv with the q rows pre-scaled by 1/sqrt(head_dim), W_o, W_gate_up, W_down,
+    norm1, norm2), cached on the module and rebuilt whenever any weight changed in place
+    (``Tensor._version``) or was replaced."""
     layers = base.model.layers
     params = [p for lyr in layers for p in lyr.parameters()]
     key = tuple((p.data_ptr(), p._version) for p in params)
@@ -134,7 +138,7 @@ def _fused_weights(base) -> list[tuple[torch.Tensor, ...]]:
         for lyr in layers:
             a, m = lyr.self_attn, lyr.mlp
             w.append((
-                torch.cat([a.q_proj.weight, a.k_proj.weight, a.v_proj.weight], 0),
+                torch.cat([a.q_proj.weight * scale, a.k_proj.weight, a.v_proj.weight], 0),
                 a.o_proj.weight,
                 torch.cat([m.gate_proj.weight, m.up_proj.weight], 0),
                 m.down_proj.weight,

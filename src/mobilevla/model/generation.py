@@ -151,18 +151,28 @@ def generate(
     rows: list[list[int]] = [[] for _ in range(B)]
     next_pos = pos[:, -1] + 1  # (B,)
     T = 0
+    any_done = False
     for t in range(max_new_tokens):
         nxt = _sample(logits, temp, top_p, generator)  # (B,)
-        nxt = torch.where(done, torch.full_like(nxt, pad_id), nxt)
-        lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)
-        ids[:, t], lps[:, t], valid[:, t] = nxt, torch.where(done, 0.0, lp), ~done
+        lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)  # (B,)
+        if any_done:  # finished rows emit pad (few kernels saved while none has finished)
+            nxt = torch.where(done, pad_id, nxt)
+            lp = torch.where(done, 0.0, lp)
+            valid[:, t] = ~done
+        else:
+            valid[:, t] = True
+        ids[:, t], lps[:, t] = nxt, lp
         T = t + 1
         if stop.single is None:
             for b in range(B):
                 if not done[b]:
                     rows[b].append(int(nxt[b]))
-        done = done | (stop.hit(rows, nxt) & ~done)
-        if bool(done.all()) or t == max_new_tokens - 1:
+        hit = stop.hit(rows, nxt)
+        if any_done:
+            hit &= ~done
+        done |= hit
+        any_done = bool(done.any())
+        if (any_done and bool(done.all())) or t == max_new_tokens - 1:
             break
         if fast is not None:
             h = fast.step(nxt, next_pos)  # (B, 1, d)

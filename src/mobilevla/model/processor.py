@@ -197,6 +197,21 @@ class MobileVLAProcessor:
                 mask[i] = e > s and s >= lo and e <= hi
         return ids, mask
 
+    def with_completion(self, example: dict[str, Any], completion: torch.Tensor | Sequence[int], reasoning_mask: torch.Tensor | Sequence[bool] | None = None) -> dict[str, Any]:
+        """A prompt-only example + generated token ids -> a teacher-forced example whose labels
+        are the completion (GRPO: log-probs of sampled outputs under the policy / reference).
+        ``reasoning_mask`` (per completion token) defaults to none."""
+        comp = torch.as_tensor(list(completion) if not torch.is_tensor(completion) else completion, dtype=torch.long).cpu()
+        n = len(comp)
+        rea = torch.zeros(n, dtype=torch.bool) if reasoning_mask is None else torch.as_tensor(reasoning_mask, dtype=torch.bool).cpu()[:n]
+        P = int(example.get("prompt_len", len(example["input_ids"])))
+        ex = dict(example)
+        ex["input_ids"] = torch.cat([example["input_ids"][:P], comp])
+        ex["labels"] = torch.cat([torch.full((P,), IGNORE, dtype=torch.long), comp])
+        ex["token_type"] = torch.cat([example["token_type"][:P], torch.zeros(n, dtype=torch.long)])
+        ex["reasoning_mask"] = torch.cat([torch.zeros(P, dtype=torch.bool), rea])
+        return ex
+
     # ------------------------------------------------------------------ batching
     def collate(self, examples: Sequence[dict[str, Any]], padding_side: str = "right") -> dict[str, torch.Tensor]:
         """Pad to the longest example. ``right`` for training, ``left`` for generation."""

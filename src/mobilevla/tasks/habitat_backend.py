@@ -6,7 +6,10 @@ clear failure when Habitat is missing.
 
 ``HabitatVLNEnv`` mirrors the parts of ``MobileVLAEnv`` the evaluation runner uses:
 ``reset(options={"episode": VLNEpisode}) -> (obs, info)`` and ``step(TaskAction | int)``, with
-``info`` keys ``position`` (sim frame, z up), ``geodesic_distance_m`` and ``stopped``. A
+``info`` keys ``position`` (sim frame, z up), ``geodesic_distance_m``, ``stopped`` and ``step``.
+The runner uses it for VLN-CE episodes whose scene is not a ``mobilevla/...`` scene (the MP3D
+folder comes from ``MOBILEVLA_HABITAT_SCENES``); ``random`` and ``forward`` run there, the
+oracle needs the MuJoCo scenes' navigation grid. A
 ``TaskAction`` is mapped to VLN-CE's discrete actions (STOP / MOVE_FORWARD 0.25 m / TURN 15 deg)
 by ``to_discrete``.
 """
@@ -91,7 +94,9 @@ class HabitatVLNEnv:
     def _info(self) -> dict[str, Any]:
         st = self.sim.get_agent(0).get_state()
         p = [float(v) for v in st.position]
-        return {"position": r2r_to_sim(p), "geodesic_distance_m": self._geodesic(p), "stopped": self.stopped}
+        return {"episode_id": self.episode_id, "step": self.t, "position": r2r_to_sim(p),
+                "geodesic_distance_m": self._geodesic(p), "euclidean_distance_m": math.dist(p, self.goal_r2r),
+                "stopped": self.stopped}
 
     def reset(self, options: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
         ep: VLNEpisode = options["episode"]
@@ -101,7 +106,7 @@ class HabitatVLNEnv:
         st.position = sim_to_r2r(ep.start_xyz)
         st.rotation = yaw_to_r2r_rotation(ep.start_yaw)
         self.sim.get_agent(0).set_state(st)
-        self.stopped, self.t = False, 0
+        self.stopped, self.t, self.episode_id = False, 0, ep.episode_id
         return self.sim.get_sensor_observations(), self._info()
 
     def step(self, action: TaskAction | int):

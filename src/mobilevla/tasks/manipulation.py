@@ -50,6 +50,7 @@ SCENE_OPTS = {
 }
 REACH_MARGIN_M = 0.10  # the live arm must end within the grasp radius: keep away from full stretch
 LIFT_CHECK_M = 0.17  # the lift skill raises the object 15 cm: that must be reachable too
+MIN_CARRY_M = 1.0  # the place stand point is at least this far from the pick one (a real transport)
 PLACE_CLEARANCE_M = 0.11  # one lift raises 0.15 m: a higher destination needs a second lift
 LIFT_M = 0.15
 STAND_DIST = (0.42, 0.47, 0.52, 0.57)
@@ -234,7 +235,7 @@ def _try_episode(scenario: str, task: str, split: str, seed: int, index: int, sa
         plan += [
             {"kind": "goto", "xy": tuple(place_site), "tol": 0.5},
             {"kind": "goto", "xy": place_xy, "tol": 0.03, "precise": True, "final_yaw": place_yaw,
-             "extra": {"carry_offset": "hand"}},
+             "extra": {"carry_offset": "hand", "align_from": tuple(place_site)}},
             {"kind": "wait", "tol": 2},
             {"kind": "skill", "name": "place"},
         ]
@@ -257,7 +258,7 @@ def _choose_place(scene, grid, comp, task, o, sup, site):
         if ps is None or not comp[grid.cell(ps[0])]:
             continue
         same = room is not None and scene.room_at(*ps[0]) is room
-        if task == "long_horizon" and same:
+        if (task == "long_horizon" and same) or math.dist(ps[0], site) < MIN_CARRY_M:
             continue
         options.append((grid.geodesic_distance(site, ps[0]), p, pp, ps))
     if not options:

@@ -10,6 +10,7 @@ the upper bound the benchmark tables compare against; it reads no observation pi
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +19,7 @@ from ..types import TaskAction
 
 LOOKAHEAD_M = 0.6
 TURN_SLIDE_MPS = 0.3
+STALL_STEPS = 8  # steps without moving (1 cm / 1 degree) before a goto near its goal gives up
 
 
 def _wrap(a: float) -> float:
@@ -49,7 +51,7 @@ class TaskOracle:
         self.env = env
 
     def reset(self, episode: Any) -> None:
-        self.stages = [Stage(**s) if isinstance(s, dict) else s for s in episode.oracle_plan()]
+        self.stages = [Stage(**copy.deepcopy(s)) for s in episode.oracle_plan()]
         self.k = 0
 
     # ------------------------------------------------------------------ control
@@ -79,28 +81,44 @@ class TaskOracle:
         env = self.env
         tx, ty = st.xy
         off = st.extra.get("carry_offset")
+        final_yaw = st.final_yaw
         if off == "hand":  # the held object's offset from the base, measured now (robot frame)
             off = self._hand_offset(pose)
+            origin = st.extra.get("align_from")
+            if off is not None and origin is not None:
+                # stand on the line from ``origin`` (a free stand point) to xy, turned so that the
+                # held object is over xy: the base stays next to the free point
+                phi = math.atan2(ty - origin[1], tx - origin[0])
+                final_yaw = _wrap(phi - math.atan2(off[1], off[0]))
+                c, s = math.cos(final_yaw), math.sin(final_yaw)
+                tx, ty = tx - (c * off[0] - s * off[1]), ty - (s * off[0] + c * off[1])
+                off = None
         if off is not None:  # put a point carried at `off` (robot frame) over xy
             c, s = math.cos(pose.yaw), math.sin(pose.yaw)
             tx, ty = tx - (c * off[0] - s * off[1]), ty - (s * off[0] + c * off[1])
         d = math.hypot(tx - pose.x, ty - pose.y)
+        last = st.extra.get("_last")
+        moved = last is None or math.hypot(pose.x - last[0], pose.y - last[1]) > 0.01 or abs(_wrap(pose.yaw - last[2])) > 0.02
+        st.extra["_stall"] = 0 if moved else st.extra.get("_stall", 0) + 1
+        st.extra["_last"] = (pose.x, pose.y, pose.yaw)
+        if st.extra["_stall"] > STALL_STEPS and d < 1.0:
+            return None  # blocked (not moving) next to the goal: go on with the next stage
         crawling = self._in_crawl_zone(st, pose)
         carrying = env.body.held is not None and "transport" in env.robot.skills
         behavior = "crawl" if crawling else ("transport" if carrying else "locomotion")
         lim = self._limits(crawling)
         T = env.config.control_period_s
         if d <= st.tol:
-            if st.final_yaw is not None:
-                e = _wrap(st.final_yaw - pose.yaw)
+            if final_yaw is not None:
+                e = _wrap(final_yaw - pose.yaw)
                 if abs(e) > math.radians(3):
                     w = max(lim.omega[0], min(lim.omega[1], 0.8 * e / env.config.control_period_s))
                     return TaskAction(0.0, 0.0, w, behavior)
             return None
         T = env.config.control_period_s
         if st.precise and d < 0.6:
-            if st.final_yaw is not None:
-                e = _wrap(st.final_yaw - pose.yaw)
+            if final_yaw is not None:
+                e = _wrap(final_yaw - pose.yaw)
                 if abs(e) > math.radians(3):  # turn first: the carried offset depends on the heading
                     w = max(lim.omega[0], min(lim.omega[1], 0.8 * e / T))
                     return TaskAction(0.0, 0.0, w, behavior)

@@ -23,6 +23,8 @@ from .vln import VLNEpisode, find_split_files, load_vlnce_episodes, load_vlnce_g
 SUITES = ("r2r", "rxr", "quard", "g1")
 DEFAULT_EPISODES = {"r2r": 20, "rxr": 20, "quard": 25, "g1": 10}
 VLN_MAX_STEPS = 500
+HABITAT = "habitat"  # the pseudo-robot of episodes run by the Habitat backend
+SUCCESS_DISTANCE_M = 3.0  # VLN-CE's success distance (mobilevla.eval.metrics.SUCCESS_DISTANCE_M)
 
 
 @dataclass
@@ -53,7 +55,16 @@ class EvalEpisode:
 
 
 def make_env(robot: str, image_size: int = 64, render: bool = False):
-    """A ``MobileVLAEnv`` for ``robot`` (no rendering by default: the baselines read no pixels)."""
+    """A ``MobileVLAEnv`` for ``robot`` (no rendering by default: the baselines read no pixels).
+
+    ``robot == "habitat"``: the Habitat backend for real MP3D episodes (scenes folder from the
+    ``MOBILEVLA_HABITAT_SCENES`` environment variable)."""
+    if robot == HABITAT:
+        import os
+
+        from .habitat_backend import HabitatVLNEnv
+
+        return HabitatVLNEnv(os.environ.get("MOBILEVLA_HABITAT_SCENES", "data/scene_datasets"))
     from ..sim.config import SimConfig
     from ..sim.env import MobileVLAEnv
 
@@ -164,6 +175,16 @@ def _vln_episodes(suite: str, split: str, n: int, data: str | None) -> list[Eval
         gt = load_vlnce_gt(gt_file) if gt_file is not None else {}
     out = []
     for e in eps:
+        if e.scene_seed is None:  # a real MP3D episode: only the Habitat backend can run it
+            from .habitat_backend import HABITAT_MISSING, habitat_available
+
+            if not habitat_available():
+                raise ValueError(f"episode {e.episode_id}: scene {e.scene_id!r} is not a mobilevla scene; {HABITAT_MISSING}")
+            ref = gt.get(e.episode_id, {}).get("locations") if gt else None
+            out.append(EvalEpisode(e.episode_id, suite, split, e, VLN_MAX_STEPS, HABITAT, ("stop",),
+                                   reference=ref or [sim_to_r2r(p) for p in e.reference_path],
+                                   meta={"geodesic_distance": e.geodesic_distance}))
+            continue
         spec = vln_to_spec(e, split)
         ref = gt.get(e.episode_id, {}).get("locations") if gt else None
         if ref is None:
@@ -184,7 +205,7 @@ def score_episode(ep: EvalEpisode, infos: Sequence[dict[str, Any]], env: Any) ->
     G1: ``scenario``, ``task``, ``nav_success``, ``manip_success``, ``success``, ``failure``)."""
     if ep.suite in ("r2r", "rxr"):
         last = infos[-1]
-        return {"success": bool(last["stopped"] and last["geodesic_distance_m"] < 3.0)}
+        return {"success": bool(last["stopped"] and last["geodesic_distance_m"] < SUCCESS_DISTANCE_M)}
     if ep.suite == "quard":
         from .quard import quard_goal
 

@@ -55,7 +55,11 @@ class SFTResult:
 def make_accelerator(bf16: bool):
     """Accelerate: GPUs under ``accelerate launch``, else one CPU process. bf16 autocast when asked."""
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
 
+    # Accelerate keeps one global state per process; a second run in the same process (SFT in
+    # fp32, then GRPO in bf16) must reset it. The distributed (partial) state is kept.
+    AcceleratorState._reset_state(reset_partial_state=False)
     return Accelerator(mixed_precision="bf16" if bf16 else "no", cpu=not torch.cuda.is_available())
 
 

@@ -1,0 +1,73 @@
+"""The ablation harness: every paper ablation has a configuration; helpers on hand-made data."""
+
+from __future__ import annotations
+
+import json
+
+from mobilevla.eval.ablations import ABLATIONS, measured_columns, main
+
+PAPER_TABLES = {"tab:decoder_ablation", "tab:component_ablation", "tab:cot_necessity", "tab:ablation_rewards", "tab:decoder_design",
+                "tab:wm_sweep", "tab:teacher_ablation", "tab:optimization_objective + tab:grpo_vs_ppo", "tab:modal_increment"}
+
+
+def test_every_paper_ablation_has_a_configuration():
+    assert {a.table for a in ABLATIONS.values()} == PAPER_TABLES
+    for a in ABLATIONS.values():
+        assert a.rows, a.name
+        for r in a.rows:
+            assert set(r.paper) == set(a.cols), (a.name, r.settings)  # the paper's numbers beside ours
+            assert set(r.settings) == set(a.head)
+            assert r.interface in ("decoder", "parsing")
+            assert r.runnable or r.note
+
+
+def test_row_counts_match_the_paper():
+    n = {a.name: len(a.rows) for a in ABLATIONS.values()}
+    assert n == {"decoder_conditioning": 4, "decoder_grpo": 4, "granularity": 5, "rewards": 8, "decoder_arch": 4,
+                 "lambda_mov": 5, "rationale_source": 4, "objective": 4, "modalities": 3}
+
+
+def test_variants_are_valid_configs():
+    from mobilevla.demo import PRESETS, build_config
+    from mobilevla.eval.ablations import _row_variant
+
+    for a in ABLATIONS.values():
+        for k, r in enumerate(a.rows):
+            v = _row_variant(a, k, r)
+            cfg, _ = build_config(PRESETS["smoke"], v)  # strict overrides: a typo raises
+            assert cfg.grpo.objective in ("grpo", "ppo", "reward_sft")
+
+
+def test_measured_columns_from_runs():
+    runs = {"model-parsing-r2r-f0": {"SR": 0.25, "SPL": 0.2}, "model-parsing-r2r-f1": {"SR": 0.5, "SPL": 0.4},
+            "model-decoder-r2r-f0": {"SR": 1.0, "SPL": 1.0}}
+    m = measured_columns(runs, "parsing", {"mean": {"adv_contrib_mov": 0.3, "adv_contrib_beh": 0.5, "adv_contrib_fmt": 0.2}})
+    assert m["R2R SR"] == [0.25, 0.5] and m["R2R SPL"] == [0.2, 0.4] and "RxR SR" not in m
+    assert m["Adv R_mov %"] == [0.3]
+
+
+def test_cli_lists_and_rejects_unknown(capsys):
+    assert main(["--list"]) == 0
+    assert "lambda_mov" in capsys.readouterr().out
+    assert main(["lamda_mov"]) == 2
+    assert "did you mean 'lambda_mov'" in capsys.readouterr().err
+
+
+def test_rewrite_rationale_keeps_actions(tmp_path):
+    from mobilevla.demo import NO_COT, rewrite_rationale
+
+    recs = [
+        {"id": "a", "split": "train", "granularity": "step", "instruction": "go", "output": "<think>see sofa</think><answer>{\"velocity\":[0.2,0.0,0.0],\"behavior\":\"locomotion\"}</answer>",
+         "observation": {"rgb": {"paths": ["x.png"]}, "depth": {"paths": ["d.npy"]}}, "action": {"velocity": [0.2, 0.0, 0.0], "behavior": "locomotion"}},
+        {"id": "b", "split": "train", "granularity": "nav", "instruction": "go", "output": "<think>turn</think><answer>turn left 15 degrees</answer>",
+         "observation": {"rgb": {"paths": ["x.png"]}}},
+    ]
+    src = tmp_path / "in.jsonl"
+    src.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    info = rewrite_rationale(src, tmp_path / "out.jsonl", ("nav",), modalities=("rgb",))
+    assert info == {"records": 2, "rationale_replaced": 1}
+    out = [json.loads(line) for line in (tmp_path / "out.jsonl").read_text().splitlines()]
+    assert out[0]["output"].startswith(f"<think>{NO_COT}</think><answer>") and out[0]["action"] == recs[0]["action"]
+    assert out[0]["output"].endswith(recs[0]["output"].split("</think>")[1])
+    assert out[1]["output"] == recs[1]["output"]
+    assert set(out[0]["observation"]) == {"rgb"}

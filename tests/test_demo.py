@@ -1,0 +1,63 @@
+"""`mobilevla demo --preset smoke` end to end (slow: about 1-2 minutes on 2 shared cores)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+
+def test_demo_parser_is_light():
+    import argparse
+
+    from mobilevla import demo
+
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers()
+    demo.add_parser(sub, "demo")
+    args = p.parse_args(["demo"])
+    assert args.preset == "quick" and args.out is None  # no flags = the README's main command
+    r = subprocess.run([sys.executable, "-c", "import sys, mobilevla.demo; print('torch' in sys.modules, 'mujoco' in sys.modules)"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "False False"  # heavy imports only inside the handler
+
+
+@pytest.mark.slow
+def test_smoke_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "mobilevla.cli", "demo", "--preset", "smoke", "--out", str(out), "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    took = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert took < 300, f"smoke demo took {took:.0f} s"
+    # progress for each stage, the final tables printed
+    for stage in ("episodes", "data engine", "SFT stage 1", "SFT stage 2", "GRPO", "closed-loop evaluation", "report"):
+        assert stage in r.stderr
+    assert "| Method | R2R NE↓" in r.stdout
+    md = (out / "report.md").read_text()
+    assert "## VLN-CE (tab. vlnce layout)" in md and "Ours, tiny (learned decoder)" in md and "Forward-only" in md
+    assert "## Decision latency and failures (tab. real_protocol layout)" in md
+    m = json.loads((out / "metrics.json").read_text())
+    assert {"preset", "runs", "summary", "claim", "tables", "timings", "data_stats", "training", "figures", "pages"} <= set(m)
+    assert {"model-decoder-r2r-f0", "model-parsing-r2r-f0", "random-r2r-f0", "forward-r2r-f0", "oracle-r2r-f0"} <= set(m["runs"])
+    for run in m["runs"].values():
+        assert {"NE", "OS", "SR", "SPL", "nDTW", "SDTW", "PL", "episodes"} <= set(run)
+    assert m["runs"]["oracle-r2r-f0"]["SR"] == 1.0
+    assert m["figures"] and all((out / f).exists() for f in m["figures"])
+    assert m["pages"] and all((out / p).exists() for p in m["pages"])
+    assert (out / "config.yaml").exists() and (out / "demo_config.json").exists()
+    # per-episode logs carry the reasoning of every step, the actions and the timings
+    line = json.loads((out / "eval" / "model-decoder-r2r-f0" / "episodes.jsonl").read_text().splitlines()[0])
+    assert len(line["reasoning"]) == len(line["actions"]) == len(line["step_ms"]) == line["steps"]
+    # resumable: a second run skips every stage
+    t1 = time.perf_counter()
+    r2 = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert r2.stderr.count("skipped") >= 5
+    assert time.perf_counter() - t1 < took

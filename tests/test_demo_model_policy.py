@@ -1,0 +1,98 @@
+"""The checkpoint policy adapter of the evaluation runner (a tiny random-init checkpoint)."""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mobilevla.eval.model_policy import CheckpointPolicy, episode_instruction, history_entry, nav_text, read_traces
+from mobilevla.types import Observation, Pose2D, PolicyOutput, TaskAction
+
+
+def test_nav_text():
+    assert nav_text(TaskAction.stop()) == "stop"
+    assert nav_text(TaskAction(0.9, 0.0, 0.1, "locomotion")) == "move forward 25 cm"
+    assert nav_text(TaskAction(0.0, 0.0, 1.6, "locomotion")) == "turn left 15 degrees"
+    assert nav_text(TaskAction(0.1, 0.0, -1.6, "locomotion")) == "turn right 15 degrees"
+    assert nav_text(TaskAction(0.0, 0.0, 0.0, "locomotion")) is None
+    assert nav_text(TaskAction(0.0, 0.0, 0.0, "crawl")) is None
+
+
+def test_history_entry_matches_the_data_engine():
+    from mobilevla.data.requests import _history
+    from mobilevla.trajectory import StepLabel
+
+    a = TaskAction(0.8912, 0.0, -0.2614, "locomotion")
+    step = StepLabel(step_index=3, pose=Pose2D(1.2345, -0.5, 0.7071), action=a, nav_action="move forward 25 cm")
+    traj = SimpleNamespace(steps=[step, step])
+    assert history_entry(3, [1.2345, -0.5, 0.7071], a, "move forward 25 cm") == _history(traj, 1, 4)[0]
+
+
+def test_episode_instruction():
+    assert episode_instruction(SimpleNamespace(instruction="Go.")) == "Go."
+    assert episode_instruction(SimpleNamespace(spec=SimpleNamespace(instruction="Walk."))) == "Walk."
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    from mobilevla.config import load_config
+    from mobilevla.demo import SMALL_MODEL
+    from mobilevla.model import MobileVLAPolicy
+
+    cfg = load_config("tiny", overrides=[*SMALL_MODEL, "model.max_new_tokens=8"])
+    pol = MobileVLAPolicy.build(cfg, corpus=["<think>go to the sofa</think><answer>move forward 25 cm</answer>"] * 20)
+    return pol.save_pretrained(tmp_path_factory.mktemp("ck") / "final")
+
+
+def _obs(k: int) -> Observation:
+    rgb = np.full((1, 32, 32, 3), k * 10, np.uint8)
+    return Observation(rgb=rgb, depth=np.ones((1, 32, 32), np.float32), points=np.zeros((64, 6), np.float32), pose=Pose2D(k, 0, 0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("iface", ["decoder", "parsing"])
+def test_checkpoint_policy_act_history_and_trace(tiny_ckpt, tmp_path, iface):
+    pol = CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt), action_interface=iface, trace_dir=str(tmp_path), save_frames=True,
+                           history_steps=2)
+    ep = SimpleNamespace(episode_id="r2r-1", instruction="Walk to the sofa.")
+    pol.reset(ep)
+    for k in range(3):
+        out = pol.act(_obs(k), {"pose": Pose2D(k, 0.0, 0.1), "episode_id": "r2r-1"})
+        assert isinstance(out, PolicyOutput) and out.action.is_finite()
+    assert len(pol.history) == 3 and pol.history[-1]["step"] == 2 and pol.history[0]["pose"] == [0.0, 0.0, 0.1]
+    assert len(pol.frames) == pol.model.cfg.model.rgb_frames
+    rows = read_traces(tmp_path)["r2r-1"]
+    assert [r["step"] for r in rows] == [0, 1, 2] and rows[0]["instruction"] == "Walk to the sofa."
+    assert (tmp_path / rows[0]["frame"]).exists() and "total" in rows[0]["timing_ms"]
+    if iface == "parsing":
+        assert rows[0]["behavior_probs"] == {}
+    # a restarted episode rewrites its trace
+    pol.reset(ep)
+    pol.act(_obs(0), {"pose": Pose2D(0, 0, 0), "episode_id": "r2r-1"})
+    assert len(read_traces(tmp_path)["r2r-1"]) == 1
+
+
+@pytest.mark.slow
+def test_act_batch_keeps_episodes_apart(tiny_ckpt):
+    pol = CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt))
+    for eid in ("a", "b"):
+        pol.reset(SimpleNamespace(episode_id=eid, instruction=f"go {eid}"))
+    outs = pol.act_batch([_obs(1), _obs(2)], [{"episode_id": "a", "pose": Pose2D(1, 0, 0)}, {"episode_id": "b", "pose": Pose2D(2, 0, 0)}])
+    assert len(outs) == 2
+    outs = pol.act_batch([_obs(3)], [{"episode_id": "b", "pose": Pose2D(3, 0, 0)}])
+    assert len(pol.lanes["a"].history) == 1 and len(pol.lanes["b"].history) == 2
+    assert pol.lanes["b"].history[-1]["pose"] == [3.0, 0.0, 0.0]
+
+
+def test_registered_and_bad_options(tiny_ckpt):
+    from mobilevla.eval.baselines import POLICIES
+
+    assert POLICIES["checkpoint"] is CheckpointPolicy
+    with pytest.raises(ValueError):
+        CheckpointPolicy(seed=0)
+    with pytest.raises(ValueError, match="action_interface"):
+        CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt) + "-x", action_interface="bogus")

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -104,7 +103,7 @@ def bench_grpo(toy, init, reps: int) -> dict:
 
 
 STAGE_SNIPPET = r"""
-import sys, json, resource, torch
+import sys, json, torch
 sys.path.insert(0, {bench!r})
 from bench_train import _cfg
 from pathlib import Path
@@ -117,7 +116,8 @@ if stage in ("sft-long", "sft-action"):
 else:
     from mobilevla.train.grpo import train_grpo
     train_grpo(_cfg(["grpo.steps=1", "grpo.save_every=0", f"grpo.objective={{stage}}"]), [toy["step"]], out, init=init, write_final=False)
-print(json.dumps({{"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+hwm = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM"))  # kB, reset at exec
+print(json.dumps({{"maxrss_mb": hwm / 1024}}))
 """
 
 

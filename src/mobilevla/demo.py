@@ -94,10 +94,10 @@ PRESETS: dict[str, DemoPreset] = {
     "quick": DemoPreset(
         name="quick",
         vln_train={"r2r": 48},
-        sft_long_steps=20,
-        sft_action_steps=140,
+        sft_long_steps=60,
+        sft_action_steps=1200,
         batch_size=8,
-        grpo_steps=6,
+        grpo_steps=20,
         grpo_generations=4,
         grpo_inputs=2,
         max_new_tokens=160,

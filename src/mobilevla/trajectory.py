@@ -41,7 +41,7 @@ class StepLabel:
     step_index: int
     pose: Pose2D  # pose when the observation was taken (before the action)
     action: TaskAction  # the task-level command the expert executed at this step
-    nav_action: str | None = None  # strict nav grammar, e.g. "turn left 15 degrees"
+    nav_action: str | None = None  # strict nav grammar, e.g. "turn left 15 degrees"; sim expert: the motion executed in this step (sim.expert.executed_nav_command)
     objects_in_view: list[ObjectInView] = field(default_factory=list)
     progress: float = 0.0  # fraction of the reference path covered, 0..1
     distance_to_goal_m: float = 0.0  # geodesic

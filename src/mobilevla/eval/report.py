@@ -223,7 +223,7 @@ def _fail_text(f: Mapping[str, int]) -> str:
     return " / ".join(parts) if parts else "–"
 
 
-VLN_FAILURES = {"no_stop": "No-stop", "stop_far": "Stop-far", "collision": "Collision"}
+VLN_FAILURES = {"no_stop": "No-stop", "stop_far": "Stop-far", "not_reached": "Not-reached"}
 
 
 def vln_failure(rec: Mapping[str, Any]) -> str | None:
@@ -252,7 +252,9 @@ def deployment_table(settings: Sequence[Mapping[str, Any]]) -> str:
         m, sd, n = latency_stats(recs)
         fails: dict[str, int] = {}
         for r in recs:
-            f = (r.get("failure") if r.get("suite") == "g1" else vln_failure(r)) if not r.get("success") else None
+            f = None
+            if not r.get("success"):
+                f = r.get("failure") if r.get("suite") == "g1" else "not_reached" if r.get("suite") == "quard" else vln_failure(r)
             if f:
                 fails[f] = fails.get(f, 0) + 1
         lat = f"{m:.0f}±{sd:.0f}" if n else "n/r"
@@ -499,7 +501,8 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     md += ["## Decision latency and failures (tab. real_protocol layout)", "",
            f"Per-step decision time in the simulator on this machine (the paper: {PAPER_DEPLOY_MS}); the model's episodes are "
            "decided in lockstep by one batched call per step, whose time each of them logs. "
-           "Failures: No-stop = step budget used up without STOP; Stop-far = STOP 3 m or more from the goal.", "",
+           "Failures: No-stop = step budget used up without STOP; Stop-far = STOP 3 m or more from the goal; QUARD Not-reached = "
+           "the task's success condition never held within its time limit; G1: the suite's dominant-cause labels.", "",
            tables["deployment"], ""]
     if data_stats:
         from ..data.quality import statistics_markdown

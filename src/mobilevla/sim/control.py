@@ -80,6 +80,13 @@ class RobotBody:
         return self.d.mocap_pos[self.idx.mocap[object_id]].copy()
 
     # ------------------------------------------------------------------ commands
+    def halt_base(self) -> None:
+        """Zero the base's planar velocity and its velocity commands now (no physics runs)."""
+        d, idx = self.d, self.idx
+        for a in idx.dof_base[:3]:
+            d.qvel[a] = 0.0
+        d.ctrl[idx.act_x] = d.ctrl[idx.act_y] = d.ctrl[idx.act_yaw] = 0.0
+
     def set_arm(self, side: str, q: tuple[float, float, float]) -> None:
         self.arm_target[side] = tuple(q)
         for a, v in zip(self.idx.arm_act[side], q):

@@ -7,11 +7,24 @@ VLN-CE action (STOP 0, FORWARD 1, LEFT 2, RIGHT 3; 0.25 m / 15 degrees by defaul
 
 Bad actions (the one rule, ``SimConfig.action_rule``):
   * ``clamp`` (default): each non-finite component (NaN, +-inf) becomes 0, each finite one is
-    clamped into the embodiment's velocity limits; ``info["action_clamped"]`` says it happened.
+    clamped into the embodiment's velocity limits; ``info["action_clamped"]`` says it happened
+    and ``info["action_nonfinite"]`` (both rules) whether any component was NaN / inf.
   * ``reject``: an action with any non-finite or out-of-range component is replaced by
     "hold still" (zero velocity, locomotion) and ``info["action_rejected"]`` names why.
   A behavior the embodiment does not have holds the robot still and reports the skill failure.
   Neither rule raises, and the simulation state stays finite.
+
+Deployment helpers: ``halt()`` zeroes the base velocity and the base actuator commands at once
+(safe between steps, no physics runs); ``step(action, render=False)`` runs the control period
+without rendering and returns ``obs=None`` (reward, flags and info as usual; the default
+``render=True`` is unchanged); ``observe()`` renders the current state on demand.
+``object_position(object_id)`` is the live world position of any scene object, and every info
+carries ``objects`` (graspable object id -> [x, y, z], live) and ``held_object_pos``.
+
+Geodesic distance (``info["geodesic_distance_m"]``) is always finite: when the robot is in free
+space the inflated grid does not connect to the goal (it slid into a pocket, or is pressed into
+an inflated margin), it is the straight distance to the nearest grid cell that is connected to
+the goal plus that cell's geodesic distance (``NavGrid.geodesic_distance(..., connected=True)``).
 
 Processes: the renderer is created on the first ``reset``, never in ``__init__``; a process
 that has rendered must not fork rendering workers, so start workers with ``spawn``
@@ -34,12 +47,14 @@ from .control import RobotBody
 from .episode import EpisodeSpec, sample_episodes
 from .navgrid import NavGrid
 from .robots import RobotSpec, get_robot
-from .scenes import SPLITS, Scene, generate_scene
+from .scenes import CEILING_HEIGHT, SPLITS, Scene, generate_scene
 from .sensors import RGBDCamera, camera_to_robot, clip_depth, sample_points
 from .skills import SkillResult, SkillRunner
 from .world import G_CEILING, G_ROBOT, G_SMALL, G_WORLD, WorldIndex, build_model
 
 DISCRETE_ACTIONS = {0: "stop", 1: "forward", 2: "left", 3: "right"}
+CHASE_DISTANCE_M = 2.6  # chase view: eye this far from the look-at point when the room allows
+CHASE_ELEVATION_DEG = 35.0
 EGO_GROUPS = (G_WORLD, G_SMALL, G_CEILING)  # the robot's own body is hidden from its camera
 VIEW_GROUPS = (G_WORLD, G_SMALL, G_ROBOT)
 
@@ -169,6 +184,7 @@ class MobileVLAEnv(gym.Env):
         self.runner = SkillRunner(w.body, self.config.control_period_s, ep.goal_object_id)
         self._step = 0
         self._stopped = False
+        self._nonfinite = False
         self._geo = self._geodesic()
         self.geodesic_start_m = self._geo
         self.positions: list[list[float]] = [[ep.start.x, ep.start.y, 0.0]]
@@ -206,13 +222,46 @@ class MobileVLAEnv(gym.Env):
             return TaskAction(0.0, 0.0, 0.0, "locomotion"), False, why
         return lim.clamp(a), True, None
 
-    def step(self, action: TaskAction | dict | Sequence):
+    def step(self, action: TaskAction | dict | Sequence, render: bool = True):
+        """One control period. ``render=False``: no RGB-D / points this step, ``obs`` is None."""
         w = self._require()
+        self._nonfinite = _nonfinite(action)
         applied, clamped, rejected = self.sanitize(action)
         result, collided = self.runner.step(applied)
         if applied.behavior == "stop" and result.ok:
             self._stopped = True
-        return self._finish(result, collided, applied, clamped, rejected)
+        return self._finish(result, collided, applied, clamped, rejected, render)
+
+    def halt(self) -> None:
+        """Stop the base now: zero base velocities and base actuator commands (no physics runs).
+        Arm targets are held where they are (they are position servos); safe between steps."""
+        w = self._require()
+        d, idx = w.data, w.idx
+        for a in idx.dof_base[:3]:
+            d.qvel[a] = 0.0
+        d.qvel[idx.dof_base[3]] = 0.0
+        d.ctrl[idx.act_x] = d.ctrl[idx.act_y] = d.ctrl[idx.act_yaw] = 0.0
+        if d.qacc_warmstart is not None:
+            d.qacc_warmstart[:] = 0.0
+        mujoco.mj_forward(w.model, d)
+        w.body._follow()
+
+    def observe(self) -> Observation:
+        """Render the current state (RGB-D + points, or the blank frame when ``config.render`` is off)."""
+        self._require()
+        if self.config.render:
+            self._ensure_camera()
+        return self._observe()
+
+    def object_position(self, object_id: str) -> np.ndarray:
+        """Live world position [x, y, z] (float64) of a scene object (graspable ones move)."""
+        w = self._require()
+        if object_id in w.idx.mocap:
+            return w.body.object_pos(object_id)
+        try:
+            return np.array(w.scene.object(object_id).position, dtype=np.float64)
+        except KeyError:
+            raise ValueError(f"unknown object id {object_id!r} in scene {w.scene.scene_id}") from None
 
     def step_discrete(self, action_id: int):
         """One VLN-CE action: 0 STOP, 1 FORWARD (forward_step_m), 2 LEFT / 3 RIGHT (turn_step_deg)."""
@@ -236,9 +285,10 @@ class MobileVLAEnv(gym.Env):
             T = self.config.control_period_s
             applied = TaskAction(self.config.forward_step_m / T if name == "forward" else 0.0, 0.0,
                                  (math.radians(self.config.turn_step_deg) / T) * {"forward": 0, "left": 1, "right": -1}[name])
+        self._nonfinite = False
         return self._finish(SkillResult(name), collided, applied, False, None)
 
-    def _finish(self, result: SkillResult, collided: bool, applied: TaskAction, clamped: bool, rejected: str | None):
+    def _finish(self, result: SkillResult, collided: bool, applied: TaskAction, clamped: bool, rejected: str | None, render: bool = True):
         ep = self.episode
         self._step += 1
         prev = self._geo
@@ -251,14 +301,14 @@ class MobileVLAEnv(gym.Env):
             reward += 2.5
         terminated = self._stopped
         truncated = (not terminated) and self._step >= ep.max_steps
-        obs = self._observe()
+        obs = self._observe() if render else None
         info = self._info(result, collided, applied, clamped, rejected)
         return obs, float(reward), bool(terminated), bool(truncated), info
 
     # ------------------------------------------------------------------ sensing
     def _geodesic(self) -> float:
         p = self.pose
-        return self.navgrid.geodesic_distance((p.x, p.y), self._goal)
+        return self.navgrid.geodesic_distance((p.x, p.y), self._goal, connected=True)
 
     def _observe(self) -> Observation:
         w = self.world
@@ -334,6 +384,9 @@ class MobileVLAEnv(gym.Env):
             "action": applied.to_dict(),
             "action_clamped": clamped,
             "action_rejected": rejected,
+            "action_nonfinite": bool(self._nonfinite),
+            "objects": {oid: [round(float(v), 4) for v in w.data.mocap_pos[mi]] for oid, mi in w.idx.mocap.items()},
+            "held_object_pos": [round(float(v), 4) for v in w.body.object_pos(w.body.held)] if w.body.held else None,
         }
 
     # ------------------------------------------------------------------ pictures
@@ -351,8 +404,7 @@ class MobileVLAEnv(gym.Env):
             self._view.set_groups(VIEW_GROUPS if view != "ego" else EGO_GROUPS)
         if view == "chase":
             self._view.set_groups(VIEW_GROUPS)
-            rgb, _ = self._view.render(w.data, w.idx.chase_cam, depth=False)
-            return rgb
+            return self._view.render_free(w.data, *self._chase_pose())
         if view == "ego":
             self._view.set_groups(EGO_GROUPS)
             rgb, _ = self._view.render(w.data, w.idx.ego_cam, depth=False)
@@ -362,6 +414,20 @@ class MobileVLAEnv(gym.Env):
             x0, y0, x1, y1 = w.scene.bounds
             return self._view.render_free(w.data, [(x0 + x1) / 2, (y0 + y1) / 2, 0.0], 1.3 * max(x1 - x0, y1 - y0), 90.0, -60.0)
         raise ValueError(f"view must be chase, ego or overview, got {view!r}")
+
+    def _chase_pose(self) -> tuple[list[float], float, float, float]:
+        """(lookat, distance, azimuth, elevation) of the chase view: behind the robot and above it,
+        pulled in so the eye stays inside the rooms (walls-only grid, 0.3 m clearance) and below
+        the ceiling, so it never renders from inside a wall box."""
+        w = self.world
+        p = w.body.pose
+        look = [p.x + 0.3 * math.cos(p.yaw), p.y + 0.3 * math.sin(p.yaw), 0.35]
+        elev = -CHASE_ELEVATION_DEG
+        ce, se = math.cos(math.radians(elev)), math.sin(math.radians(elev))
+        back = p.yaw + math.pi
+        free = min(w.walls.free_distance((look[0], look[1]), back + da, CHASE_DISTANCE_M, inflated=False) for da in (-0.35, 0.0, 0.35))
+        dist = min(CHASE_DISTANCE_M, max(free - 0.3, 0.3) / ce, (CEILING_HEIGHT - 0.3 - look[2]) / -se)
+        return look, float(max(dist, 0.3)), math.degrees(p.yaw), elev
 
     def close(self) -> None:
         for cam in (self._camera, self._view):
@@ -384,6 +450,14 @@ def _as_action(action: Any) -> TaskAction:
     if len(seq) not in (3, 4):
         raise ValueError(f"action must be a TaskAction, a dict or (vx, vy, omega[, behavior]), got {action!r}")
     return TaskAction(float(seq[0]), float(seq[1]), float(seq[2]), str(seq[3]) if len(seq) == 4 else "locomotion")
+
+
+def _nonfinite(action: Any) -> bool:
+    """Whether any velocity component of a raw action is NaN / inf (False when unparseable)."""
+    try:
+        return not _as_action(action).is_finite()
+    except (TypeError, ValueError):
+        return False
 
 
 def nav_command_text(cmd: NavCommand) -> str:

@@ -7,6 +7,21 @@ down before the goal), crawls under low bars (Go2), runs the G1 manipulation ski
 TaskAction, the equivalent discrete VLN-CE command, the objects in view with bearing and
 distance, progress along the path, the next turn, the free distance ahead and the room.
 
+QUARD episodes (``task`` = ``quard_<name>``, goal geometry in ``params["quard"]``, rules in
+``tasks.quard_rules``) are carried out the way the suites score them: ``quard_go_to`` /
+``quard_go_avoid`` stop at the approach distance (``QUARD_APPROACH_M`` from the target, whose
+centre may be solid), ``quard_distinguish`` turns in place to face the named target,
+``quard_unload`` drives until the carried ball is over the tray and runs ``unload``;
+go_through / crawl follow the path to the success point. ``run_expert``'s ``success`` is the
+task's own rule (QUARD: ``quard_success`` over the visited states; pick / pick_place: the object).
+
+Step labels: ``StepLabel.nav_action`` is the motion the robot *executed* in that control period
+(filled in by ``run_expert`` after the step, ``executed_nav_command``): ``move forward N cm``
+with N the forward displacement along the start heading rounded to 5 cm, or ``turn left|right
+N degrees`` with N the yaw change rounded to 5 degrees, whichever is the larger fraction of a
+VLN-CE primitive (25 cm / 15 degrees); ``stop`` when the stop behavior ran or the robot did not
+move (both round to 0). ``StepLabel.action`` stays the TaskAction the expert commanded.
+
 ``record_expert_trajectory`` runs one episode and writes the trajectory folder of
 ``mobilevla.trajectory`` (rgb png, depth npy, points npy per step).
 """
@@ -26,8 +41,29 @@ from .episode import EpisodeSpec
 from .navgrid import path_length
 
 
+QUARD_APPROACH_M = 0.7  # go_to / go_avoid: stop this close to the target (success is < 1.0 m)
+UNLOAD_ALIGN_M = 0.04  # unload: the carried ball this close (planar) to the tray centre (success < 0.10 m)
+
+
 def _wrap(a: float) -> float:
     return math.remainder(a, 2 * math.pi)
+
+
+def executed_nav_command(before, after, behavior: str = "locomotion", forward_m: float = 0.25, turn_deg: float = 15.0) -> NavCommand:
+    """The strict-grammar command describing the motion from pose ``before`` to ``after`` (one step)."""
+    if behavior == "stop":
+        return NavCommand("stop")
+    fwd = math.cos(before.yaw) * (after.x - before.x) + math.sin(before.yaw) * (after.y - before.y)
+    dyaw = math.degrees(_wrap(after.yaw - before.yaw))
+    cm = 5 * round(max(fwd, 0.0) * 100.0 / 5)
+    deg = 5 * round(abs(dyaw) / 5)
+    turn = NavCommand("left" if dyaw > 0 else "right", float(deg))
+    move = NavCommand("forward", float(cm))
+    first, second = (move, turn) if max(fwd, 0.0) / forward_m >= abs(dyaw) / turn_deg else (turn, move)
+    for c in (first, second):
+        if c.amount > 0:
+            return c
+    return NavCommand("stop")
 
 
 class ExpertPolicy:
@@ -56,18 +92,48 @@ class ExpertPolicy:
             self._skills = ["face", "reach", "grasp", "lift"]
             if ep.task == "pick_place":
                 self._skills += ["nav_place", "face_place", "place"]
+        self._quard = ep.task.removeprefix("quard_") if ep.task.startswith("quard_") else None
+        self._target = None
+        if self._quard is not None and "quard" in ep.params:
+            self._target = tuple(float(v) for v in ep.params["quard"]["target_xy"])
+        if self._quard == "distinguish":
+            self._phase = "face_target"
+        elif self._quard == "unload":
+            self._skills = ["align_unload", "unload"]
         self._goal = self.env.goal_xy
+        g = self.env.navgrid
+        self._goal_offset = math.dist(self._goal, g.nearest_free(self._goal))  # > 0: the goal is inside an obstacle
         self._plan(self._goal)
         self.reference_path = list(self.path)
         self._best, self._since_progress = math.inf, 0
+        self._align_steps = 0
 
     def _plan(self, goal) -> None:
         p = self.env.pose
-        self.path = self.env.navgrid.shortest_path((p.x, p.y), goal) or [(p.x, p.y), tuple(goal)]
+        g = self.env.navgrid
+        path = g.shortest_path((p.x, p.y), goal)
+        if not path:  # pushed into a pocket the grid does not connect: head for the nearest connected cell
+            d, _, _ = g._field(goal)
+            k, _ = g._nearest_connected(d, (p.x, p.y))
+            path = [(p.x, p.y)] + (g.shortest_path(g.center(tuple(g._cells[k])), goal) or [tuple(goal)])
+        self.path = path
         self._seg = 0
 
+    def _geo(self, p) -> float:
+        return self.env.navgrid.geodesic_distance((p.x, p.y), self._goal, connected=True)
+
     def _stop_distance(self) -> float:
-        return 0.12 if self._skills else self.stop_distance_m
+        if self._quard == "unload":
+            return 0.05
+        base = 0.12 if self._skills else self.stop_distance_m
+        return base + self._goal_offset
+
+    def _arrived(self, p, geo: float) -> bool:
+        if geo < self._stop_distance():
+            return True
+        if self._quard in ("go_to", "go_avoid") and self._target is not None:
+            return math.dist((p.x, p.y), self._target) < QUARD_APPROACH_M
+        return False
 
     # ------------------------------------------------------------------ path geometry
     def _closest(self, x: float, y: float) -> tuple[int, float, float]:
@@ -116,7 +182,7 @@ class ExpertPolicy:
         robot = env.robot
         action = self._decide(info)
         seg, off, s_here = self._closest(p.x, p.y)
-        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
+        geo = self._geo(p)
         d0 = max(env.geodesic_start_m, 1e-6) if math.isfinite(env.geodesic_start_m) else 1.0
         turn, turn_d = self._next_turn(seg, s_here)
         room = env.scene.room_at(p.x, p.y)
@@ -147,8 +213,8 @@ class ExpertPolicy:
         """VLN-CE action id (0 STOP, 1 FORWARD, 2 LEFT, 3 RIGHT) toward the goal along the path."""
         env = self.env
         p = env.pose
-        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
-        if geo < max(self.stop_distance_m, 0.5 * env.config.forward_step_m + 0.05):
+        geo = self._geo(p)
+        if geo < max(self.stop_distance_m, 0.5 * env.config.forward_step_m + 0.05) + self._goal_offset or self._arrived(p, geo):
             return 0
         seg, off, s_here = self._closest(p.x, p.y)
         self._seg = seg
@@ -162,6 +228,15 @@ class ExpertPolicy:
         env = self.env
         ep = env.episode
         skill = info.get("skill") or {}
+        if self._phase == "face_target":  # quard_distinguish: face the named target, then stop
+            p = env.pose
+            err = _wrap(math.atan2(self._target[1] - p.y, self._target[0] - p.x) - p.yaw)
+            if abs(err) > math.radians(2.5):
+                T = env.config.control_period_s
+                w = float(np.clip(0.8 * err / T, *env.robot.limits.omega))
+                return TaskAction(0.0, 0.0, w, "locomotion")
+            self._phase = "done"
+            return TaskAction.stop()
         if self._phase == "nav":
             a = self._follow()
             if a is not None:
@@ -180,6 +255,7 @@ class ExpertPolicy:
             self._phase = self._skills.pop(0) if self._skills else "done"
         if self._phase == "nav_place":
             self._goal = env.navgrid.nearest_free(self._place_target()[:2])
+            self._goal_offset = 0.0
             self._plan(self._goal)
             self._phase = "nav_place_go"
         if self._phase == "nav_place_go":
@@ -189,6 +265,29 @@ class ExpertPolicy:
             self._phase = self._skills.pop(0) if self._skills else "done"
             if self._phase == "face_place":
                 return self._decide({})
+        if self._phase == "align_unload":  # quard_unload: the carried ball over the tray centre
+            held = env.body.held
+            if held is None:
+                self._phase = "done"
+                return TaskAction.stop()
+            ball = env.body.object_pos(held)
+            tray = self._target or env.goal_xy
+            ex, ey = tray[0] - ball[0], tray[1] - ball[1]
+            if math.hypot(ex, ey) > UNLOAD_ALIGN_M and self._align_steps < 12:
+                self._align_steps += 1
+                p = env.pose
+                T = env.config.control_period_s
+                c, sn = math.cos(p.yaw), math.sin(p.yaw)
+                lim = env.robot.limits
+                vx = float(np.clip(0.7 * (c * ex + sn * ey) / T, 0.5 * lim.vx[0], 0.5 * lim.vx[1]))
+                vy = float(np.clip(0.7 * (-sn * ex + c * ey) / T, 0.5 * lim.vy[0], 0.5 * lim.vy[1]))
+                return TaskAction(vx, vy, 0.0, "locomotion")
+            self._phase = self._skills.pop(0) if self._skills else "done"
+        if self._phase == "unload":
+            if skill.get("name") == "unload" and skill.get("done"):
+                self._phase = "done"
+                return TaskAction.stop()
+            return TaskAction(0.0, 0.0, 0.0, "unload")
         if self._phase in ("reach", "grasp", "lift", "place"):
             if skill.get("name") == self._phase and skill.get("done"):
                 if not skill.get("ok"):
@@ -214,8 +313,8 @@ class ExpertPolicy:
         env = self.env
         p = env.pose
         robot = env.robot
-        geo = env.navgrid.geodesic_distance((p.x, p.y), self._goal)
-        if geo < self._stop_distance():
+        geo = self._geo(p)
+        if self._arrived(p, geo):
             return None
         if geo < self._best - 0.02:
             self._best, self._since_progress = geo, 0
@@ -279,25 +378,33 @@ def run_expert(env, episode: EpisodeSpec, on_step=None) -> dict[str, Any]:
     expert = ExpertPolicy(env)
     expert.reset()
     labels = []
+    infos = [info]
+    cfg = env.config
     for _ in range(episode.max_steps):
         action, label = expert.act(info)
         label.step_index = info["step"]
         labels.append(label)
         if on_step is not None:
             on_step(obs, action, label)
+        before = env.pose
         obs, r, term, trunc, info = env.step(action)
+        infos.append(info)
+        # the label describes what the robot did in this period (on_step saw the follower's command)
+        label.nav_action = executed_nav_command(before, env.pose, info["action"]["behavior"], cfg.forward_step_m, cfg.turn_step_deg).text()
         if action.behavior != "locomotion":
             label.skill = dict(info["skill"])
         if term or trunc:
             break
     return {
-        "success": _task_success(env, episode, info), "stopped": info["stopped"], "steps": info["step"],
+        "success": _task_success(env, episode, info, infos), "stopped": info["stopped"], "steps": info["step"],
         "geodesic_distance_m": info["geodesic_distance_m"], "positions": list(env.positions), "labels": labels, "info": info,
         "reference_path": expert.reference_path,
     }
 
 
-def _task_success(env, ep: EpisodeSpec, info: dict[str, Any]) -> bool:
+def _task_success(env, ep: EpisodeSpec, info: dict[str, Any], infos: list[dict[str, Any]] | None = None) -> bool:
+    if ep.task.startswith("quard_") and "quard" in ep.params:
+        return _quard_success(ep, infos or [info])
     if ep.task == "pick":
         return info["held_object"] == ep.goal_object_id
     if ep.task == "pick_place":
@@ -308,6 +415,27 @@ def _task_success(env, ep: EpisodeSpec, info: dict[str, Any]) -> bool:
         fp = env.scene.object(tid).footprint()
         return fp[0] <= pos[0] <= fp[2] and fp[1] <= pos[1] <= fp[3]
     return bool(info["success"])
+
+
+def _quard_success(ep: EpisodeSpec, infos: list[dict[str, Any]]) -> bool:
+    """The QUARD rule of the episode's task over the visited states (as ``tasks.suites`` scores it)."""
+    from ..tasks.quard_rules import QuardGoal, QuardState, quard_success
+
+    d = dict(ep.params["quard"])
+    d["target_xy"] = tuple(d["target_xy"])
+    goal = QuardGoal(**d)
+    ball = ep.held_object
+    states = []
+    for i in infos:
+        p = i["pose"]
+        gait = "crawl" if (i.get("skill") or {}).get("name") == "crawl" else "walk"
+        bxy = None
+        if ball is not None and ball in (i.get("objects") or {}):
+            bxy = tuple(i["objects"][ball][:2])
+        states.append(QuardState(p.x, p.y, p.yaw, gait, bxy, i.get("held_object") == ball if ball else False))
+    if goal.task == "unload":  # the suites read the ball at the end only
+        states = [QuardState(s.x, s.y, s.yaw, s.gait, None, s.ball_held) for s in states[:-1]] + states[-1:]
+    return bool(quard_success(goal, states)[0])
 
 
 def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom") -> Trajectory:
@@ -350,4 +478,4 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
     return traj
 
 
-__all__ = ["ExpertPolicy", "run_expert", "record_expert_trajectory"]
+__all__ = ["ExpertPolicy", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]

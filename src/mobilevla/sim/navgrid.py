@@ -212,22 +212,42 @@ class NavGrid:
         out[self._cells[:, 0], self._cells[:, 1]] = d
         return out
 
-    def geodesic_distance(self, a: Sequence[float], b: Sequence[float], smooth: bool = False) -> float:
+    def geodesic_distance(self, a: Sequence[float], b: Sequence[float], smooth: bool = False, connected: bool = False) -> float:
         """Geodesic metres from ``a`` to ``b`` (inf when unreachable). A point in a blocked cell is
         first moved to the nearest free cell and the straight offset is added. Default: the
         16-connected distance field (O(1) per query once the goal's field is cached);
         ``smooth=True``: the length of the string-pulled path (closer to the continuous
-        shortest path, about 1-10 ms per query)."""
+        shortest path, about 1-10 ms per query).
+
+        ``connected=True``: never inf. When ``a``'s nearest free cell is not connected to ``b``
+        (a pocket of free space, or an inflated margin the robot was pressed into), ``a`` is
+        moved to the nearest cell (Euclidean) that *is* connected to ``b``'s cell and the
+        straight offset is added, so the value is finite and continuous as the robot moves."""
         if smooth:
             p = self.shortest_path(a, b)
-            return path_length(p) if p else math.inf
+            if p or not connected:
+                return path_length(p) if p else math.inf
         d, _, _ = self._field(b)
         fa = self.nearest_free(a)
         node = int(self._ids[self.cell(fa)])
-        if node < 0:
+        far = node < 0 or not math.isfinite(d[node])
+        if far and not connected:
             return math.inf
-        extra = math.dist(fa, (a[0], a[1])) + math.dist(self.nearest_free(b), (b[0], b[1]))
-        return float(d[node]) + extra
+        extra = math.dist(self.nearest_free(b), (b[0], b[1]))
+        if far:
+            k, off = self._nearest_connected(d, a)
+            return float(d[k]) + off + extra
+        return float(d[node]) + math.dist(fa, (a[0], a[1])) + extra
+
+    def _nearest_connected(self, d: np.ndarray, a: Sequence[float]) -> tuple[int, float]:
+        """(node, straight metres from ``a`` to its centre) of the nearest node with finite ``d``."""
+        reach = np.nonzero(np.isfinite(d))[0]
+        cells = self._cells[reach]
+        cx = self.origin[0] + (cells[:, 1] + 0.5) * self.resolution
+        cy = self.origin[1] + (cells[:, 0] + 0.5) * self.resolution
+        dist = np.hypot(cx - a[0], cy - a[1])
+        k = int(np.argmin(dist))
+        return int(reach[k]), float(dist[k])
 
     def shortest_path(self, a: Sequence[float], b: Sequence[float], smooth: bool = True) -> list[tuple[float, float]]:
         """Waypoints from ``a`` to ``b`` (world xy), string-pulled when ``smooth``; [] when unreachable."""

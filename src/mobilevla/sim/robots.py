@@ -97,7 +97,10 @@ GO2 = RobotSpec(
     stand_z=0.25,  # capsule spans 0.10 .. 0.40 m
     sit_z=0.17,
     crawl_z=0.16,  # spans 0.01 .. 0.31 m: fits under a bar at 0.33 m
-    nav_radius=0.25,
+    # the grid is inflated by the turn-in-place circle (capsule half length + radius = 0.35 m), so
+    # every cell the grid calls free lets the body turn on the spot (doorways of 0.9 m keep a
+    # free lane of >= 3 cells at 5 cm); G1's upright capsule (0.20 m) turns inside its 0.25 m
+    nav_radius=0.35,
     camera_pos=(0.30, 0.0, 0.05),  # front RGB-D camera ~0.30 m above the floor
     camera_pitch_deg=0.0,
     # Unitree's documented Move ranges are vx -2.5..3.8, vy -1..1, vyaw -4..4; indoors we cap lower.

@@ -13,6 +13,9 @@ completion and, when it cannot be carried out, says why.
   lift (G1)   raise the held object 15 cm                                done when reached
   transport   move with the velocity command while holding               done at once
   place (G1)  lower the held object onto the surface below, release      done when released
+
+Arm skills zero the base velocity when they start and re-solve the IK from the live base pose
+every period; reach reports the object it went for (``SkillResult.object``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from ..types import TaskAction
 from .control import RobotBody
 
 REACH_TOL_M = 0.03
+ARM_SKILLS = ("reach", "grasp", "lift", "place")
 LIFT_M = 0.15
 MAX_SKILL_PERIODS = 6  # a reach / lift / place that has not converged by then is blocked
 
@@ -36,9 +40,13 @@ class SkillResult:
     ok: bool = True
     reason: str = ""
     done: bool = True
+    object: str | None = None  # reach: the object it reached for (the dict carries "object" only when set)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "ok": self.ok, "reason": self.reason, "done": self.done}
+        d = {"name": self.name, "ok": self.ok, "reason": self.reason, "done": self.done}
+        if self.object is not None:
+            d["object"] = self.object
+        return d
 
 
 class SkillRunner:
@@ -51,6 +59,7 @@ class SkillRunner:
         self._periods = 0
         self._goal: np.ndarray | None = None
         self._side = "r"
+        self._object: str | None = None
 
     def reset(self, target_object: str | None = None) -> None:
         self.target_object = target_object
@@ -66,6 +75,8 @@ class SkillRunner:
             return SkillResult(b, False, f"{robot.name} has no {b!r} skill (it has {list(robot.skills)})", True), self._run(0, 0, 0)
         if b != self._active:
             self._active, self._periods, self._goal = b, 0, None
+            if b in ARM_SKILLS:
+                self.body.halt_base()  # the arm target is fixed in the world: no coasting base under it
         self._periods += 1
         fn = getattr(self, f"_{b}")
         return fn(action)
@@ -181,15 +192,25 @@ class SkillRunner:
             if oid is None:
                 return SkillResult("reach", False, side_or_reason, True), self._run(0, 0, 0)
             self._side = side_or_reason
+            self._object = oid
             self._goal = body.object_pos(oid)
             body.set_arm(self._side, q)
+        else:
+            self._retarget(self._side)
         col = self._run(0, 0, 0)
         err = float(np.linalg.norm(body.hand_pos(self._side) - self._goal))
+        oid = self._object
         if err < REACH_TOL_M:
-            return SkillResult("reach", True, "", True), col
+            return SkillResult("reach", True, "", True, oid), col
         if self._periods >= MAX_SKILL_PERIODS:
-            return SkillResult("reach", False, f"blocked: hand stopped {err:.2f} m from the target", True), col
-        return SkillResult("reach", True, "", False), col
+            return SkillResult("reach", False, f"blocked: hand stopped {err:.2f} m from the target {oid}", True, oid), col
+        return SkillResult("reach", True, "", False, oid), col
+
+    def _retarget(self, side: str) -> None:
+        """Recompute the joint targets for the world-frame goal from the live base pose."""
+        q = self.body.ik_world(side, self._goal)
+        if q is not None:
+            self.body.set_arm(side, q)
 
     def _grasp(self, a: TaskAction):
         body = self.body
@@ -219,6 +240,8 @@ class SkillRunner:
                 return SkillResult(name, False, f"out of reach: the hand cannot get to {np.round(world_goal, 2).tolist()}", True), self._run(0, 0, 0)
             self._goal = np.asarray(world_goal, dtype=np.float64)
             body.set_arm(side, q)
+        else:
+            self._retarget(side)
         col = self._run(0, 0, 0)
         err = float(np.linalg.norm(body.hand_pos(side) - self._goal))
         if err < REACH_TOL_M:

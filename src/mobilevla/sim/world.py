@@ -255,8 +255,9 @@ def _add_robot(spec: mujoco.MjSpec, robot: RobotSpec, mats: _Materials) -> None:
     cam.fovy = robot.vfov_deg
     chase = base.add_camera()
     chase.name = "chase"
-    chase.pos = [-2.2, -0.6, 2.0]
-    chase.quat = _mat_quat(_look_at(np.array([-2.2, -0.6, 2.0]), np.array([0.4, 0.0, 0.3])))
+    # a fixed model camera for direct use; env.render_view("chase") places its eye dynamically inside the room
+    chase.pos = [-1.3, -0.3, 1.3]
+    chase.quat = _mat_quat(_look_at(np.array([-1.3, -0.3, 1.3]), np.array([0.4, 0.0, 0.3])))
     chase.fovy = 60.0
     s = trunk.add_site()
     s.name = "carry"

@@ -3,8 +3,8 @@
 Stages (each resumable: a finished stage leaves ``<stage dir>/DONE.json`` and is skipped when
 the command is run again; the training stages also resume from their own checkpoints)::
 
-    1 episodes   tiny R2R-/RxR-style episodes (1-2 rooms, goals a few metres away) and
-                 QUARD episodes, train split; the simulator's expert rolls them out
+    1 episodes   tiny R2R-style episodes (2-3 rooms, goals 5-9 m away; QUARD episodes too
+                 with ``quard_train_per_task``), train split; the simulator's expert rolls them out
     2 data       the CoT data engine (template teacher -> 4-stage QC) -> MobileVLA-CoT JSONL
     3 sft-long   SFT stage 1 (episode + nav records, L_CoT)
     4 sft-action SFT stage 2 (step records, L_CoT + L_loc + L_beh, the action decoder)
@@ -16,7 +16,8 @@ the command is run again; the training stages also resume from their own checkpo
 
 Everything is seeded; the resolved configuration is written to ``DIR/demo_config.json``.
 ``smoke`` is the test-sized run (under 3 minutes on 2 cores); ``quick`` (the default) is the
-README's main command. Only ``argparse`` is imported at module level.
+README's main command. Only the standard library is imported at module level (torch, mujoco and
+the rest load inside the handler).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .report import ablation_table, cell, group_runs
+from .report import ablation_table, group_runs
 
 R2R = ("R2R SR", "R2R SPL")
 BOTH = ("R2R SR", "R2R SPL", "RxR SR", "RxR SPL")

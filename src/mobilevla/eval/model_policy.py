@@ -419,6 +419,7 @@ def run_checkpoint(
     progress: bool = False,
     dtw: str = "fast",
     batch: int = 16,
+    data: str | None = None,
     **options: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint closed-loop; ``episodes`` is a count or a list of ``EvalEpisode``.
@@ -447,8 +448,9 @@ def run_checkpoint(
     cfg = RunConfig(
         policy="checkpoint", suite=suite, split=split, episodes=episodes if isinstance(episodes, int) else None,
         out=str(out), workers=workers, seed=seed, dtw=dtw, max_steps=max_steps, policy_options=opts, image_size=image_size,
+        data=data,
     )
-    eps = build_episodes(suite, split, cfg.episodes) if episodes is None or isinstance(episodes, int) else list(episodes)
+    eps = build_episodes(suite, split, cfg.episodes, data=data) if episodes is None or isinstance(episodes, int) else list(episodes)
     ids = [e.episode_id for e in eps]
     if len(set(ids)) != len(ids):
         raise ValueError("episode ids must be unique within a run")

@@ -67,7 +67,14 @@ class _Server:
                     with outer.lock:
                         outer.in_flight -= 1
 
-        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), H)
+        class _Quiet(ThreadingHTTPServer):
+            def handle_error(self, request, client_address):  # a client that timed out and left: expected here
+                import sys
+
+                if not issubclass(sys.exc_info()[0] or Exception, (BrokenPipeError, ConnectionResetError)):
+                    super().handle_error(request, client_address)
+
+        self.httpd = _Quiet(("127.0.0.1", 0), H)
         self.httpd.daemon_threads = True
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)

@@ -46,6 +46,8 @@ def register_policy(name: str, factory: Callable[..., Any]) -> None:
 
 
 def make_policy(name: str, seed: int = 0, **options: Any) -> Any:
+    if name == "checkpoint" and name not in POLICIES:
+        from . import model_policy  # noqa: F401  registers "checkpoint" (also in spawned workers)
     if name not in POLICIES:
         import difflib
 

@@ -36,7 +36,12 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     m.set_defaults(func=_cmd_metrics)
 
     r = sub.add_parser("run", help="play a policy on a benchmark suite; write logs and metrics")
-    r.add_argument("--policy", required=True, help="oracle | random | forward (more are registered by plug-ins)")
+    who = r.add_mutually_exclusive_group(required=True)
+    who.add_argument("--policy", help="oracle | random | forward (more are registered by plug-ins)")
+    who.add_argument("--checkpoint", help="a trained policy checkpoint directory (MobileVLAPolicy.save_pretrained)")
+    r.add_argument("--action-interface", choices=("decoder", "parsing"), default="decoder",
+                   help="with --checkpoint: the learned action decoder or deterministic parsing of the answer")
+    r.add_argument("--batch", type=int, default=16, help="with --checkpoint: episodes played in lockstep per batched model call")
     r.add_argument("--suite", choices=SUITES, required=True)
     r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen (QUARD/G1: any)")
     r.add_argument("--episodes", type=int, default=None, help="episodes (QUARD: per task; G1: trials per task)")
@@ -49,6 +54,13 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--render", action="store_true", help="render RGB-D observations (model policies need them)")
     r.add_argument("--image-size", type=int, default=64, help="square image size when rendering")
     r.set_defaults(func=_cmd_run)
+
+    a = sub.add_parser("ablation", help="run one of the paper's ablation tables at tiny scale (or 'all', or --list)")
+    a.add_argument("name", nargs="?", help="ablation name, or 'all'")
+    a.add_argument("--preset", choices=("smoke", "quick"), default="smoke")
+    a.add_argument("--out", default="runs/ablations")
+    a.add_argument("--list", action="store_true", help="list the ablations and their rows")
+    a.set_defaults(func=_cmd_ablation)
 
     g = sub.add_parser("generate", help="write generated R2R-CE/RxR-CE-format episode files")
     g.add_argument("--suite", choices=("r2r", "rxr"), required=True)
@@ -92,6 +104,8 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    if args.checkpoint:
+        return _cmd_run_checkpoint(args)
     from .runner import RunConfig, run_suite
 
     cfg = RunConfig(
@@ -115,6 +129,47 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     print(json.dumps(metrics))
     return 0
+
+
+def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .model_policy import run_checkpoint
+
+    if not Path(args.checkpoint).is_dir():
+        print(f"mobilevla eval run: error: checkpoint directory not found: {args.checkpoint}", file=sys.stderr)
+        return 2
+    try:
+        metrics = run_checkpoint(
+            args.checkpoint,
+            suite=args.suite,
+            split=args.split,
+            out=args.out,
+            episodes=args.episodes,
+            action_interface=args.action_interface,
+            workers=args.workers,
+            seed=args.seed,
+            max_steps=args.max_steps,
+            image_size=args.image_size,
+            progress=True,
+            dtw=args.dtw,
+            batch=args.batch,
+            data=args.data,
+        )
+    except (ValueError, RuntimeError) as e:
+        print(f"mobilevla eval run: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics))
+    return 0
+
+
+def _cmd_ablation(args: argparse.Namespace) -> int:
+    from .ablations import main as ablations_main
+
+    argv = ([args.name] if args.name else []) + ["--preset", args.preset, "--out", args.out]
+    if args.list:
+        argv.append("--list")
+    return ablations_main(argv)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:

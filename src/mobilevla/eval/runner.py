@@ -73,7 +73,8 @@ class _Rollout:
         self.infos = [info]
         self.actions: list[dict[str, Any]] = []
         self.step_ms: list[float] = []
-        self.reasoning: list[str] = []
+        self.reasoning: list[str] = []  # one entry per step ("" for policies that write none)
+        self.policy_ms: list[dict[str, float]] = []
         self.limit = ep.max_steps if max_steps is None else max_steps
         self.done = self.limit <= 0
 
@@ -81,8 +82,8 @@ class _Rollout:
         action, po = as_action(out)
         self.step_ms.append(round(ms, 3))
         self.actions.append(action.to_dict())
-        if po is not None and po.reasoning:
-            self.reasoning.append(po.reasoning)
+        self.reasoning.append(po.reasoning if po is not None else "")
+        self.policy_ms.append(dict(po.timing_ms) if po is not None else {})
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
         self.done = terminated or truncated or len(self.actions) >= self.limit
@@ -100,8 +101,10 @@ class _Rollout:
             "actions": self.actions,
             "step_ms": self.step_ms,
         }
-        if self.reasoning:
-            rec["reasoning"] = self.reasoning
+        if any(self.reasoning):
+            rec["reasoning"] = self.reasoning  # aligned with actions, step by step
+        if any(self.policy_ms):
+            rec["policy_ms"] = self.policy_ms
         rec.update(score_episode(ep, infos, env))
         return rec
 

@@ -161,3 +161,16 @@ def test_cli_train_sft_and_grpo(toy, init_ckpt, tmp_path, capsys):
     assert (tmp_path / "g" / "final" / "model.safetensors").exists()
     assert main(["train", "grpo", "--data", str(toy["step"]), "--out", str(tmp_path / "g2"), *sets]) == 2
     assert main(["train", "sft", "--data", str(toy["step"]), "--out", str(tmp_path / "s2"), "--set", "sft.lrr=1"]) == 2
+
+
+def test_sft_balanced_behavior_weighting_changes_only_the_behavior_term(toy, init_ckpt, tmp_path):
+    from mobilevla.train.sft import train_sft
+
+    base = MICRO + ["sft.batch_size=4", "sft.max_steps=1", "sft.log_every=1", "sft.save_every=0"]
+    plain = train_sft(load_config(overrides=base), [toy["step"]], tmp_path / "plain", stage="action", init=init_ckpt)
+    bal = train_sft(load_config(overrides=base + ["sft.behavior_weighting=balanced"]), [toy["step"]], tmp_path / "bal", stage="action", init=init_ckpt)
+    p, b = plain.history[0], bal.history[0]
+    assert b["loss_cot"] == pytest.approx(p["loss_cot"]) and b["loss_loc"] == pytest.approx(p["loss_loc"])
+    assert b["loss_beh"] != pytest.approx(p["loss_beh"])  # the toy data's behaviors are not uniform
+    with pytest.raises(ValueError, match="behavior_weighting"):
+        train_sft(load_config(overrides=base + ["sft.behavior_weighting=focal"]), [toy["step"]], tmp_path / "bad", stage="action", init=init_ckpt)

@@ -96,3 +96,24 @@ def test_sft_loss_combines_terms_with_lambdas():
     assert total1.item() == pytest.approx(-math.log(0.75), rel=1e-6) and "loss_loc" not in parts1
     with pytest.raises(ValueError, match="velocity_target"):
         sft_loss(lm, labels, velocity_pred=vel_p)
+
+
+def test_beh_loss_class_weights_hand_computed():
+    import math
+
+    import torch
+
+    from mobilevla.train.losses import balanced_class_weights, beh_loss
+
+    # labels: class 0 three times, class 1 once -> n / (k n_c) = 4/(2*3), 4/(2*1); class 2 absent -> 0
+    w = balanced_class_weights([0, 0, 0, 1], 3)
+    assert torch.allclose(w, torch.tensor([4 / 6, 2.0, 0.0]))
+    logits = torch.tensor([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [5.0, 5.0, 5.0]])
+    target = torch.tensor([0, 1, 2])
+    mask = torch.tensor([1.0, 1.0, 0.0])  # the third sample has no behavior target
+    ce0 = -math.log(math.exp(2) / (math.exp(2) + 2))
+    ce1 = -math.log(math.e / (math.e + 2))
+    expect = (4 / 6 * ce0 + 2.0 * ce1) / (4 / 6 + 2.0)
+    assert beh_loss(logits, target, mask, w).item() == pytest.approx(expect, rel=1e-6)
+    # without weights: the paper's plain mean over the masked samples
+    assert beh_loss(logits, target, mask).item() == pytest.approx((ce0 + ce1) / 2, rel=1e-6)

@@ -22,6 +22,9 @@ class SFTConfig:
     lambda_omega: float = 0.5  # L_loc = |v - v*|_1 + lambda_omega * |w - w*|
     lambda_loc: float = 1.0
     lambda_beh: float = 1.0
+    # none: the paper's plain CE for L_beh; balanced: inverse class-frequency weights (ours, not
+    # the paper's; at tiny scale the rare `stop` steps otherwise never win the softmax)
+    behavior_weighting: str = "none"
     bf16: bool = False  # bf16 autocast (CPU with AVX-512 BF16/AMX, or GPU)
     max_grad_norm: float = 1.0  # 0 = no clipping
     log_every: int = 10  # optimizer steps

@@ -18,6 +18,7 @@ samples whose mask is 1 (a batch with no valid target contributes exactly 0).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -106,14 +107,30 @@ def loc_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, lambd
     return masked_mean(loc_loss_per_sample(pred, target, lambda_omega), mask)
 
 
-def beh_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def beh_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, class_weight: torch.Tensor | None = None) -> torch.Tensor:
     """m_beh * L_beh: behavior cross-entropy averaged over the samples with a behavior target.
 
     logits: (B, K) over the behavior vocabulary; target: (B,) class ids (any value where mask is 0).
+    class_weight: optional (K,) per-class weights (not in the paper; ``sft.behavior_weighting``):
+    the weighted mean sum_i w[t_i] ce_i / sum_i w[t_i] over the masked samples, as PyTorch's
+    weighted cross-entropy. None: the paper's plain CE.
     """
     safe_target = torch.where(mask.bool(), target, torch.zeros_like(target))  # (B,)
     ce = F.cross_entropy(logits.float(), safe_target.long(), reduction="none")  # (B,)
-    return masked_mean(ce, mask)
+    if class_weight is None:
+        return masked_mean(ce, mask)
+    w = class_weight.to(ce.device, ce.dtype)[safe_target.long()] * mask.to(ce.dtype)  # (B,)
+    return (w * ce).sum() / w.sum().clamp(min=1e-12)
+
+
+def balanced_class_weights(labels: Sequence[int], num_classes: int) -> torch.Tensor:
+    """Inverse-frequency weights n / (k * n_c) over the k classes present (0 for absent ones)."""
+    counts = torch.bincount(torch.as_tensor(list(labels), dtype=torch.long), minlength=num_classes).double()
+    present = counts > 0
+    w = torch.zeros(num_classes, dtype=torch.float64)
+    if present.any():
+        w[present] = counts.sum() / (present.sum() * counts[present])
+    return w.float()
 
 
 @dataclass
@@ -123,6 +140,7 @@ class SFTLossWeights:
     lambda_omega: float = 0.5
     lambda_loc: float = 1.0
     lambda_beh: float = 1.0
+    behavior_class_weight: torch.Tensor | None = None  # (K,), ``sft.behavior_weighting=balanced``
 
 
 def sft_loss(

@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import torch
 
 from .data import EncodedDataset, load_stage_records
-from .losses import SFTLossWeights, beh_loss, loc_loss
+from .losses import SFTLossWeights, balanced_class_weights, beh_loss, loc_loss
 from .loop_utils import (
     EpochBatches,
     RunLogger,
@@ -86,7 +86,7 @@ def sft_step_loss(policy_out: dict[str, Any], batch: dict[str, Any], weights: SF
     if with_actions and "velocity" in policy_out:
         dev = policy_out["velocity"].device
         l_loc = loc_loss(policy_out["velocity"], batch["velocity"].to(dev), batch["loc_mask"].to(dev), weights.lambda_omega)
-        l_beh = beh_loss(policy_out["behavior_logits"], batch["behavior"].to(dev), batch["beh_mask"].to(dev))
+        l_beh = beh_loss(policy_out["behavior_logits"], batch["behavior"].to(dev), batch["beh_mask"].to(dev), weights.behavior_class_weight)
         total = total + weights.lambda_loc * l_loc + weights.lambda_beh * l_beh
         parts.update(loss_loc=float(l_loc.detach()), loss_beh=float(l_beh.detach()))
     parts["loss"] = float(total.detach())
@@ -142,6 +142,11 @@ def train_sft(
         step, epoch, index = pos["step"], pos["epoch"], pos["index"]
     model, optimizer = acc.prepare(policy, optimizer)
     weights = SFTLossWeights(sc.lambda_omega, sc.lambda_loc, sc.lambda_beh)
+    if sc.behavior_weighting == "balanced":
+        labels = [policy.vocab.index(sr.record.action.behavior) for sr in records if sr.record.action is not None]
+        weights.behavior_class_weight = balanced_class_weights(labels, len(policy.vocab))
+    elif sc.behavior_weighting != "none":
+        raise ValueError(f"sft.behavior_weighting must be none or balanced, got {sc.behavior_weighting!r}")
     with_actions = pstage == "action_sft"
 
     logger = RunLogger(out_dir, tensorboard=sc.tensorboard, enabled=main)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from .grpo_math import clipped_surrogate, k3_kl, masked_token_mean, sequence_mean
+from .grpo_math import grpo_loss, masked_token_mean, sequence_mean
 
 
 def terminal_rewards(rewards: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -79,24 +79,13 @@ def ppo_loss(
     vf_coef: float = 0.5,
     value_clip: float = 0.2,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Policy (clipped surrogate with token advantages) + beta * k3 KL + vf_coef * value loss. All (M, T)."""
-    surrogate, ratio, is_clipped = clipped_surrogate(logp, old_logp, advantages, clip_eps)
-    per_token = surrogate
-    stats: dict[str, float] = {}
-    if beta != 0.0:
-        if ref_logp is None:
-            raise ValueError("beta != 0 needs the reference log-probs")
-        kl = k3_kl(logp, ref_logp)
-        per_token = per_token - beta * kl
-        stats["kl"] = float(masked_token_mean(kl.detach(), mask))
-    pg = -sequence_mean(per_token, mask)
+    """Policy (clipped surrogate with token advantages) + beta * k3 KL + vf_coef * value loss. All (M, T).
+
+    The policy term is ``grpo_loss`` itself with token-level advantages (same clipping, KL and
+    1/L_j averaging); only the baseline (a value head) differs."""
+    pg, stats = grpo_loss(logp, old_logp, ref_logp, advantages, mask, clip_eps=clip_eps, beta=beta)
     vl = value_loss(values, old_values, returns, mask, value_clip)
-    stats.update(
-        policy_loss=float(pg.detach()),
-        value_loss=float(vl.detach()),
-        clip_frac=float(masked_token_mean(is_clipped.float(), mask)),
-        ratio_mean=float(masked_token_mean(ratio.detach(), mask)),
-    )
+    stats.update(policy_loss=float(pg.detach()), value_loss=float(vl.detach()))
     return pg + vf_coef * vl, stats
 
 

@@ -75,7 +75,15 @@ def _median_ms(fn, reps):
     return statistics.median(ts), min(ts)
 
 
-def bench_latency(pol, B, tokens, reps):
+VARIANTS = [  # fast-path options per row of the table (generate(..., fast_compile=, fast_dtype=))
+    ("eager fp32 (default)", {}),
+    ("compiled fp32", {"fast_compile": True}),
+    ("eager bf16", {"fast_dtype": torch.bfloat16}),
+    ("compiled bf16", {"fast_compile": True, "fast_dtype": torch.bfloat16}),
+]
+
+
+def bench_latency(pol, B, tokens, reps, variants):
     from mobilevla.model.generation import generate
 
     p = pol.processor
@@ -85,26 +93,30 @@ def bench_latency(pol, B, tokens, reps):
     am = batch["attention_mask"]
     res = {}
 
-    @torch.inference_mode()
-    def ours_decision():
-        emb = pol.embed_inputs(batch)
-        g = generate(pol.lm, pol.tokenizer, emb, am, slots, max_new_tokens=tokens, stop=never)
-        assert g.sequences.shape[1] == tokens
-        g.reasoning_mask[:] = g.token_mask  # decode over all generated states (worst case)
-        pol.decode_actions(g)
-
     with torch.inference_mode():
         emb0 = pol.embed_inputs(batch)
 
-    @torch.inference_mode()
-    def ours_generate():
-        generate(pol.lm, pol.tokenizer, emb0, am, slots, max_new_tokens=tokens, stop=never)
+    def ours(kw):
+        @torch.inference_mode()
+        def ours_generate():
+            return generate(pol.lm, pol.tokenizer, emb0, am, slots, max_new_tokens=tokens, stop=never, **kw)
+
+        @torch.inference_mode()
+        def ours_decision():
+            emb = pol.embed_inputs(batch)
+            g = generate(pol.lm, pol.tokenizer, emb, am, slots, max_new_tokens=tokens, stop=never, **kw)
+            assert g.sequences.shape[1] == tokens
+            g.reasoning_mask[:] = g.token_mask  # decode over all generated states (worst case)
+            pol.decode_actions(g)
+
+        return ours_generate, ours_decision
 
     @torch.inference_mode()
     def hf_generate():
         out = pol.lm.generate(inputs_embeds=emb0, attention_mask=am, max_new_tokens=tokens, min_new_tokens=tokens,
                               do_sample=False, pad_token_id=pol.processor.pad_id)
         assert out.shape[1] == tokens
+        return out
 
     @torch.inference_mode()
     def hf_decision():
@@ -119,8 +131,27 @@ def bench_latency(pol, B, tokens, reps):
         ones = torch.ones(B, hs.shape[1] - L, dtype=torch.bool)
         pol.decoder(h_obs, torch.ones(h_obs.shape[:2], dtype=torch.bool), hs[:, L:], ones)
 
-    for name, fn in [("ours_generate", ours_generate), ("hf_generate", hf_generate), ("ours_decision", ours_decision), ("hf_decision", hf_decision)]:
-        res[name] = _median_ms(fn, reps)
+    res["hf_generate"] = _median_ms(hf_generate, reps)
+    res["hf_decision"] = _median_ms(hf_decision, reps)
+    hf_ids = hf_generate()
+    ref = None
+    for name, kw in variants:
+        gen_fn, dec_fn = ours(kw)
+        t = time.perf_counter()
+        g = gen_fn()  # first call: includes compilation for the compiled variants
+        first = time.perf_counter() - t
+        if ref is None:
+            ref = g
+        r = {"generate": _median_ms(gen_fn, reps), "decision": _median_ms(dec_fn, reps), "first_call_s": first}
+        same = (g.sequences == ref.sequences)
+        r["rows_equal_ref"] = int(same.all(-1).sum())
+        r["token_agreement_ref"] = float(same.float().mean())
+        # tokens before the first disagreement with the default path, averaged over rows
+        first_diff = torch.where(same.all(-1), torch.full((B,), tokens), (~same).float().argmax(-1))
+        r["prefix_ref"] = float(first_diff.float().mean())
+        r["rows_equal_hf"] = int((g.sequences == hf_ids).all(-1).sum())
+        r["max_abs_hidden_ref"] = float((g.hidden.float() - ref.hidden.float()).abs().max())
+        res[name] = r
     return res, int(batch["input_ids"].shape[1])
 
 
@@ -179,6 +210,7 @@ def main():
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--tokens", type=int, default=40)
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for tens of seconds)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from mobilevla.config import load_config
@@ -190,36 +222,48 @@ def main():
     pol.set_stage("inference")
     pol.eval()
     n_params = sum(p.numel() for p in pol.parameters())
+    variants = VARIANTS if not a.no_compile else [v for v in VARIANTS if "compile" not in v[0]]
     lines = [
-        f"Tiny preset ({n_params / 1e6:.2f}M parameters, random init), fp32, {a.threads} threads, greedy, "
+        f"Tiny preset ({n_params / 1e6:.2f}M parameters, random init), fp32 weights unless the path says bf16, {a.threads} threads, greedy, "
         f"{a.tokens} new tokens per row, median (min) of {a.reps} runs in ms. The machine is shared: load average "
         f"{load0:.2f} at start; numbers move with other jobs.",
         "",
-        "| batch | prompt tokens | ours: generate | HF generate | speed-up | ours: decision | HF decision (+2nd pass) | speed-up | decisions/s (ours) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| batch | prompt tokens | path | generate | vs HF generate | decision | vs HF decision (+2nd pass) | decisions/s | first call s (compile) | rows = default path | rows = HF | token agreement with default |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     cpu0, wall0 = time.process_time(), time.perf_counter()
     for B in (1, 8):
-        r, L = bench_latency(pol, B, a.tokens, a.reps)
-        og, hg, od, hd = r["ours_generate"], r["hf_generate"], r["ours_decision"], r["hf_decision"]
-        lines.append(
-            f"| {B} | {L} | {og[0]:.1f} ({og[1]:.1f}) | {hg[0]:.1f} ({hg[1]:.1f}) | {hg[0] / og[0]:.1f}x | "
-            f"{od[0]:.1f} ({od[1]:.1f}) | {hd[0]:.1f} ({hd[1]:.1f}) | {hd[0] / od[0]:.1f}x | {1000 * B / od[0]:.1f} |"
-        )
+        r, L = bench_latency(pol, B, a.tokens, a.reps, variants)
+        hg, hd = r["hf_generate"], r["hf_decision"]
+        lines.append(f"| {B} | {L} | HF `generate` | {hg[0]:.1f} ({hg[1]:.1f}) | 1.0x | {hd[0]:.1f} ({hd[1]:.1f}) | 1.0x | {1000 * B / hd[0]:.1f} | | | | |")
         print(lines[-1], flush=True)
+        for name, _ in variants:
+            v = r[name]
+            og, od = v["generate"], v["decision"]
+            lines.append(
+                f"| {B} | {L} | ours, {name} | {og[0]:.1f} ({og[1]:.1f}) | {hg[0] / og[0]:.1f}x | {od[0]:.1f} ({od[1]:.1f}) | {hd[0] / od[0]:.1f}x | "
+                f"{1000 * B / od[0]:.1f} | {v['first_call_s']:.1f} | {v['rows_equal_ref']}/{B} | {v['rows_equal_hf']}/{B} | "
+                f"{100 * v['token_agreement_ref']:.0f}% (first {v['prefix_ref']:.0f} tokens equal; max abs state diff {v['max_abs_hidden_ref']:.1e}) |"
+            )
+            print(lines[-1], flush=True)
     share = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
     lines.insert(1, f"CPU time this process got during the latency runs: {share:.2f} cores on average (of {a.threads} "
                     "threads asked for; below 1 means other jobs held the cores, and every number above is slower by about that factor).")
-    # one act() for the timing breakdown
-    from mobilevla.types import Observation  # noqa: F401
+    # one act() per fast-path setting for the timing breakdown
+    from mobilevla.model.fastpath import configure_fast_path
 
-    out = pol.act(_obs(0), INSTR[0], max_new_tokens=a.tokens)
+    lines.append("")
+    for name, kw in variants:
+        configure_fast_path(pol.lm, compile=kw.get("fast_compile", False), dtype=kw.get("fast_dtype", torch.float32))
+        pol.act(_obs(0), INSTR[0], max_new_tokens=a.tokens)  # warm-up
+        outs = [pol.act(_obs(0), INSTR[0], max_new_tokens=a.tokens) for _ in range(3)]
+        out = min(outs, key=lambda o: o.timing_ms["total"])
+        lines.append(f"`act()` timing breakdown, {name} (batch 1, stops at </answer> or the token limit; best of 3; ms): "
+                     + ", ".join(f"{k} {v:.1f}" for k, v in out.timing_ms.items()))
+        lines.append("")
+    configure_fast_path(pol.lm, compile=False, dtype=torch.float32)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     lines += [
-        "",
-        "`act()` timing breakdown (batch 1, stops at </answer> or the token limit; ms): "
-        + ", ".join(f"{k} {v:.1f}" for k, v in out.timing_ms.items()),
-        "",
         f"Peak memory of the tiny preset in inference: process peak RSS {rss:.0f} MiB (of which {rss0:.0f} MiB before "
         f"building the policy: Python, torch, transformers); weights {n_params * 4 / 2**20:.1f} MiB fp32; "
         f"KV cache {2 * pol.cfg.model.num_layers * pol.cfg.model.hidden_size * 4 * pol.cfg.model.max_seq_len / 2**20:.1f} MiB per sequence at max_seq_len={pol.cfg.model.max_seq_len}.",

@@ -2,13 +2,14 @@
 
 1. SFT tokens/s of the real loop (``train_sft``: data pipeline + forward + backward + AdamW)
    against the bare forward + backward + AdamW of the same model on one pre-collated batch.
-2. One GRPO update (5 inputs x 8 candidates): batched candidate sampling against sequential
-   sampling of the same candidates, as the authors' code does it.
+2. One GRPO update (5 inputs x 8 candidates): batched candidate sampling with a shared
+   prefill per input (the default), batched with the prompts repeated N times, and
+   sequential sampling of the same candidates, as the authors' code does it.
 3. Peak resident memory of each stage for the tiny preset (each in its own subprocess).
 4. Computed full-preset (navila-8b) memory: weights, gradients, AdamW state for LoRA SFT and
    GRPO (policy + frozen reference).
 
-    python benchmarks/bench_train.py [--quick] [--no-record]
+    python benchmarks/bench_train.py [--quick] [--no-record] [--only sft|grpo|memory ...]
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+# As in bench_model.py: on a shared CPU, spinning OpenMP workers cost 10-50x per small op.
+# Set before torch loads; an explicit setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -64,7 +69,7 @@ def bench_sft(toy, steps: int, bf16: bool, tmp: Path) -> dict:
     return {"precision": tag, "loop_tokens_per_s": loop_tps, "bare_tokens_per_s": bare_tps, "overhead": 1 - loop_tps / bare_tps}
 
 
-def bench_grpo(toy, init, reps: int) -> dict:
+def bench_grpo(toy, init, reps: int, compiled: bool = False) -> dict:
     from mobilevla.model import MobileVLAPolicy
     from mobilevla.train.data import EncodedDataset, load_stage_records
     from mobilevla.train.grpo import frozen_reference, grpo_update, reward_config
@@ -85,10 +90,18 @@ def bench_grpo(toy, init, reps: int) -> dict:
     params = [p for p in pol.parameters() if p.requires_grad]
     rc = reward_config(g)
     res = {}
-    for mode in ("batched", "sequential") * reps:
+    from mobilevla.model.fastpath import configure_fast_path
+
+    kw = {"shared": dict(batched=True, shared_prefill=True), "batched": dict(batched=True, shared_prefill=False), "sequential": dict(batched=False),
+          "shared_compiled": dict(batched=True, shared_prefill=True)}
+    modes = ("shared", "batched", "sequential") + (("shared_compiled",) if compiled else ())
+    timings: dict[str, dict] = {}
+    for mode in modes * reps:
+        configure_fast_path(pol.lm, compile=mode == "shared_compiled")
         t0 = time.perf_counter()
-        r = make_rollout(pol, exs, rc, g.num_generations, max_new_tokens=g.max_new_tokens, generator=torch.Generator().manual_seed(0), batched=mode == "batched")
+        r = make_rollout(pol, exs, rc, g.num_generations, max_new_tokens=g.max_new_tokens, generator=torch.Generator().manual_seed(0), **kw[mode])
         t1 = time.perf_counter()
+        configure_fast_path(pol.lm, compile=False)
         adv, _ = group_advantages(r.rewards, g.num_generations)
         batch, pos = scoring_batch(pol.processor, r.examples, r.completion_ids, r.completion_mask, r.reasoning_mask)
         grpo_update(pol, ref, r, batch, pos, adv, g, opt, acc, params)
@@ -97,8 +110,11 @@ def bench_grpo(toy, init, reps: int) -> dict:
         best = res.get(mode)
         if best is None or t2 - t0 < best["update_s"]:
             res[mode] = {"sample_s": t1 - t0, "update_s": t2 - t0, "new_tokens": new_tok}
-    res["speedup_sampling"] = res["sequential"]["sample_s"] / res["batched"]["sample_s"]
-    res["speedup_update"] = res["sequential"]["update_s"] / res["batched"]["update_s"]
+            timings[mode] = r.timing_ms
+    for mode in modes[:2] + modes[3:]:
+        res[f"speedup_sampling_{mode}"] = res["sequential"]["sample_s"] / res[mode]["sample_s"]
+        res[f"speedup_update_{mode}"] = res["sequential"]["update_s"] / res[mode]["update_s"]
+    res["timing_ms"] = timings
     return res
 
 
@@ -165,7 +181,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer steps (noisier)")
     ap.add_argument("--no-record", action="store_true", help="print only; do not write benchmarks/RESULTS.md")
+    ap.add_argument("--compile", action="store_true", help="GRPO: add a row with the compiled decode step (compiles once, tens of seconds)")
+    ap.add_argument("--only", choices=["sft", "grpo", "memory"], action="append", help="run only these parts (repeatable); default all")
     args = ap.parse_args()
+    parts = set(args.only or ["sft", "grpo", "memory"])
+    if parts != {"sft", "grpo", "memory"} and not args.no_record:
+        ap.error("--only runs are not recorded (the section holds all parts); add --no-record")
     from mobilevla.model import MobileVLAPolicy
     from mobilevla.train.sft import train_sft
     from mobilevla.train.toydata import corpus, make_toy_dataset
@@ -173,29 +194,45 @@ def main() -> None:
     steps = 10 if args.quick else 30
     tmp = Path(tempfile.mkdtemp(prefix="bench_train."))
     toy = make_toy_dataset(tmp / "toy", per_family=4, image_size=64)
-    sft = [bench_sft(toy, steps, bf16, tmp) for bf16 in (False, True)]
-    # a briefly trained policy, so GRPO candidates have realistic lengths
-    cfg = _cfg(["sft.max_steps=40", "sft.batch_size=8", "sft.lr=2e-3", "sft.save_every=100000"])
-    init = train_sft(cfg, [toy["step"]], tmp / "init", stage="action", corpus=corpus()).final
-    grpo = bench_grpo(toy, init, reps=1 if args.quick else 2)
-    mem = bench_memory(toy, init, tmp)
-    full = full_preset_memory()
+    lines: list[str] = []
+    if "sft" in parts:
+        sft = [bench_sft(toy, steps, bf16, tmp) for bf16 in (False, True)]
+        lines += ["### SFT throughput (tiny preset, batch 8, stage 2 with the decoder)", "",
+                  "| precision | loop tokens/s (data + fwd + bwd + AdamW) | bare fwd + bwd + AdamW tokens/s | data-pipeline cost |", "|---|---|---|---|"]
+        for s in sft:
+            lines.append(f"| {s['precision']} | {s['loop_tokens_per_s']:.0f} | {s['bare_tokens_per_s']:.0f} | {100 * s['overhead']:.0f}% |")
+    if parts & {"grpo", "memory"}:
+        # a briefly trained policy, so GRPO candidates have realistic lengths
+        cfg = _cfg(["sft.max_steps=40", "sft.batch_size=8", "sft.lr=2e-3", "sft.save_every=100000"])
+        init = train_sft(cfg, [toy["step"]], tmp / "init", stage="action", corpus=corpus()).final
+    if "grpo" in parts:
+        grpo = bench_grpo(toy, init, reps=1 if args.quick else 2, compiled=args.compile)
+        sh, b, q = grpo["shared"], grpo["batched"], grpo["sequential"]
 
-    lines = ["### SFT throughput (tiny preset, batch 8, stage 2 with the decoder)", "",
-             "| precision | loop tokens/s (data + fwd + bwd + AdamW) | bare fwd + bwd + AdamW tokens/s | data-pipeline cost |", "|---|---|---|---|"]
-    for s in sft:
-        lines.append(f"| {s['precision']} | {s['loop_tokens_per_s']:.0f} | {s['bare_tokens_per_s']:.0f} | {100 * s['overhead']:.0f}% |")
-    b, q = grpo["batched"], grpo["sequential"]
-    lines += ["", "### One GRPO update (5 inputs x 8 candidates, max 64 new tokens)", "",
-              "| sampling | sampling + scoring s | whole update s | new tokens |", "|---|---|---|---|",
-              f"| batched (ours) | {b['sample_s']:.2f} | {b['update_s']:.2f} | {b['new_tokens']} |",
-              f"| sequential (authors') | {q['sample_s']:.2f} | {q['update_s']:.2f} | {q['new_tokens']} |",
-              "", f"Speed-up: sampling {grpo['speedup_sampling']:.1f}x, whole update {grpo['speedup_update']:.1f}x.",
-              "", "### Peak resident memory per stage (tiny preset, CPU, whole process incl. Python/torch)", "",
-              "| stage | peak RSS MB |", "|---|---|"]
-    lines += [f"| {k} | {v:.0f} |" for k, v in mem.items()]
-    lines += ["", "### navila-8b, computed (GiB; activations, KV cache and frozen encoders not included)", "", "| item | GiB |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in full]
+        def brk(mode):
+            t = grpo["timing_ms"][mode]
+            return ", ".join(f"{k} {t[k] / 1e3:.2f}" for k in ("encode", "prefill", "generate", "score") if k in t)
+
+        lines += ["" if lines else "", "### One GRPO update (5 inputs x 8 candidates, max 64 new tokens)", "",
+                  "| sampling | sampling + scoring s | whole update s | new tokens | speed-up sampling / update | sampling breakdown s |", "|---|---|---|---|---|---|",
+                  f"| batched, shared prefill (ours, default) | {sh['sample_s']:.2f} | {sh['update_s']:.2f} | {sh['new_tokens']} | {grpo['speedup_sampling_shared']:.1f}x / {grpo['speedup_update_shared']:.1f}x | {brk('shared')} |",
+                  f"| batched, prompts repeated N times | {b['sample_s']:.2f} | {b['update_s']:.2f} | {b['new_tokens']} | {grpo['speedup_sampling_batched']:.1f}x / {grpo['speedup_update_batched']:.1f}x | {brk('batched')} |",
+                  f"| sequential (authors') | {q['sample_s']:.2f} | {q['update_s']:.2f} | {q['new_tokens']} | 1.0x / 1.0x | {brk('sequential')} |",
+                  *([f"| batched, shared prefill, compiled decode step (best run, compilation excluded) | {grpo['shared_compiled']['sample_s']:.2f} | "
+                     f"{grpo['shared_compiled']['update_s']:.2f} | {grpo['shared_compiled']['new_tokens']} | {grpo['speedup_sampling_shared_compiled']:.1f}x / "
+                     f"{grpo['speedup_update_shared_compiled']:.1f}x | {brk('shared_compiled')} |"] if args.compile else []),
+                  "", "Same generator seed in every mode. Shared prefill and repeated prompts give the same candidates up to float rounding "
+                  "(identical in the micro test model, tests/test_train_rollout_sampling.py); here a prefill over 5 vs 40 rows rounds differently, "
+                  "some samples diverge, and the new-token counts differ a little.",
+                  "Speed-ups are against the sequential row; best of the repetitions per mode."]
+    if "memory" in parts:
+        mem = bench_memory(toy, init, tmp)
+        lines += ["", "### Peak resident memory per stage (tiny preset, CPU, whole process incl. Python/torch)", "",
+                  "| stage | peak RSS MB |", "|---|---|"]
+        lines += [f"| {k} | {v:.0f} |" for k, v in mem.items()]
+        full = full_preset_memory()
+        lines += ["", "### navila-8b, computed (GiB; activations, KV cache and frozen encoders not included)", "", "| item | GiB |", "|---|---|"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in full]
     body = "\n".join(lines) + "\n\nThe machine is shared during development: numbers are noisy; each table compares side by side in one run."
     print(body)
     if not args.no_record:

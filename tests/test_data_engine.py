@@ -136,3 +136,42 @@ def test_torn_journal_line_is_repaired(tmp_path):
     res2 = generate(src, tmp_path / "out", DataConfig(), progress=False)
     assert res2.requested == 2 and res2.dataset.read_bytes() == expected
     assert len(j.read_text().splitlines()) == len(lines)
+
+
+def test_step_facts_observable_withholds_what_only_the_simulator_knows(tmp_path):
+    from mobilevla.data.requests import PRIVILEGED_STEP_FACTS, plan_requests
+
+    src = load_sources([_trajs(tmp_path / "t", 2)])
+    mix = {"episode": 1.0, "step": 1.0, "nav": 1.0}
+    obs = [r for r in plan_requests(src, DataConfig(mix=mix)) if r.granularity in ("step", "nav")]
+    priv = [r for r in plan_requests(src, DataConfig(mix=mix, step_facts="privileged")) if r.granularity in ("step", "nav")]
+    assert obs and len(obs) == len(priv)
+    assert all(k not in r.facts for r in obs for k in PRIVILEGED_STEP_FACTS)
+    assert all("objects" in r.facts and "obstacle_ahead_m" in r.facts for r in obs)
+    assert all(k in r.facts for r in priv for k in ("progress", "distance_to_goal_m"))
+    out_o = generate(src, tmp_path / "o", DataConfig(mix=mix), progress=False).dataset.read_text()
+    out_p = generate(src, tmp_path / "p", DataConfig(mix=mix, step_facts="privileged"), progress=False).dataset.read_text()
+    steps_o = [json.loads(l)["output"] for l in out_o.splitlines() if '"granularity":"step"' in l]
+    steps_p = [json.loads(l)["output"] for l in out_p.splitlines() if '"granularity":"step"' in l]
+    assert not any("m away" in t or "% of" in t for t in steps_o)
+    assert all("m away" in t for t in steps_p)
+    with pytest.raises(ValueError, match="step_facts"):
+        DataConfig(step_facts="oracle")
+
+
+def test_template_teacher_says_whether_the_goal_object_is_in_view():
+    import random
+
+    from mobilevla.data.template_teacher import _goal_in_view
+
+    stool = {"category": "stool", "color": "green", "bearing_deg": 2, "distance_m": 1.1}
+    chair = {"category": "chair", "color": "red", "bearing_deg": 50, "distance_m": 2.0}
+    f = {"goal": "the green stool in the office", "objects": [chair, stool]}
+    s = _goal_in_view(random.Random(0), [], f)
+    assert "green stool" in s and "1.1 m straight ahead" in s
+    f = {"goal": "the green stool in the office", "objects": [chair]}
+    assert "not" in _goal_in_view(random.Random(0), [], f) or "cannot" in _goal_in_view(random.Random(0), [], f)
+    # no goal description: the instruction's last named landmark
+    assert "red chair, is 2 m on my left" in _goal_in_view(random.Random(1), ["sofa", "chair"], {"objects": [chair]}) \
+        or "red chair, 2 m on my left" in _goal_in_view(random.Random(1), ["sofa", "chair"], {"objects": [chair]})
+    assert _goal_in_view(random.Random(0), [], {"objects": [chair]}) == ""

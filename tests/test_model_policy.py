@@ -230,3 +230,20 @@ def test_sampling_is_seeded_and_logprobs_are_the_models(trained):
         with torch.no_grad():
             tf = pol(p.collate([ex]), run_decoder=False)
         torch.testing.assert_close(tf["token_logprobs"][0, -n:], g1.token_logprobs[b, :n], atol=1e-4, rtol=1e-4)
+
+
+def test_history_format_nav_writes_only_the_executed_commands():
+    from mobilevla.config import load_config
+    from mobilevla.model import MobileVLAPolicy
+
+    hist = [{"step": 3, "pose": [1.0, 2.0, 0.1], "action": {"velocity": [0.5, 0.0, 0.0], "behavior": "locomotion"}, "nav_action": "move forward 20 cm"},
+            {"step": 4, "pose": [1.2, 2.0, 0.1], "action": {"velocity": [0.0, 0.0, 0.8], "behavior": "locomotion"}}]
+    cfg = load_config("tiny", overrides=["model.hidden_size=32", "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64",
+                                         "model.vocab_size=300", "model.history_format=nav"])
+    proc = MobileVLAPolicy.build(cfg).processor
+    assert proc.history_text(hist) == "History: move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
+    proc.cfg.history_format = "json"
+    assert proc.history_text(hist).startswith('History: [{"step":3,"pose":[1.0,2.0,0.1]')
+    cfg.model.history_format = "yaml"
+    with pytest.raises(ValueError, match="history_format"):
+        MobileVLAPolicy.build(cfg)

@@ -87,3 +87,29 @@ def test_cli_render_writes_pictures(tmp_path):
     assert r.returncode == 0, r.stderr
     for f in ("topdown.png", "ego_rgb.png", "ego_depth.png", "ego.gif", "semantic_map.json", "chase.png"):
         assert (out / f).stat().st_size > 0
+
+
+def test_vln_expert_faces_the_goal_landmark_before_it_stops():
+    """"Stop next to the X": the expert's last decision is taken facing X, so that the stop is
+    visible in its last frame."""
+    import math
+
+    from mobilevla.tasks.suites import vln_to_spec
+    from mobilevla.tasks.vln_suite import VLNSuiteOptions, generate_vln_suite
+
+    eps, _ = generate_vln_suite("r2r", "train", 4, VLNSuiteOptions(episodes_per_scene=2, min_rooms=2, max_rooms=2, min_geodesic_m=3.0, max_geodesic_m=6.0))
+    specs = [vln_to_spec(e, "train") for e in eps if e.info.get("goal_landmark")]
+    assert specs, "no episode names a goal landmark"
+    env = MobileVLAEnv(SimConfig(render=False))
+    try:
+        for spec in specs[:2]:
+            assert spec.params["goal_landmark"]
+            r = run_expert(env, spec)
+            assert r["success"] and r["stopped"]
+            o = env.scene.object(spec.params["goal_landmark"])
+            p = env.pose
+            bearing = math.atan2(o.position[1] - p.y, o.position[0] - p.x) - p.yaw
+            bearing = math.atan2(math.sin(bearing), math.cos(bearing))
+            assert abs(math.degrees(bearing)) < 5.0, (spec.episode_id, math.degrees(bearing))
+    finally:
+        env.close()

@@ -25,14 +25,14 @@ def test_sft_then_grpo_loss_falls_and_reward_rises(tmp_path):
     assert last["loss"] < 0.5 * first["loss"], (first, last)
     assert last["loss_loc"] < first["loss_loc"] and last["loss_beh"] < first["loss_beh"]
 
-    gcfg = load_config(overrides=MICRO + ["grpo.steps=40", "grpo.lr=2e-4", "grpo.max_new_tokens=64", "grpo.epochs_per_batch=2", "grpo.save_every=0"])
+    gcfg = load_config(overrides=MICRO + ["grpo.steps=80", "grpo.lr=2e-4", "grpo.max_new_tokens=64", "grpo.epochs_per_batch=2", "grpo.save_every=0"])
     pol = sft.policy
     ds = EncodedDataset(load_stage_records([toy["step"]], "grpo"), pol.processor, with_target=False)
     exs = [ds[i] for i in range(len(ds))]
     rc = reward_config(gcfg.grpo)
-    before = evaluate_rewards(pol, exs, rc, 8, seed=123, max_new_tokens=64)
+    before = evaluate_rewards(pol, exs, rc, 16, seed=123, max_new_tokens=64)
     grpo = train_grpo(gcfg, [toy["step"]], tmp_path / "grpo", init=sft.final)
-    after = evaluate_rewards(grpo.policy, exs, rc, 8, seed=123, max_new_tokens=64)
+    after = evaluate_rewards(grpo.policy, exs, rc, 16, seed=123, max_new_tokens=64)
     print(before, after)
     assert after["reward"] > before["reward"] + 0.02, (before, after)
     assert all(h["kl"] >= 0 for h in grpo.history)

@@ -174,3 +174,19 @@ def test_sft_balanced_behavior_weighting_changes_only_the_behavior_term(toy, ini
     assert b["loss_beh"] != pytest.approx(p["loss_beh"])  # the toy data's behaviors are not uniform
     with pytest.raises(ValueError, match="behavior_weighting"):
         train_sft(load_config(overrides=base + ["sft.behavior_weighting=focal"]), [toy["step"]], tmp_path / "bad", stage="action", init=init_ckpt)
+
+
+def test_sft_stop_repeat_adds_the_stop_records_to_each_epoch(toy, init_ckpt, tmp_path):
+    from mobilevla.train.data import load_stage_records
+    from mobilevla.train.sft import train_sft
+
+    recs = load_stage_records([toy["step"]], "action_sft")
+    n_stop = sum(1 for sr in recs if sr.record.action is not None and sr.record.action.behavior == "stop")
+    assert 0 < n_stop < len(recs)
+    base = MICRO + ["sft.batch_size=4", "sft.epochs=1", "sft.max_steps=0", "sft.log_every=100", "sft.save_every=0"]
+    plain = train_sft(load_config(overrides=base), [toy["step"]], tmp_path / "plain", stage="action", init=init_ckpt, write_final=False)
+    rep = train_sft(load_config(overrides=base + ["sft.stop_repeat=3"]), [toy["step"]], tmp_path / "rep", stage="action", init=init_ckpt, write_final=False)
+    assert plain.steps == math.ceil(len(recs) / 4)
+    assert rep.steps == math.ceil((len(recs) + 2 * n_stop) / 4)
+    with pytest.raises(ValueError, match="stop_repeat"):
+        train_sft(load_config(overrides=base + ["sft.stop_repeat=0"]), [toy["step"]], tmp_path / "bad", stage="action", init=init_ckpt)

@@ -54,11 +54,16 @@ class DemoPreset:
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
+    # what step / nav rationales may state (data.step_facts): observable | privileged
+    step_facts: str = "observable"
     # training
     sft_long_steps: int = 4
     sft_action_steps: int = 8
     batch_size: int = 8
-    sft_lr: float = 2e-4
+    # The paper's 2e-4 is for LoRA on a pretrained 8B backbone; a backbone trained from scratch
+    # learns far faster at 1e-3 (measured: L_CoT 1.65 -> 0.56 after 400 SFT-2 steps, and only
+    # then does greedy reasoning stop looping)
+    sft_lr: float = 1e-3
     grpo_steps: int = 2
     grpo_generations: int = 4
     grpo_inputs: int = 2
@@ -83,8 +88,12 @@ class DemoPreset:
     seed: int = 0
 
 
+# The demo's model: the tiny preset made smaller (0.6M backbone parameters), the history as the
+# executed commands only (model.history_format=nav: ~30 instead of ~230 prompt tokens, so SFT
+# steps take half the time), and every `stop` step sample shown 3 times per epoch (one stop per
+# trajectory is 3% of the step samples).
 SMALL_MODEL = ["model.hidden_size=128", "model.num_layers=2", "model.num_heads=4", "model.intermediate_size=344",
-               "model.rgb_tokens=8", "model.vocab_size=1024"]
+               "model.rgb_tokens=8", "model.vocab_size=1024", "model.history_format=nav", "sft.stop_repeat=3"]
 
 PRESETS: dict[str, DemoPreset] = {
     "smoke": DemoPreset(
@@ -94,9 +103,9 @@ PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick",
-        vln_train={"r2r": 48},
-        sft_long_steps=60,
-        sft_action_steps=400,
+        vln_train={"r2r": 96},
+        sft_long_steps=200,
+        sft_action_steps=2000,
         batch_size=8,
         grpo_steps=20,
         grpo_generations=4,
@@ -104,7 +113,7 @@ PRESETS: dict[str, DemoPreset] = {
         max_new_tokens=160,
         model_overrides=list(SMALL_MODEL),
         folds=3,
-        eval_episodes=8,
+        eval_episodes=16,
         rxr_episodes=0,
         quard_per_task=2,
         g1_per_task=1,
@@ -169,6 +178,10 @@ class Stages:
         tag = f"[demo {self.k}/{self.total}] {name}"
         if done.exists():
             info = json.loads(done.read_text(encoding="utf-8"))
+            want = json.loads(json.dumps(inputs, default=str))
+            if "inputs" in info and info["inputs"] != want:
+                raise SystemExit(f"{tag}: {folder} was made with other settings ({info['inputs']!r}, now {want!r}); "
+                                 f"use another --out or delete {folder}")
             self.say(f"{tag}: done before ({folder}), skipped")
             self.timings[name] = float(info.get("seconds", 0.0))
             return info
@@ -346,15 +359,16 @@ class Pipeline:
         from .data.config import DataConfig
 
         p = self.p
-        base = self.shared / "data"
+        base = self.shared / ("data" if p.step_facts == "observable" else f"data-{p.step_facts}")
 
         def gen(d: Path) -> dict[str, Any]:
             from .data.engine import generate, load_sources
 
-            res = generate(load_sources(traj["trajectories"]), d, DataConfig(mix=dict(p.mix), seed=p.seed), progress=self.progress)
+            dcfg = DataConfig(mix=dict(p.mix), seed=p.seed, step_facts=p.step_facts)
+            res = generate(load_sources(traj["trajectories"]), d, dcfg, progress=self.progress)
             return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
 
-        info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, {"mix": p.mix})
+        info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, {"mix": p.mix, "step_facts": p.step_facts})
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:
             return ds

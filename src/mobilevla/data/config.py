@@ -80,6 +80,10 @@ class DataConfig:
     episode_frames: int = 6  # RGB frames sampled across the episode for episode samples
     nav_max_cm: float = 300.0  # a nav sample merges identical primitives up to this much
     nav_max_deg: float = 90.0
+    # What a step / nav rationale may state: "observable" (room, objects in view, free space ahead,
+    # whether the goal object is in view, the action) or "privileged" (also the route's progress,
+    # the geodesic distance to the goal and the next bend, which only the simulator knows).
+    step_facts: str = "observable"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -88,6 +92,8 @@ class DataConfig:
             raise ValueError(f"data.mix has unknown granularities {bad}; expected {list(GRANULARITY_ORDER)}")
         if any(float(v) < 0 for v in self.mix.values()) or not any(float(v) > 0 for v in self.mix.values()):
             raise ValueError(f"data.mix weights must be >= 0 with at least one > 0, got {self.mix}")
+        if self.step_facts not in ("observable", "privileged"):
+            raise ValueError(f"data.step_facts must be observable or privileged, got {self.step_facts!r}")
 
 
 # `mobilevla data generate --preset NAME`: train-split episodes per suite (QUARD: in all, cycling

@@ -200,10 +200,21 @@ def _r(x: float | None, n: int = 2) -> float | None:
     return None if x is None else round(float(x), n) + 0.0
 
 
-def _step_facts(t: Trajectory, i: int) -> dict[str, Any]:
+# Step facts only the simulator knows: the route's progress, the geodesic distance to the goal and
+# the next bend of the shortest path. With ``DataConfig.step_facts = "observable"`` (the default)
+# they are withheld from the teacher, so that a step rationale explains the action from what the
+# robot perceives and remembers (the paper's definition of step-level reasoning); a model that is
+# taught to state them has to hallucinate them at test time.
+PRIVILEGED_STEP_FACTS = ("progress", "distance_to_goal_m", "next_turn", "next_turn_distance_m")
+STEP_FACTS = ("observable", "privileged")
+
+
+def _step_facts(t: Trajectory, i: int, mode: str = "observable") -> dict[str, Any]:
+    if mode not in STEP_FACTS:
+        raise ValueError(f"data.step_facts must be one of {list(STEP_FACTS)}, got {mode!r}")
     s = t.steps[i]
     objs = sorted(s.objects_in_view, key=lambda o: o.distance_m)
-    return {
+    facts = {
         "room": s.room,
         "progress": _r(s.progress),
         "distance_to_goal_m": _r(s.distance_to_goal_m),
@@ -220,6 +231,10 @@ def _step_facts(t: Trajectory, i: int) -> dict[str, Any]:
         "goal": t.goal_description,
         "embodiment": t.embodiment,
     }
+    if mode == "observable":
+        for k in PRIVILEGED_STEP_FACTS:
+            facts.pop(k)
+    return facts
 
 
 def _history(t: Trajectory, i: int, n: int) -> list[dict[str, Any]]:
@@ -362,12 +377,12 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
-            facts=_step_facts(t, i), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
+            facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
         ))
     # nav
     for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg):
         s = t.steps[i]
-        facts = _step_facts(t, i)
+        facts = _step_facts(t, i, cfg.step_facts)
         facts["nav_command"] = cmd.text()
         out["nav"].append(AnnotationRequest(
             id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,

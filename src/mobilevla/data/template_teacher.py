@@ -1,8 +1,10 @@
 """The offline, deterministic template teacher (the paper's "Template-CoT" source).
 
 Its reasoning is built only from what the simulator labelled (objects in view with bearing and
-distance, progress, the next turn, the free distance ahead, the executed action), with phrasing
-varied by a generator seeded from the sample id: the same sample always gets the same text.
+distance, whether the goal object is among them, the room, the free distance ahead, the executed
+action; the route's progress, the goal distance and the next bend only when the request carries
+them, ``data.step_facts=privileged``), with phrasing varied by a generator seeded from the sample
+id: the same sample always gets the same text.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Any
 
 from ..schema import format_output
 
-TEMPLATE_VERSION = "template-v1"
+TEMPLATE_VERSION = "template-v2"  # v2: says whether the goal object is in view
 
 
 def _rng(key: str) -> random.Random:
@@ -48,6 +50,33 @@ def _goal_sentence(rng: random.Random, targets: list[str], instruction: str) -> 
         ])
     short = instruction.strip().rstrip(".")
     return rng.choice([f'The instruction is: "{short}".', f'I am carrying out "{short}".'])
+
+
+def _norm(name: str) -> str:
+    return name.replace("_", " ").strip().lower()
+
+
+def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> str:
+    """Whether the goal object is among the objects in view: the trajectory's goal object
+    (``facts["goal"]``, e.g. "the green stool in the office") or else the instruction's last
+    named landmark."""
+    objects = f.get("objects", [])
+    desc = _norm(f.get("goal") or "")
+    if desc:
+        name = desc.removeprefix("the ").split(" in the ")[0]
+        seen = [o for o in objects if _norm(f"{o.get('color') or ''} {o['category']}") == name or _norm(o["category"]) == name]
+    elif targets:
+        name = _norm(targets[-1])
+        seen = [o for o in objects if _norm(o["category"]) == name]
+    else:
+        return ""
+    if not seen:
+        return rng.choice([f"The {name} is not in view yet.", f"I cannot see the {name} yet."])
+    o = min(seen, key=lambda o: o["distance_m"])
+    color = f"{o['color']} " if o.get("color") else ""
+    where = f"{o['distance_m']:g} m {_direction(o['bearing_deg'])}"
+    cat = _norm(o["category"])
+    return rng.choice([f"The goal, the {color}{cat}, is {where}.", f"I see the goal, the {color}{cat}, {where}."])
 
 
 def _where(rng: random.Random, f: dict[str, Any]) -> str:
@@ -136,7 +165,8 @@ class TemplateTeacher:
         if g == "episode":
             reasoning = self._episode(rng, request)
         else:
-            parts = [_goal_sentence(rng, request.targets, request.instruction), _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
+            parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f),
+                     _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
             if g == "step":
                 parts.append(_decision(rng, f["action"]))
             else:

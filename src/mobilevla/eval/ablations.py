@@ -164,8 +164,23 @@ def measured_columns(runs: dict[str, Any], interface: str, rl_info: dict[str, An
     return out
 
 
+def ablation_presets() -> dict[str, Any]:
+    """The demo's presets plus ``medium``: the quick preset's model and settings at about 40% of
+    its training (48 train episodes, SFT-2 800 steps) and 2 folds of 16 val_unseen episodes, so
+    that a row that retrains SFT takes about 5 minutes on 2 cores and one that only reruns the RL
+    stage about 2."""
+    from ..demo import PRESETS
+
+    q = PRESETS["quick"]
+    medium = replace(q, name="medium", vln_train={"r2r": 48}, sft_long_steps=120, sft_action_steps=800, folds=2,
+                     eval_episodes=16, parsing_folds=2, quard_per_task=0, g1_per_task=0, html_pages=0)
+    return {**PRESETS, "medium": medium}
+
+
 def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablations", progress: bool = False) -> dict[str, Any]:
-    from ..demo import PRESETS, Pipeline
+    from ..demo import Pipeline
+
+    PRESETS = ablation_presets()
 
     if name not in ABLATIONS:
         import difflib
@@ -205,7 +220,7 @@ def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablat
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mobilevla.eval.ablations", description=__doc__.split("\n\n")[0])
     ap.add_argument("name", nargs="?", help=f"one of {sorted(ABLATIONS)} or 'all'")
-    ap.add_argument("--preset", choices=("smoke", "quick"), default="smoke")
+    ap.add_argument("--preset", choices=("smoke", "medium", "quick"), default="smoke")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--list", action="store_true", help="list the ablations and their rows")
     ap.add_argument("--progress", action="store_true")

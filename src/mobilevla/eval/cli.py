@@ -57,7 +57,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
 
     a = sub.add_parser("ablation", help="run one of the paper's ablation tables at tiny scale (or 'all', or --list)")
     a.add_argument("name", nargs="?", help="ablation name, or 'all'")
-    a.add_argument("--preset", choices=("smoke", "quick"), default="smoke")
+    a.add_argument("--preset", choices=("smoke", "medium", "quick"), default="smoke")
     a.add_argument("--out", default="runs/ablations")
     a.add_argument("--list", action="store_true", help="list the ablations and their rows")
     a.set_defaults(func=_cmd_ablation)

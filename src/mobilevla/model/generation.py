@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .backbone import lm_parts
-from .fastpath import FastLlama, supports_fast_path
+from .fastpath import FastLlama, fast_path_options, supports_fast_path
 from .tokenizer import END_ANSWER, END_THINK, THINK, single_token_id
 
 
@@ -91,6 +91,18 @@ class StopSpec:
         return [s >= lo and e <= hi and e > s for s, e in zip(starts, ends)]
 
 
+def _categorical(probs: torch.Tensor, generator) -> torch.Tensor:
+    """One draw per row from unnormalised non-negative ``probs`` (B, V) -> (B,) ids.
+
+    Inverse CDF: one uniform per row against the row's float64 cumulative sum (exact up to
+    float64 rounding; zero-probability entries are never drawn). Same distribution as
+    ``torch.multinomial(probs, 1)``, which on a CPU draws V exponentials per row (2.7 ms per
+    step for 40 rows x 2048 tokens, more than the rest of the sampling step)."""
+    cdf = probs.double().cumsum(-1)  # (B, V)
+    u = torch.rand(probs.shape[0], 1, dtype=torch.float64, generator=generator, device=probs.device) * cdf[:, -1:]
+    return torch.searchsorted(cdf, u, right=True)[:, 0].clamp_(max=probs.shape[-1] - 1)
+
+
 def _sample(logits: torch.Tensor, temperature: float, top_p: float, generator) -> torch.Tensor:
     """(B, V) float logits -> (B,) ids."""
     if temperature <= 0:
@@ -100,9 +112,9 @@ def _sample(logits: torch.Tensor, temperature: float, top_p: float, generator) -
         sp, si = probs.sort(-1, descending=True)
         cum = sp.cumsum(-1)
         sp = torch.where(cum - sp > top_p, torch.zeros_like(sp), sp)  # keep the smallest nucleus
-        pick = torch.multinomial(sp, 1, generator=generator)  # (B, 1) in sorted order
-        return si.gather(-1, pick)[:, 0]
-    return torch.multinomial(probs, 1, generator=generator)[:, 0]
+        pick = _categorical(sp, generator)  # (B,) in sorted order
+        return si.gather(-1, pick[:, None])[:, 0]
+    return _categorical(probs, generator)
 
 
 @torch.no_grad()
@@ -120,26 +132,47 @@ def generate(
     generator: torch.Generator | None = None,
     stop: StopSpec | None = None,
     use_fast_path: bool = True,
+    num_repeats: int = 1,
+    fast_compile: bool | None = None,
+    fast_dtype: torch.dtype | None = None,
 ) -> GenerationOutput:
+    """``num_repeats`` = N > 1: the B prompts are prefilled once and each is continued by N
+    rows (output row b*N + j, as ``repeat_interleave``): the same result as generating from
+    the prompts repeated N times, without N-fold prefill. ``fast_compile`` / ``fast_dtype``
+    override the model's fast-path options (``fastpath.configure_fast_path``)."""
     stop = stop or StopSpec(tok)
     base, body, head = lm_parts(lm)
-    B, L, d = inputs_embeds.shape
+    B0, L, d = inputs_embeds.shape
+    N = int(num_repeats)
+    if N < 1:
+        raise ValueError(f"num_repeats must be >= 1, got {num_repeats}")
+    B = B0 * N
     dev = inputs_embeds.device
     pad_id = int(tok.pad_token_id)
     t0 = time.perf_counter()
     am = attention_mask.to(torch.long)
     padded = bool((am == 0).any())
-    pos = (am.cumsum(-1) - 1).clamp(min=0)  # (B, L)
+    pos = (am.cumsum(-1) - 1).clamp(min=0)  # (B0, L)
     fast = None
     if use_fast_path and supports_fast_path(base):
-        fast = FastLlama(base, B, L + max_new_tokens, inputs_embeds.dtype, dev)
-        hs = fast.prefill(inputs_embeds, am, pos)  # (B, L, d)
+        opts = fast_path_options(base)
+        comp = opts["compile"] if fast_compile is None else fast_compile
+        cdt = fast_dtype if fast_dtype is not None else opts["dtype"]
+        fast = FastLlama(base, B0, L + max_new_tokens, inputs_embeds.dtype, dev, compute_dtype=cdt, compiled=comp)
+        hs = fast.prefill(inputs_embeds, am, pos)  # (B0, L, d)
+        fast.expand(N)
     else:
         out = body(inputs_embeds=inputs_embeds, attention_mask=am if padded else None, position_ids=pos, use_cache=True)
-        hs, cache = out.last_hidden_state, out.past_key_values  # (B, L, d)
+        hs, cache = out.last_hidden_state, out.past_key_values  # (B0, L, d)
+        if N > 1:
+            cache.batch_repeat_interleave(N)
     n_obs = int(obs_positions[0].sum())
-    obs_hidden = hs[obs_positions.bool()].view(B, n_obs, d)  # (B, N_obs, d)
-    logits = head(hs[:, -1]).float()  # (B, V)
+    obs_hidden = hs[obs_positions.bool()].view(B0, n_obs, d)  # (B0, N_obs, d)
+    logits = head(hs[:, -1]).float()  # (B0, V)
+    if N > 1:
+        obs_hidden, logits = obs_hidden.repeat_interleave(N, 0), logits.repeat_interleave(N, 0)
+        am, pos = am.repeat_interleave(N, 0), pos.repeat_interleave(N, 0)
+        attention_mask = attention_mask.repeat_interleave(N, 0)
     t1 = time.perf_counter()
 
     temp = temperature if sample else 0.0
@@ -175,14 +208,14 @@ def generate(
         if (any_done and bool(done.all())) or t == max_new_tokens - 1:
             break
         if fast is not None:
-            h = fast.step(nxt, next_pos)  # (B, 1, d)
+            h, logits = fast.step(nxt, next_pos)  # (B, d), (B, V) fp32
         else:
             if padded:
                 am = torch.cat([am, torch.ones(B, 1, dtype=am.dtype, device=dev)], 1)
             o = body(input_ids=nxt[:, None], attention_mask=am if padded else None, position_ids=next_pos[:, None], cache=cache, use_cache=True)
-            h = o.last_hidden_state  # (B, 1, d)
-        hidden[:, t] = h[:, 0]
-        logits = head(h[:, 0]).float()
+            h = o.last_hidden_state[:, 0]  # (B, d)
+            logits = head(h).float()
+        hidden[:, t] = h
         next_pos = next_pos + 1
     t2 = time.perf_counter()
 

@@ -41,6 +41,8 @@ class MobileVLAProcessor:
         self.eos_id = int(tokenizer.eos_token_id)
         self.obs_ids = {m: int(tokenizer.convert_tokens_to_ids(t)) for m, t in OBS_TOKENS.items()}
         self.n_tokens = {"rgb": cfg.rgb_frames * cfg.rgb_tokens, "depth": cfg.depth_tokens, "point": cfg.point_tokens}
+        if getattr(cfg, "history_format", "json") not in ("json", "nav"):
+            raise ValueError(f"model.history_format must be json or nav, got {cfg.history_format!r}")
 
     @property
     def num_obs_tokens(self) -> int:
@@ -111,12 +113,22 @@ class MobileVLAProcessor:
         return out
 
     # ------------------------------------------------------------------ text
-    @staticmethod
-    def history_text(history: Any) -> str:
-        """History (any JSON) as the line ``History: <compact JSON>``; empty for none."""
+    def history_text(self, history: Any) -> str:
+        """History as one line; empty for none. ``model.history_format``: ``json`` writes the
+        authors' state-action pairs verbatim (``History: <compact JSON>``); ``nav`` writes only
+        each pair's executed command (``History: move forward 20 cm; turn left 15 degrees``),
+        about a seventh of the tokens and without world-frame poses."""
         if history is None or history == [] or history == "":
             return ""
-        h = history if isinstance(history, str) else json.dumps(history, ensure_ascii=False, separators=(",", ":"))
+        fmt = getattr(self.cfg, "history_format", "json")
+        if isinstance(history, str):
+            h = history
+        elif fmt == "nav" and isinstance(history, list) and all(isinstance(e, dict) for e in history):
+            h = "; ".join(_nav_of(e) for e in history)
+        elif fmt in ("json", "nav"):
+            h = json.dumps(history, ensure_ascii=False, separators=(",", ":"))
+        else:
+            raise ValueError(f"model.history_format must be json or nav, got {fmt!r}")
         return f"History: {h}\n"
 
     def prompt_text(self, instruction: str, history: Any = None, granularity: str = "step") -> str:
@@ -240,6 +252,15 @@ class MobileVLAProcessor:
             if all(have):
                 out[k] = torch.stack([e[k] for e in examples])
         return out
+
+
+def _nav_of(entry: dict[str, Any]) -> str:
+    """One history entry as its executed command: ``nav_action``, else the action itself."""
+    if entry.get("nav_action"):
+        return str(entry["nav_action"])
+    a = entry.get("action") or {}
+    v = a.get("velocity") or [0.0, 0.0, 0.0]
+    return f"{a.get('behavior', 'locomotion')} ({', '.join(f'{float(x):.2f}' for x in v)})"
 
 
 def _norm_depth(d: torch.Tensor, max_m: float) -> torch.Tensor:

@@ -100,6 +100,9 @@ class ExpertPolicy:
             self._phase = "face_target"
         elif self._quard == "unload":
             self._skills = ["align_unload", "unload"]
+        # VLN: "stop next to the X" -> on arrival, turn to face X, then stop (the stop is then
+        # visible in the last frame: the named object close and straight ahead)
+        self._face_landmark = ep.params.get("goal_landmark") if ep.task == "nav" else None
         self._goal = self.env.goal_xy
         g = self.env.navgrid
         self._goal_offset = math.dist(self._goal, g.nearest_free(self._goal))  # > 0: the goal is inside an obstacle
@@ -241,6 +244,11 @@ class ExpertPolicy:
             a = self._follow()
             if a is not None:
                 return a
+            if self._face_landmark and not self._skills:
+                o = env.scene.object(self._face_landmark)
+                self._target, self._face_landmark = (float(o.position[0]), float(o.position[1])), None
+                self._phase = "face_target"
+                return self._decide(info)
             if not self._skills:
                 return TaskAction.stop()
             self._phase = self._skills.pop(0)
@@ -459,8 +467,9 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
     res = run_expert(env, episode, on_step=save)
     (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
     goal = ""
-    if episode.goal_object_id:
-        o = env.scene.object(episode.goal_object_id)
+    goal_id = episode.goal_object_id or episode.params.get("goal_landmark")
+    if goal_id:
+        o = env.scene.object(goal_id)
         goal = f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
     traj = Trajectory(
         episode_id=episode.episode_id, split=episode.split, embodiment=episode.robot, instruction=episode.instruction,

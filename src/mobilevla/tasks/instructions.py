@@ -82,6 +82,7 @@ class Instruction:
     text: str
     style: str
     landmarks: list[str] = field(default_factory=list)  # object ids named, in order
+    goal_landmark: str | None = None  # the object id the goal is "next to", if the text names one
 
     @property
     def words(self) -> int:
@@ -235,7 +236,7 @@ def generate_instruction(
             sentences.append(lines[j].format(_name(o)))
             used.append(o.object_id)
         sentences.append("Stop once you are standing there, that is the end of the route.")
-    return Instruction(" ".join(sentences), style, used)
+    return Instruction(" ".join(sentences), style, used, end_lm.object_id if end_lm is not None else None)
 
 
 def _relative(obj_xy, at_xy, yaw) -> str:

@@ -155,6 +155,8 @@ def vln_to_spec(ep: VLNEpisode, split: str, max_steps: int = VLN_MAX_STEPS):
         goal_radius_m=ep.goal_radius, instruction=ep.instruction, task="nav", max_steps=max_steps,
         scene_options=dict(ep.info.get("scene_options", {})),
         reference_path=[[round(p[0], 4), round(p[1], 4)] for p in ep.reference_path],
+        # the object the instruction says the goal is next to: the expert turns to face it before it stops
+        params={"goal_landmark": ep.info["goal_landmark"]} if ep.info.get("goal_landmark") else {},
     )
 
 

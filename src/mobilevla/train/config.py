@@ -25,6 +25,9 @@ class SFTConfig:
     # none: the paper's plain CE for L_beh; balanced: inverse class-frequency weights (ours, not
     # the paper's; at tiny scale the rare `stop` steps otherwise never win the softmax)
     behavior_weighting: str = "none"
+    # Step records whose action is `stop` appear this many times per epoch (ours, not the paper's:
+    # one stop per trajectory is ~3% of the step records; 1 = the plain data).
+    stop_repeat: int = 1
     bf16: bool = False  # bf16 autocast (CPU with AVX-512 BF16/AMX, or GPU)
     max_grad_norm: float = 1.0  # 0 = no clipping
     log_every: int = 10  # optimizer steps

@@ -1,7 +1,9 @@
 """Rollouts for offline GRPO and its baselines: N candidates per input, their actions, rewards.
 
-Batched sampling (the default): the B inputs' prompts are collated once, each row repeated N
-times, and all B*N candidates come out of one KV-cache generation. Sequential sampling
+Batched sampling (the default): the B inputs' prompts are collated once, each prompt's
+observations encoded and its prefill run once, the KV cache repeated N times, and all B*N
+candidates come out of one KV-cache generation (``shared_prefill=False``: the prompts are
+repeated N times before encoding and prefill instead; same candidates, slower). Sequential sampling
 (``batched=False``) generates them one after another, as the authors' code does; it exists
 for the speed benchmark and gives candidates from the same distribution.
 
@@ -51,6 +53,24 @@ def _repeat(batch: dict[str, torch.Tensor], n: int) -> dict[str, torch.Tensor]:
     return {k: v.repeat_interleave(n, dim=0) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
+def _generate_shared(policy, batch, n: int, **gen_kwargs):
+    """``policy.generate`` on B unique prompts with N continuations each (B*N rows)."""
+    import time
+
+    from ..model.generation import generate
+
+    dev = policy.device
+    t0 = time.perf_counter()
+    embeds = policy.embed_inputs(batch)
+    t1 = time.perf_counter()
+    g = generate(
+        policy.lm, policy.tokenizer, embeds, batch["attention_mask"].to(dev), batch["token_type"].to(dev) > 0,
+        max_new_tokens=gen_kwargs.pop("max_new_tokens") or policy.cfg.model.max_new_tokens, stop=policy.stop, num_repeats=n, **gen_kwargs,
+    )
+    g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
+    return g
+
+
 def _actions_from_text(texts: Sequence[str], vocab, nav_period_s: float):
     from ..model import parse_action
 
@@ -91,14 +111,25 @@ def generate_candidates(
     generator: torch.Generator | None = None,
     batched: bool = True,
     action_source: str = "decoder",
+    shared_prefill: bool = True,
 ):
-    """Generate N candidates per example and their actions. Returns (g-like dict, velocities, behaviors)."""
+    """Generate N candidates per example and their actions. Returns (g-like dict, velocities, behaviors).
+
+    ``batched`` and ``shared_prefill`` (the default): each input's observations are encoded
+    and its prompt prefilled once, and the KV cache is repeated N times before decoding;
+    ``shared_prefill=False`` repeats the prompt N times first (the same candidates, N-fold
+    encode + prefill); ``batched=False``: one candidate at a time, as the authors' code does."""
     proc = policy.processor
     N = num_generations
     was_training = policy.training
     policy.eval()
     try:
-        if batched:
+        if batched and shared_prefill:
+            # the N candidates of one input share its prompt: encode + prefill it once, then
+            # continue N rows from the repeated cache (same rows, same order as _repeat)
+            batch = proc.collate(list(examples), padding_side="left")
+            outs = [_generate_shared(policy, batch, N, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator)]
+        elif batched:
             batch = _repeat(proc.collate(list(examples), padding_side="left"), N)
             outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator)]
         else:  # one candidate at a time, as the authors' code does

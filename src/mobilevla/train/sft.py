@@ -121,6 +121,11 @@ def train_sft(
     main = acc.is_main_process
 
     records = load_stage_records(data, pstage, root=root)
+    if sc.stop_repeat < 1:
+        raise ValueError(f"sft.stop_repeat must be >= 1, got {sc.stop_repeat}")
+    if sc.stop_repeat > 1 and pstage == "action_sft":
+        stops = [sr for sr in records if sr.record.action is not None and sr.record.action.behavior == "stop"]
+        records = records + stops * (sc.stop_repeat - 1)
     if resume == "auto":
         resume = latest_checkpoint(ckpt_root)
     if not resume and not init:

@@ -61,3 +61,18 @@ def test_smoke_demo_end_to_end(tmp_path):
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert r2.stderr.count("skipped") >= 5
     assert time.perf_counter() - t1 < took
+
+
+def test_stage_folder_made_with_other_settings_is_refused(tmp_path):
+    from mobilevla.demo import Stages
+
+    calls = []
+    st = Stages(tmp_path, 3, progress=False)
+    st.run("s", tmp_path / "s", lambda d: calls.append(1) or {"x": 1}, ["a=1", "grpo.b=2"])
+    st.run("s", tmp_path / "s", lambda d: calls.append(1) or {"x": 1}, ["a=1", "grpo.b=2"])
+    assert calls == [1]  # the second run reused the folder
+    with pytest.raises(SystemExit, match="made with other settings"):
+        st.run("s", tmp_path / "s", lambda d: {}, ["a=2", "grpo.b=2"])
+    only_a = lambda ov: [o for o in ov if not o.startswith("grpo.")]  # noqa: E731
+    st.run("s", tmp_path / "s", lambda d: calls.append(1) or {}, ["a=1", "grpo.b=3"], relevant=only_a)
+    assert calls == [1]  # what the folder does not depend on may differ

@@ -172,14 +172,17 @@ class Stages:
     def say(self, msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    def run(self, name: str, folder: Path, fn: Callable[[Path], dict[str, Any]], inputs: Any = None) -> dict[str, Any]:
+    def run(self, name: str, folder: Path, fn: Callable[[Path], dict[str, Any]], inputs: Any = None,
+            relevant: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+        """``relevant``: the part of ``inputs`` the folder depends on (compared on reuse; default all)."""
         self.k += 1
         done = folder / "DONE.json"
         tag = f"[demo {self.k}/{self.total}] {name}"
         if done.exists():
             info = json.loads(done.read_text(encoding="utf-8"))
             want = json.loads(json.dumps(inputs, default=str))
-            if "inputs" in info and info["inputs"] != want:
+            pick = relevant or (lambda x: x)
+            if "inputs" in info and pick(info["inputs"]) != pick(want):
                 raise SystemExit(f"{tag}: {folder} was made with other settings ({info['inputs']!r}, now {want!r}); "
                                  f"use another --out or delete {folder}")
             self.say(f"{tag}: done before ({folder}), skipped")
@@ -398,7 +401,7 @@ class Pipeline:
             r = train_sft(cfg1, [dataset], d, stage="long", resume="auto")
             return {"final": str(r.final), "steps": r.steps, "last": r.history[-1] if r.history else {}}
 
-        self.stages.run("SFT stage 1 (episode + nav, L_CoT)", d1, s1, ov1)
+        self.stages.run("SFT stage 1 (episode + nav, L_CoT)", d1, s1, ov1, relevant=_sft_only)
         cfg2, ov2 = build_config(p, self.v, [f"sft.max_steps={p.sft_action_steps}", f"sft.progress={str(self.progress).lower()}"])
         k2 = key_of([k1, _sft_only(ov2)])
         d2 = self.shared / f"sft-action-{k2}"
@@ -407,7 +410,7 @@ class Pipeline:
             r = train_sft(cfg2, [dataset], d, stage="action", init=d1 / "final", resume="auto")
             return {"final": str(r.final), "steps": r.steps, "last": r.history[-1] if r.history else {}}
 
-        self.stages.run("SFT stage 2 (step + action decoder)", d2, s2, ov2)
+        self.stages.run("SFT stage 2 (step + action decoder)", d2, s2, ov2, relevant=_sft_only)
         self._sft_key = k2
         return d2 / "final"
 

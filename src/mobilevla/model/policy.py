@@ -272,15 +272,16 @@ class MobileVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ generation
     @torch.no_grad()
-    def generate(self, batch: dict[str, torch.Tensor], max_new_tokens: int | None = None, sample: bool = False, temperature: float = 1.0, top_p: float = 1.0, generator: torch.Generator | None = None) -> GenerationOutput:
-        """``batch`` from ``processor.collate(..., padding_side="left")`` without targets."""
+    def generate(self, batch: dict[str, torch.Tensor], max_new_tokens: int | None = None, sample: bool = False, temperature: float = 1.0, top_p: float = 1.0, generator: torch.Generator | None = None, num_repeats: int = 1) -> GenerationOutput:
+        """``batch`` from ``processor.collate(..., padding_side="left")`` without targets.
+        ``num_repeats`` = N: each prompt is encoded and prefilled once and continued by N rows."""
         t0 = time.perf_counter()
         embeds = self.embed_inputs(batch)
         t1 = time.perf_counter()
         g = generate(
             self.lm, self.tokenizer, embeds, batch["attention_mask"].to(self.device), batch["token_type"].to(self.device) > 0,
             max_new_tokens=max_new_tokens or self.cfg.model.max_new_tokens, sample=sample, temperature=temperature,
-            top_p=top_p, generator=generator, stop=self.stop,
+            top_p=top_p, generator=generator, stop=self.stop, num_repeats=num_repeats,
         )
         g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
         return g

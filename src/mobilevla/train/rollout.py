@@ -53,24 +53,6 @@ def _repeat(batch: dict[str, torch.Tensor], n: int) -> dict[str, torch.Tensor]:
     return {k: v.repeat_interleave(n, dim=0) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def _generate_shared(policy, batch, n: int, **gen_kwargs):
-    """``policy.generate`` on B unique prompts with N continuations each (B*N rows)."""
-    import time
-
-    from ..model.generation import generate
-
-    dev = policy.device
-    t0 = time.perf_counter()
-    embeds = policy.embed_inputs(batch)
-    t1 = time.perf_counter()
-    g = generate(
-        policy.lm, policy.tokenizer, embeds, batch["attention_mask"].to(dev), batch["token_type"].to(dev) > 0,
-        max_new_tokens=gen_kwargs.pop("max_new_tokens") or policy.cfg.model.max_new_tokens, stop=policy.stop, num_repeats=n, **gen_kwargs,
-    )
-    g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
-    return g
-
-
 def _actions_from_text(texts: Sequence[str], vocab, nav_period_s: float):
     from ..model import parse_action
 
@@ -128,7 +110,7 @@ def generate_candidates(
             # the N candidates of one input share its prompt: encode + prefill it once, then
             # continue N rows from the repeated cache (same rows, same order as _repeat)
             batch = proc.collate(list(examples), padding_side="left")
-            outs = [_generate_shared(policy, batch, N, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator)]
+            outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator, num_repeats=N)]
         elif batched:
             batch = _repeat(proc.collate(list(examples), padding_side="left"), N)
             outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator)]

@@ -3,6 +3,7 @@ CPU threads, side by side with plain Hugging Face ``model.generate`` on the same
 inference memory of the tiny preset; and a computed memory table for the full preset (bf16).
 
     python benchmarks/bench_model.py [--threads 2] [--reps 15] [--tokens 40] [--no-record]
+                                     [--preset tiny|small] [--set model.num_layers=4 ...]
 
 Both paths produce exactly ``--tokens`` new tokens (the random-init model is not asked to stop),
 greedy. "decision" = encode observations + prefill + generation + decoder; the HF baseline
@@ -211,6 +212,8 @@ def main():
     ap.add_argument("--tokens", type=int, default=40)
     ap.add_argument("--no-record", action="store_true")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows (each compiles for tens of seconds)")
+    ap.add_argument("--preset", default="tiny", help="config preset (default tiny)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     from mobilevla.config import load_config
@@ -218,13 +221,13 @@ def main():
 
     load0 = os.getloadavg()[0]
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    pol = MobileVLAPolicy.build(load_config("tiny"))
+    pol = MobileVLAPolicy.build(load_config(a.preset, overrides=a.set))
     pol.set_stage("inference")
     pol.eval()
     n_params = sum(p.numel() for p in pol.parameters())
     variants = VARIANTS if not a.no_compile else [v for v in VARIANTS if "compile" not in v[0]]
     lines = [
-        f"Tiny preset ({n_params / 1e6:.2f}M parameters, random init), fp32 weights unless the path says bf16, {a.threads} threads, greedy, "
+        f"Preset `{a.preset}`{' with ' + ' '.join(a.set) if a.set else ''} ({n_params / 1e6:.2f}M parameters, random init), fp32 weights unless the path says bf16, {a.threads} threads, greedy, "
         f"{a.tokens} new tokens per row, median (min) of {a.reps} runs in ms. The machine is shared: load average "
         f"{load0:.2f} at start; numbers move with other jobs.",
         "",
@@ -264,7 +267,7 @@ def main():
     configure_fast_path(pol.lm, compile=False, dtype=torch.float32)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     lines += [
-        f"Peak memory of the tiny preset in inference: process peak RSS {rss:.0f} MiB (of which {rss0:.0f} MiB before "
+        f"Peak memory of the `{a.preset}` preset in inference: process peak RSS {rss:.0f} MiB (of which {rss0:.0f} MiB before "
         f"building the policy: Python, torch, transformers); weights {n_params * 4 / 2**20:.1f} MiB fp32; "
         f"KV cache {2 * pol.cfg.model.num_layers * pol.cfg.model.hidden_size * 4 * pol.cfg.model.max_seq_len / 2**20:.1f} MiB per sequence at max_seq_len={pol.cfg.model.max_seq_len}.",
         "",
@@ -295,7 +298,9 @@ def main():
     if not a.no_record:
         from _results import record
 
-        record("model: decision latency and memory", f"python benchmarks/bench_model.py --threads {a.threads} --reps {a.reps} --tokens {a.tokens}", body)
+        extra = (f" --preset {a.preset}" if a.preset != "tiny" else "") + "".join(f" --set {o}" for o in a.set)
+        name = "model: decision latency and memory" + (f" ({extra.strip()})" if extra else "")
+        record(name, f"python benchmarks/bench_model.py --threads {a.threads} --reps {a.reps} --tokens {a.tokens}{extra}", body)
 
 
 if __name__ == "__main__":

@@ -175,3 +175,27 @@ def test_template_teacher_says_whether_the_goal_object_is_in_view():
     assert "red chair, is 2 m on my left" in _goal_in_view(random.Random(1), ["sofa", "chair"], {"objects": [chair]}) \
         or "red chair, 2 m on my left" in _goal_in_view(random.Random(1), ["sofa", "chair"], {"objects": [chair]})
     assert _goal_in_view(random.Random(0), [], {"objects": [chair]}) == ""
+
+
+def test_perturbed_steps_are_history_but_never_targets(tmp_path):
+    """A DART-perturbed step (``StepLabel.perturbed``) gets no step or nav sample, ends a merged
+    nav run, and still appears in the history of the steps after it."""
+    from mobilevla.data.requests import nav_segments, plan_requests
+    from mobilevla.trajectory import Trajectory
+
+    d = _trajs(tmp_path / "t", 1) / "ep0"
+    t = Trajectory.load(d)
+    forward = [i for i, s in enumerate(t.steps) if s.nav_action and s.nav_action.startswith("move forward")]
+    k = forward[2]
+    t.steps[k].perturbed = True
+    t.save(d)
+    src = load_sources([tmp_path / "t"])
+    reqs = plan_requests(src, DataConfig(mix={"episode": 1.0, "step": 1000.0, "nav": 1000.0}))  # every candidate
+    pk = t.steps[k].step_index
+    assert pk not in {r.step_index for r in reqs if r.granularity in ("step", "nav")}
+    after = [r for r in reqs if r.granularity == "step" and r.step_index == t.steps[k + 1].step_index]
+    assert after and pk in [h["step"] for h in after[0].history]
+    # the merged forward run is cut at the perturbed step
+    starts = [i for i, _ in nav_segments(t, 1e9, 1e9, targets_only=True)]
+    assert k not in starts and (k + 1) in starts
+    assert (k + 1) not in [i for i, _ in nav_segments(t, 1e9, 1e9)]

@@ -40,10 +40,10 @@ def test_episode_instruction():
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
     from mobilevla.config import load_config
-    from mobilevla.demo import SMALL_MODEL
+    from mobilevla.demo import DEMO_MODEL
     from mobilevla.model import MobileVLAPolicy
 
-    cfg = load_config("tiny", overrides=[*SMALL_MODEL, "model.max_new_tokens=8"])
+    cfg = load_config("tiny", overrides=[*DEMO_MODEL, "model.max_new_tokens=8"])
     pol = MobileVLAPolicy.build(cfg, corpus=["<think>go to the sofa</think><answer>move forward 25 cm</answer>"] * 20)
     return pol.save_pretrained(tmp_path_factory.mktemp("ck") / "final")
 
@@ -96,3 +96,32 @@ def test_registered_and_bad_options(tiny_ckpt):
         CheckpointPolicy(seed=0)
     with pytest.raises(ValueError, match="action_interface"):
         CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt) + "-x", action_interface="bogus")
+
+
+def test_history_commands_are_the_executed_motion_like_the_expert_labels(tiny_ckpt):
+    """The data engine's histories hold the motion each step produced (the expert's labels,
+    ``executed_nav_command``: "move forward 20 cm" at the expert's speed); the evaluated
+    policy's history must be written the same way, not as the nominal command of its action
+    (which would always read "move forward 25 cm" / "turn left 15 degrees", strings the
+    model never saw in training)."""
+    from mobilevla.types import executed_nav_command
+
+    pol = CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt), history_steps=4)
+    pol.reset(SimpleNamespace(episode_id="e", instruction="go"))
+    poses = [Pose2D(0.0, 0.0, 0.0), Pose2D(0.2, 0.0, 0.0), Pose2D(0.2, 0.0, 0.4), Pose2D(0.2, 0.0, 0.4)]
+    for p in poses:
+        obs, _, hist = pol.prepare(_obs(0), {"pose": p, "episode_id": "e"})
+        out = PolicyOutput("r", "a", TaskAction(0.8, 0.0, 0.0, "locomotion"), "", {}, {}, True)
+        pol.finish(out, obs, {"pose": p})
+    # the last step's motion is not known yet: its entry keeps the nominal command
+    assert [h["nav_action"] for h in pol.history] == ["move forward 20 cm", "turn left 25 degrees", "stop", "move forward 25 cm"]
+    assert pol.history[1]["nav_action"] == executed_nav_command(poses[1], poses[2]).text()
+    text = pol.model.processor.history_text(hist)
+    assert "move forward 20 cm; turn left 25 degrees" in text
+    # no pose (a robot without odometry): the nominal command stays
+    pol.reset(SimpleNamespace(episode_id="e", instruction="go"))
+    blind = Observation(rgb=_obs(0).rgb, depth=_obs(0).depth, points=_obs(0).points)  # no pose
+    for _ in range(2):
+        obs, _, _ = pol.prepare(blind, {"episode_id": "e"})
+        pol.finish(PolicyOutput("r", "a", TaskAction(0.8, 0.0, 0.0, "locomotion"), "", {}, {}, True), obs, {})
+    assert [h["nav_action"] for h in pol.history] == ["move forward 25 cm"] * 2

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -177,3 +178,35 @@ def test_unreachable_server_gives_up_after_the_deadline():
     res = RobotRuntime(ctl, PolicyClient(f"ws://127.0.0.1:{port}", open_timeout_s=0.5), "go", cfg).run()
     assert res.steps == 0 and "unreachable" in res.ended_by and res.connection_failures >= 3
     assert ctl.commands == []
+
+
+class _HistoryLog(ScriptedBackend):
+    """A scripted backend that keeps the history each request carried."""
+
+    def infer_batch(self, observations, instructions, histories):
+        self.histories = getattr(self, "histories", []) + [h for h in histories]
+        return super().infer_batch(observations, instructions, histories)
+
+
+def test_requests_carry_the_history_in_the_training_data_form():
+    """The runtime sends the last ``history_steps`` state-action pairs as the data engine writes
+    them: step index, odometry pose, action, and the command as the motion it produced in the
+    simulator (``move forward 20 cm`` at 0.8 m/s for a 0.25 s period), not the raw action."""
+    from mobilevla.data.requests import _history  # the training data's history writer
+    from mobilevla.trajectory import StepLabel
+    from mobilevla.types import Pose2D
+
+    backend = _HistoryLog([TaskAction(0.8, 0.0, 0.0)])
+    with run_server_in_thread(backend, ServerConfig(port=0)) as h:
+        ctl = make_controller("sim", robot="go2", end_on_stop=False)
+        RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=6, history_steps=3)).run()
+    hs = backend.histories
+    assert hs[0] is None and [len(x) for x in hs[1:]] == [1, 2, 3, 3, 3]
+    last = hs[-1]
+    assert [e["step"] for e in last] == [2, 3, 4]
+    assert set(last[0]) == {"step", "pose", "action", "nav_action"} and last[0]["action"]["behavior"] == "locomotion"
+    assert all(e["nav_action"].startswith("move forward") and e["nav_action"] != "move forward 25 cm" for e in last)
+    assert last[1]["pose"][0] > last[0]["pose"][0]  # odometry poses, not zeros
+    # the same keys and shapes as a training sample's history
+    t = SimpleNamespace(steps=[StepLabel(k, Pose2D(*e["pose"]), TaskAction.from_dict(e["action"]), e["nav_action"]) for k, e in enumerate(last)])
+    assert [set(x) for x in _history(t, 3, 3)] == [set(e) for e in last]

@@ -148,7 +148,7 @@ def test_configure_fast_path_and_bf16_option(setup):
     with torch.no_grad():
         ref = _gen(pol, batch, emb)
         try:
-            assert fastpath.configure_fast_path(pol.lm, dtype="bfloat16") == {"compile": False, "dtype": torch.bfloat16}
+            assert fastpath.configure_fast_path(pol.lm, dtype="bfloat16") == {"compile": False, "dtype": torch.bfloat16, "decode_threads": None}
             bf = _gen(pol, batch, emb)
         finally:
             fastpath.configure_fast_path(pol.lm, dtype=torch.float32)
@@ -172,3 +172,39 @@ def test_categorical_sampler_distribution():
     assert freq[1] == 0 and freq[4] == 0  # zero-probability tokens are never drawn
     sd = (p[0].double() * (1 - p[0].double()) / a.numel()).sqrt()
     assert ((freq - p[0].double()).abs() <= 4 * sd + 1e-12).all(), freq
+
+
+def test_single_row_decode_runs_on_one_thread_with_the_same_result(setup, monkeypatch):
+    """decode_threads (auto): the one-token steps of a batch-1 CPU generation run on 1 intra-op
+    thread, the prefill and the caller keep theirs, and the tokens and states are the same as
+    with the caller's thread count (0) or with a multi-row batch (which keeps its threads)."""
+    pol, batch, emb = setup
+    seen = []
+    step = fastpath.FastLlama.step
+
+    def spy(self, *a, **k):
+        seen.append(torch.get_num_threads())
+        return step(self, *a, **k)
+
+    monkeypatch.setattr(fastpath.FastLlama, "step", spy)
+    one = {k: v[1:2] for k, v in batch.items() if torch.is_tensor(v)}  # row 1 alone, no padding
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            auto = _gen(pol, one, emb[1:2])
+            auto_threads, seen[:] = list(seen), []
+            assert torch.get_num_threads() == 2  # restored
+            fastpath.configure_fast_path(pol.lm, decode_threads=0)
+            kept = _gen(pol, one, emb[1:2])
+            kept_threads, seen[:] = list(seen), []
+            getattr(lm_parts(pol.lm)[0], fastpath._OPTS_ATTR).pop("decode_threads")  # back to auto
+            _gen(pol, batch, emb)
+            multi_threads = list(seen)
+    finally:
+        opts = getattr(lm_parts(pol.lm)[0], fastpath._OPTS_ATTR)
+        opts.pop("decode_threads", None)
+        torch.set_num_threads(1)
+    assert set(auto_threads) == {1} and set(kept_threads) == {2} and set(multi_threads) == {2}
+    assert torch.equal(auto.sequences, kept.sequences) and torch.allclose(auto.hidden, kept.hidden, atol=1e-5)
+    with pytest.raises(ValueError, match="decode_threads"):
+        fastpath.configure_fast_path(pol.lm, decode_threads=-1)

@@ -32,7 +32,8 @@ def trained():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny ops: one thread is faster on a shared 2-core machine
     torch.manual_seed(0)
-    small = ["model.hidden_size=64", "model.num_layers=2", "model.num_heads=2", "model.intermediate_size=128"]
+    small = ["model.hidden_size=64", "model.num_layers=2", "model.num_heads=2", "model.intermediate_size=128",
+             "model.vocab_size=2048", "model.rgb_tokens=16"]  # the vocabulary and budget this fixture was tuned with
     cfg = load_config("tiny", overrides=["model.max_new_tokens=64", *small])
     pol = MobileVLAPolicy.build(cfg, corpus=[TARGET, INSTR])
     ex = pol.processor.encode(_obs(), INSTR, target=TARGET, action=ACTION)
@@ -242,6 +243,10 @@ def test_history_format_nav_writes_only_the_executed_commands():
                                          "model.vocab_size=300", "model.history_format=nav"])
     proc = MobileVLAPolicy.build(cfg).processor
     assert proc.history_text(hist) == "History: move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
+    proc.cfg.history_format = "nav_step"  # + the index of the step being decided (the last entry's + 1)
+    assert proc.history_text(hist) == "History (step 5): move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
+    assert proc.history_text([{k: v for k, v in hist[0].items() if k != "step"}]) == "History: move forward 20 cm\n"
+    assert proc.history_text(None) == ""
     proc.cfg.history_format = "json"
     assert proc.history_text(hist).startswith('History: [{"step":3,"pose":[1.0,2.0,0.1]')
     cfg.model.history_format = "yaml"

@@ -1,6 +1,7 @@
 """The expert: reaches its goal in >= 99% of generated episodes; trajectories on disk; the CLI."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -113,3 +114,60 @@ def test_vln_expert_faces_the_goal_landmark_before_it_stops():
             assert abs(math.degrees(bearing)) < 5.0, (spec.episode_id, math.degrees(bearing))
     finally:
         env.close()
+
+
+def test_perturbed_rollout_recovers_and_marks_the_injected_steps(tmp_path):
+    """DART noise: some navigation steps run a random command (marked ``perturbed``), the
+    expert still reaches the goal, the same seed injects the same noise, and the flag survives
+    the trajectory folder round trip."""
+    from mobilevla.sim.expert import Perturbation
+
+    ep = sample_episodes("train", 1, "go2", scene_options={"max_rooms": 2}, seed=3)[0]
+    env = MobileVLAEnv(SimConfig(render=False))
+    clean = run_expert(env, ep)
+    noisy = run_expert(env, ep, perturb=Perturbation(rate=0.3, seed=1))
+    again = run_expert(env, ep, perturb=Perturbation(rate=0.3, seed=1))
+    env.close()
+    assert not any(l.perturbed for l in clean["labels"])
+    flags = [l.perturbed for l in noisy["labels"]]
+    assert sum(flags) >= 3 and noisy["success"] and noisy["geodesic_distance_m"] < 0.5
+    assert flags == [l.perturbed for l in again["labels"]]
+    assert not flags[0] and not flags[-1] and noisy["labels"][-1].action.behavior == "stop"
+    # the perturbed steps' labels describe the injected command, which differs from the expert's path
+    assert noisy["positions"] != clean["positions"]
+    assert all(l.action.behavior == "locomotion" and abs(l.action.omega) > 0.5 for l in noisy["labels"] if l.perturbed)
+    with pytest.raises(ValueError, match="rate"):
+        Perturbation(rate=1.5)
+
+    env = MobileVLAEnv(SimConfig(render=False, image_size=32))
+    traj = record_expert_trajectory(env, ep, tmp_path / "ep", perturb=Perturbation(rate=0.3, seed=1))
+    env.close()
+    back = Trajectory.load(tmp_path / "ep")
+    assert [s.perturbed for s in back.steps] == [s.perturbed for s in traj.steps] and any(s.perturbed for s in back.steps)
+    assert back.extras["perturbation"]["rate"] == 0.3
+
+
+def test_visible_goal_stop_and_the_final_turn_speed():
+    """``visible_stop_m``: a VLN expert stops as soon as its goal landmark is in view, close and
+    ahead (never a look-alike far from the goal); without it every episode ends at the goal.
+    With ``face_turn_frac=0.8`` the turn toward the landmark before the stop is no faster than
+    the path follower's turns, so the history before a stop does not give it away."""
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+
+    eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 16, PRESETS["quick"])]
+    env = MobileVLAEnv(SimConfig(render=False))
+    early = 0
+    for ep in eps:
+        plain = run_expert(env, ep, face_turn_frac=0.8)
+        turn_limit = 0.8 * env.robot.limits.omega[1] + 1e-6
+        assert plain["success"] and plain["geodesic_distance_m"] < 0.5
+        assert all(abs(l.action.omega) <= turn_limit for l in plain["labels"])
+        r = run_expert(env, ep, visible_stop_m=2.0)
+        assert r["success"] and r["labels"][-1].action.behavior == "stop"
+        if r["geodesic_distance_m"] > 0.6:
+            early += 1
+            seen = [o for o in r["labels"][-1].objects_in_view if o.object_id == ep.params["goal_landmark"]]
+            assert seen and seen[0].distance_m <= 2.0 and abs(math.degrees(seen[0].bearing_rad)) <= 20.0
+            assert r["geodesic_distance_m"] <= 3.0 and len(r["labels"]) < len(plain["labels"])
+    env.close()
+    assert early >= 2, f"only {early} of {len(eps)} episodes stopped on sight"

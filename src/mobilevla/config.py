@@ -2,8 +2,11 @@
 
 ``MobileVLAConfig`` composes each part's own dataclass. Presets:
 
-* ``tiny`` (default): a small Llama backbone trained from scratch with its own BPE
-  tokenizer and small trainable encoders; runs on a 2-core CPU.
+* ``tiny`` (default): a small Llama backbone (hidden 128, 2 layers, vocab 1024) trained from
+  scratch with its own BPE tokenizer and small trainable encoders; the model ``mobilevla demo``
+  trains, evaluates and benchmarks on a 2-core CPU.
+* ``small``: the same recipe at twice the width and depth (hidden 256, 4 layers, vocab 2048:
+  ``ModelConfig``'s defaults), about 4x the parameters.
 * ``navila-8b``: a local NaVILA / LLaMA-3-8B checkpoint with SigLIP, Depth Anything V2 and a
   point transformer, frozen encoders, LoRA r16/alpha32, bf16 — the paper's configuration.
 
@@ -55,9 +58,21 @@ class MobileVLAConfig:
 PRESETS: PresetRegistry[MobileVLAConfig] = PresetRegistry("config")
 
 
-@PRESETS.register("tiny", "small Llama from scratch + small trainable encoders; 2-core CPU in minutes")
+# The tiny backbone: small enough that one token's weights (2.1 MB fp32) stay in a CPU's L3
+# cache, so batch-1 generation is not bound by DRAM bandwidth (benchmarks/bench_model.py)
+TINY_MODEL = {"hidden_size": 128, "num_layers": 2, "num_heads": 4, "intermediate_size": 344, "rgb_tokens": 8, "vocab_size": 1024}
+
+
+@PRESETS.register("tiny", "small Llama (hidden 128, 2 layers) from scratch + small trainable encoders; 2-core CPU in minutes")
 def _tiny() -> MobileVLAConfig:
-    return MobileVLAConfig(preset="tiny")
+    from dataclasses import replace
+
+    return MobileVLAConfig(preset="tiny", model=replace(ModelConfig(), **TINY_MODEL))
+
+
+@PRESETS.register("small", "the tiny recipe at hidden 256, 4 layers, vocab 2048 (about 4x the parameters)")
+def _small() -> MobileVLAConfig:
+    return MobileVLAConfig(preset="small")
 
 
 @PRESETS.register("navila-8b", "local NaVILA / LLaMA-3-8B, SigLIP, Depth Anything V2, PTv3, LoRA r16, bf16 (GPU)")

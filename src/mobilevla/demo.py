@@ -51,6 +51,12 @@ class DemoPreset:
     min_geodesic_m: float = 5.0
     max_geodesic_m: float = 9.0
     vln_max_steps: int = 100  # 25 s at 4 Hz; the expert needs 25-45 steps
+    # DART noise injection into the expert rollouts (sim.expert.Perturbation.rate; 0: off)
+    expert_perturb: float = 0.0
+    # VLN expert stops once the goal landmark is in view this close and ahead (None: on arrival only)
+    expert_visible_stop_m: float | None = None
+    # the expert's final turn toward the goal object, as a fraction of the turn rate limit
+    expert_face_turn_frac: float = 1.0
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
@@ -88,22 +94,23 @@ class DemoPreset:
     seed: int = 0
 
 
-# The demo's model: the tiny preset made smaller (0.6M backbone parameters), the history as the
-# executed commands only (model.history_format=nav: ~30 instead of ~230 prompt tokens, so SFT
-# steps take half the time), and every `stop` step sample shown 3 times per epoch (one stop per
-# trajectory is 3% of the step samples).
-SMALL_MODEL = ["model.hidden_size=128", "model.num_layers=2", "model.num_heads=4", "model.intermediate_size=344",
-               "model.rgb_tokens=8", "model.vocab_size=1024", "model.history_format=nav", "sft.stop_repeat=3"]
+# The demo's model is the tiny preset (hidden 128, 2 layers, 1.4M parameters), with the history
+# as the executed commands and the step index (model.history_format=nav_step: ~30 instead of
+# ~230 prompt tokens, so SFT steps take half the time, and the model knows how long it has been
+# walking). (sft.stop_repeat=3, which the second session used, measured no better: the policy
+# stops too often already; docs/results.md.)
+DEMO_MODEL = ["model.history_format=nav_step"]
 
 PRESETS: dict[str, DemoPreset] = {
     "smoke": DemoPreset(
         name="smoke", vln_train={"r2r": 3}, sft_long_steps=2, sft_action_steps=4, batch_size=4, grpo_steps=1,
-        grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(SMALL_MODEL), folds=1, eval_episodes=2,
+        grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(DEMO_MODEL), folds=1, eval_episodes=2,
         model_max_steps=4, html_pages=2,
     ),
     "quick": DemoPreset(
         name="quick",
-        vln_train={"r2r": 96},
+        vln_train={"r2r": 144},
+        expert_perturb=0.08,
         sft_long_steps=200,
         sft_action_steps=2000,
         batch_size=8,
@@ -111,7 +118,7 @@ PRESETS: dict[str, DemoPreset] = {
         grpo_generations=4,
         grpo_inputs=2,
         max_new_tokens=160,
-        model_overrides=list(SMALL_MODEL),
+        model_overrides=list(DEMO_MODEL),
         folds=3,
         eval_episodes=16,
         rxr_episodes=0,
@@ -234,7 +241,7 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: DemoPreset, offset: int
 
 
 def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str, Any]:
-    from .sim.expert import record_expert_trajectory
+    from .sim.expert import Perturbation, record_expert_trajectory
     from .tasks.suites import make_env
 
     specs: list[tuple[str, Any]] = []
@@ -255,7 +262,9 @@ def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str
             d = folder / f"{suite}-{spec.episode_id}".replace("/", "_")
             if not (d / "trajectory.json").exists():
                 env = env or make_env("go2", p.image_size, render=True)
-                record_expert_trajectory(env, spec, d, suite=suite)
+                perturb = Perturbation(rate=p.expert_perturb) if p.expert_perturb > 0 and suite != "quard" else None
+                record_expert_trajectory(env, spec, d, suite=suite, perturb=perturb, visible_stop_m=p.expert_visible_stop_m,
+                                         face_turn_frac=p.expert_face_turn_frac)
             from .trajectory import Trajectory
 
             t = Trajectory.load(d)
@@ -355,6 +364,12 @@ class Pipeline:
         p = self.p
         inputs = {"vln_train": p.vln_train, "quard": p.quard_train_per_task, "rooms": [p.min_rooms, p.max_rooms],
                   "geo": [p.min_geodesic_m, p.max_geodesic_m], "steps": p.vln_max_steps, "img": p.image_size}
+        if p.expert_perturb > 0:
+            inputs["perturb"] = p.expert_perturb
+        if p.expert_visible_stop_m is not None:
+            inputs["visible_stop_m"] = p.expert_visible_stop_m
+        if p.expert_face_turn_frac != 1.0:
+            inputs["face_turn_frac"] = p.expert_face_turn_frac
         folder = self.shared / "trajectories"
         return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
 

@@ -50,6 +50,10 @@ class StepLabel:
     obstacle_ahead_m: float | None = None  # free distance straight ahead
     room: str | None = None  # room the robot is in
     skill: dict[str, Any] | None = None  # e.g. {"name": "grasp", "ok": true, "reason": ""}
+    # DART-style injected noise (sim.expert.Perturbation): ``action`` / ``nav_action`` are the
+    # random command that was executed, not the expert's choice. The step appears in the
+    # histories of later steps but is never a training target.
+    perturbed: bool = False
 
 
 @dataclass

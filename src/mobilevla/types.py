@@ -345,6 +345,28 @@ class PolicyOutput:
     well_formed: bool = True
 
 
+def executed_nav_command(before, after, behavior: str = "locomotion", forward_m: float = 0.25, turn_deg: float = 15.0) -> NavCommand:
+    """The strict-grammar command describing the motion from pose ``before`` to ``after`` (one
+    control period): ``move forward N cm`` with N the forward displacement along the start
+    heading rounded to 5 cm, or ``turn left|right N degrees`` with N the yaw change rounded to 5
+    degrees, whichever is the larger fraction of a VLN-CE primitive; ``stop`` when the stop
+    behavior ran or the robot did not move. The simulator expert labels its steps with it, and
+    a policy's history must be written the same way (``eval.model_policy``, ``deploy.runtime``)."""
+    if behavior == "stop":
+        return NavCommand("stop")
+    fwd = math.cos(before.yaw) * (after.x - before.x) + math.sin(before.yaw) * (after.y - before.y)
+    dyaw = math.degrees(math.remainder(after.yaw - before.yaw, 2 * math.pi))
+    cm = 5 * round(max(fwd, 0.0) * 100.0 / 5)
+    deg = 5 * round(abs(dyaw) / 5)
+    turn = NavCommand("left" if dyaw > 0 else "right", float(deg))
+    move = NavCommand("forward", float(cm))
+    first, second = (move, turn) if max(fwd, 0.0) / forward_m >= abs(dyaw) / turn_deg else (turn, move)
+    for c in (first, second):
+        if c.amount > 0:
+            return c
+    return NavCommand("stop")
+
+
 def _fmt_num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:g}"
 
@@ -364,4 +386,5 @@ __all__ = [
     "NAV_LEFT",
     "NAV_RIGHT",
     "VLNCE_ACTION_IDS",
+    "executed_nav_command",
 ]

@@ -265,14 +265,15 @@ def _step_frames(folder: Path, t: Trajectory, i: int, history_frames: int) -> di
     return frames
 
 
-def nav_segments(t: Trajectory, max_cm: float, max_deg: float) -> list[tuple[int, NavCommand]]:
-    """Runs of identical nav primitives as ``(start position in steps, merged command)``."""
+def nav_segments(t: Trajectory, max_cm: float, max_deg: float, targets_only: bool = False) -> list[tuple[int, NavCommand]]:
+    """Runs of identical nav primitives as ``(start position in steps, merged command)``.
+    ``targets_only``: leave out perturbed steps (``StepLabel.perturbed``; a run ends at one)."""
     segs: list[tuple[int, NavCommand]] = []
     i = 0
     n = len(t.steps)
     while i < n:
         text = t.steps[i].nav_action
-        if not text:
+        if not text or (targets_only and t.steps[i].perturbed):
             i += 1
             continue
         try:
@@ -285,7 +286,7 @@ def nav_segments(t: Trajectory, max_cm: float, max_deg: float) -> list[tuple[int
             continue
         cap = max_cm if cmd.kind == "forward" else max_deg
         total, j = cmd.amount, i + 1
-        while j < n and t.steps[j].nav_action:
+        while j < n and t.steps[j].nav_action and not (targets_only and t.steps[j].perturbed):
             nxt = NavCommand.parse(t.steps[j].nav_action)
             if nxt.kind != cmd.kind or total + nxt.amount > cap + 1e-9:
                 break
@@ -372,15 +373,17 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         history=_history(t, len(t.steps), cfg.history_steps * 4), frames={m: v for m, v in ep_frames.items() if v},
         facts=_episode_facts(t, cfg.nav_max_cm, cfg.nav_max_deg), expert_answer=nav_plan(t, cfg.nav_max_cm, cfg.nav_max_deg), **common,
     ))
-    # step
+    # step (a perturbed step is history for later steps, never a target)
     for i, s in enumerate(t.steps):
+        if s.perturbed:
+            continue
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
             facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
         ))
     # nav
-    for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg):
+    for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg, targets_only=True):
         s = t.steps[i]
         facts = _step_facts(t, i, cfg.step_facts)
         facts["nav_command"] = cmd.text()

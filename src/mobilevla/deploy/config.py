@@ -39,10 +39,15 @@ class RuntimeConfig:
     max_duration_s: float = 0.0  # 0: no limit
     stop_on_stop_behavior: bool = False  # end the episode when the policy says "stop"
     num_points: int = 0  # 0: what the server's metadata asks for
+    # state-action pairs sent with each request, written like the training data's histories
+    # (eval.model_policy.history_entry; the data engine's default data.history_steps is 4)
+    history_steps: int = 4
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.watchdog_s <= 0:
             raise ValueError("watchdog_s must be > 0")
+        if self.history_steps < 0:
+            raise ValueError(f"history_steps must be >= 0, got {self.history_steps}")
         if self.reconnect_initial_s <= 0 or self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("need 0 < reconnect_initial_s <= reconnect_max_s")

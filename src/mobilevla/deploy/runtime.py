@@ -19,7 +19,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..types import TaskAction
+from ..eval.model_policy import history_entry, known_pose, nav_text
+from ..types import TaskAction, executed_nav_command
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
 from .latency import LatencyRecord, LatencyStats
@@ -124,13 +125,17 @@ class RobotRuntime:
         return False
 
     # ------------------------------------------------------------------ loop
+    # Each request carries the last ``history_steps`` state-action pairs in the training data's
+    # form: step index, pose, action and the command as the motion it produced (from the
+    # odometry poses before and after it; without odometry, the command the action amounts to).
     def run(self) -> RunResult:
         cfg = self.config
         result = RunResult()
         t_start = time.monotonic()
         deadline = t_start + cfg.max_duration_s if cfg.max_duration_s > 0 else float("inf")
         period = 1.0 / cfg.control_rate_hz if cfg.control_rate_hz > 0 else 0.0
-        history: list[dict] = []
+        history: list[dict] = []  # eval.model_policy.history_entry dicts, as in the training data
+        last_pose = None
         self.controller.connect()
         self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()
         try:
@@ -152,7 +157,13 @@ class RobotRuntime:
                 wire = self.preprocessor(obs)
                 t_pre = time.perf_counter()
                 try:
-                    reply: InferReply = self.client.infer(wire, self.instruction, history[-8:] or None)
+                    pose = known_pose(obs)
+                    if history and pose is not None and last_pose is not None:  # the motion the last command produced
+                        h = history[-1]
+                        h["nav_action"] = executed_nav_command(last_pose, pose, h["action"]["behavior"]).text()
+                    last_pose = pose
+                    sent = history[-cfg.history_steps:] if cfg.history_steps > 0 else []
+                    reply: InferReply = self.client.infer(wire, self.instruction, sent or None)
                 except ServerError as e:
                     self.controller.stop()
                     result.server_errors.append(str(e))
@@ -170,7 +181,7 @@ class RobotRuntime:
                 self.controller.send_command(action)
                 t_tx = time.perf_counter()
                 self.watchdog.feed()
-                history.append(action.to_dict())
+                history.append(history_entry(result.steps, _pose_or_zero(pose), action, nav_text(action, period or 0.25)))
                 del history[:-16]
                 t_hand = time.perf_counter()
                 rec = LatencyRecord.from_parts(
@@ -200,3 +211,7 @@ class RobotRuntime:
             self.client.close()
             self.controller.disconnect()
         return result
+
+
+def _pose_or_zero(pose) -> list[float]:
+    return [0.0, 0.0, 0.0] if pose is None else [pose.x, pose.y, pose.yaw]

@@ -5,7 +5,10 @@
 
 * the prompt is built exactly as the data engine builds its step samples: ``Mode: step``, the
   episode's instruction, and the last ``history_steps`` state-action pairs
-  (``{"step", "pose", "action", "nav_action"}``, ``data.requests._history``);
+  (``{"step", "pose", "action", "nav_action"}``, ``data.requests._history``), where a step's
+  ``nav_action`` is the motion it produced, measured from the poses before and after it
+  (``types.executed_nav_command``, how the simulator expert labels its steps; before that
+  is known, the command the action amounts to);
 * the RGB history is the last ``rgb_frames`` ego frames (the current one last), as the step
   records' ``observation.rgb.paths`` hold them;
 * the action interface is selectable: ``"decoder"`` (the learned reasoning-conditioned
@@ -39,7 +42,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..types import PolicyOutput, TaskAction
+from ..types import PolicyOutput, Pose2D, TaskAction, executed_nav_command
 from .baselines import register_policy
 
 INTERFACES = ("decoder", "parsing")
@@ -114,6 +117,8 @@ class CheckpointPolicy:
         temperature: float = 1.0,
         max_new_tokens: int | None = None,
         control_period_s: float = 0.25,
+        forward_step_m: float = 0.25,
+        turn_step_deg: float = 15.0,
         trace_dir: str | None = None,
         save_frames: bool = False,
         threads: int = 0,
@@ -124,7 +129,8 @@ class CheckpointPolicy:
         if model is None and not checkpoint:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
         self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
-                          max_new_tokens=max_new_tokens, control_period_s=control_period_s, trace_dir=trace_dir,
+                          max_new_tokens=max_new_tokens, control_period_s=control_period_s, forward_step_m=forward_step_m,
+                          turn_step_deg=turn_step_deg, trace_dir=trace_dir,
                           save_frames=save_frames, modalities=modalities)
         self._lane = _lane
         self.lanes: dict[str, "CheckpointPolicy"] = {}
@@ -138,6 +144,9 @@ class CheckpointPolicy:
         self.temperature = float(temperature)
         self.max_new_tokens = max_new_tokens
         self.control_period_s = float(control_period_s)
+        self.forward_step_m = float(forward_step_m)
+        self.turn_step_deg = float(turn_step_deg)
+        self._pose = None  # the pose at the previous decision (None: unknown)
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
         self.modalities = tuple(modalities) if modalities is not None else None  # rgb, depth, point
@@ -155,6 +164,7 @@ class CheckpointPolicy:
         self.frames.clear()
         self.history = []
         self.t = 0
+        self._pose = None
         if self.sample:
             import torch
 
@@ -195,6 +205,13 @@ class CheckpointPolicy:
             points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
         )
+        # the previous step's command is the motion it produced, as the expert's labels are
+        # (types.executed_nav_command); with no pose, the command its action amounts to stays
+        pose = known_pose(observation, info)
+        if self.history and pose is not None and self._pose is not None:
+            h = self.history[-1]
+            h["nav_action"] = executed_nav_command(self._pose, pose, h["action"]["behavior"], self.forward_step_m, self.turn_step_deg).text()
+        self._pose = pose
         hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
         return obs, self.instruction, hist or None
 
@@ -256,6 +273,18 @@ def episode_instruction(episode: Any) -> str:
         if isinstance(text, dict) and text.get("instruction_text"):
             return str(text["instruction_text"])
     return ""
+
+
+def known_pose(observation: Any, info: dict[str, Any] | None = None) -> Pose2D | None:
+    """The robot's pose from the runner's ``info["pose"]`` or the observation, if either has one."""
+    p = info.get("pose") if isinstance(info, dict) else None
+    p = p if p is not None else getattr(observation, "pose", None)
+    if p is None:
+        return None
+    if isinstance(p, Pose2D):
+        return p
+    v = [float(x) for x in (p.to_list() if hasattr(p, "to_list") else p)][:3]
+    return Pose2D(*v) if len(v) == 3 and all(math.isfinite(x) for x in v) else None
 
 
 def _pose_list(observation: Any, info: dict[str, Any]) -> list[float]:

@@ -62,7 +62,8 @@ class ModelConfig:
     point_channels: int = 3  # xyz only by default; 6 = xyz + rgb
     depth_max_m: float = 10.0  # depth normalisation: clip to [0, depth_max_m] then divide
     # json: the state-action history verbatim (the authors' schema); nav: only the executed
-    # commands ("move forward 20 cm; turn left 15 degrees"), ~7x fewer tokens, no world poses
+    # commands ("move forward 20 cm; turn left 15 degrees"), ~7x fewer tokens, no world poses;
+    # nav_step: nav plus the index of the step being decided ("History (step 12): ...")
     history_format: str = "json"
     torch_dtype: str = "float32"  # float32 | bfloat16
     # Inference

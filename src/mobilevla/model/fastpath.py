@@ -21,10 +21,16 @@ fast_dtype=)``; environment: ``MOBILEVLA_FAST_COMPILE=1``, ``MOBILEVLA_FAST_DTYP
   states stay in the caller's dtype). Halves the weight bytes streamed per token; not
   bit-equal to fp32 (the benchmark reports the greedy token agreement). Never use it where
   log-probs must match teacher forcing (GRPO sampling).
+
+And one on by default: ``decode_threads`` (``configure_fast_path(decode_threads=)``,
+``MOBILEVLA_DECODE_THREADS``): the one-token steps of a single CPU row run on 1 intra-op thread
+(``decode_threads``), because for a small model the OpenMP wake-ups cost more than a second
+thread saves; the prefill keeps them all. Results are the same either way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 
@@ -51,15 +57,22 @@ def supports_fast_path(base) -> bool:
     return True
 
 
-def configure_fast_path(lm, *, compile: bool | None = None, dtype: torch.dtype | str | None = None) -> dict:
+def configure_fast_path(lm, *, compile: bool | None = None, dtype: torch.dtype | str | None = None,
+                        decode_threads: int | None = None) -> dict:
     """Set the fast-path options of ``lm`` (a causal LM or its peft wrapper); ``None`` keeps
-    the current value. Returns the options now in force."""
+    the current value. ``decode_threads``: intra-op threads for the one-token steps (0: leave
+    torch's setting; default auto: 1 for a single CPU row, see ``decode_threads``). Returns the
+    options now in force."""
     base = lm.get_base_model() if hasattr(lm, "get_base_model") else lm
     opts = dict(getattr(base, _OPTS_ATTR, {}))
     if compile is not None:
         opts["compile"] = bool(compile)
     if dtype is not None:
         opts["dtype"] = _as_dtype(dtype)
+    if decode_threads is not None:
+        if int(decode_threads) < 0:
+            raise ValueError(f"decode_threads must be >= 0, got {decode_threads}")
+        opts["decode_threads"] = int(decode_threads)
     object.__setattr__(base, _OPTS_ATTR, opts)
     return fast_path_options(base)
 
@@ -74,7 +87,34 @@ def fast_path_options(base) -> dict:
     dt = opts.get("dtype")
     if dt is None and os.environ.get("MOBILEVLA_FAST_DTYPE"):
         dt = _as_dtype(os.environ["MOBILEVLA_FAST_DTYPE"])
-    return {"compile": comp, "dtype": dt}
+    nt = opts.get("decode_threads")
+    if nt is None and os.environ.get("MOBILEVLA_DECODE_THREADS", "").strip():
+        nt = int(os.environ["MOBILEVLA_DECODE_THREADS"])
+    return {"compile": comp, "dtype": dt, "decode_threads": nt}
+
+
+@contextlib.contextmanager
+def decode_threads(fast: "FastLlama | None", rows: int):
+    """Run the one-token steps of a fast-path generation with fewer intra-op threads.
+
+    A decode step of a small model is dozens of tiny kernels (a 128 x 344 GEMV is ~10 us of
+    work), and waking a second OpenMP thread for each costs more than it saves: on 2 cores the
+    tiny preset's batch-1 decision took 62 ms with 2 threads and 47 ms with 1
+    (benchmarks/bench_model.py). Auto (the default): 1 thread for a single row on CPU; with more
+    rows, or an explicit 0, torch's setting stays. The prefill (a GEMM) keeps all threads."""
+    n = None
+    if fast is not None and fast.device.type == "cpu":
+        opt = fast.decode_threads
+        n = (1 if rows == 1 else None) if opt is None else (opt or None)
+    prev = torch.get_num_threads()
+    change = n is not None and n != prev
+    if change:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if change:
+            torch.set_num_threads(prev)
 
 
 def _as_dtype(d) -> torch.dtype:
@@ -93,10 +133,13 @@ class FastLlama:
     cache's and activations' (default: ``dtype``); ``compiled``: run ``step`` as one compiled
     graph (static shapes; falls back to eager if compilation fails)."""
 
-    def __init__(self, base, batch: int, max_len: int, dtype: torch.dtype, device, *, compute_dtype: torch.dtype | None = None, compiled: bool = False):
+    def __init__(self, base, batch: int, max_len: int, dtype: torch.dtype, device, *, compute_dtype: torch.dtype | None = None, compiled: bool = False,
+                 decode_threads: int | None = None):
         m = base.model
         c = base.config
         self.base = base
+        self.device = torch.device(device)
+        self.decode_threads = decode_threads  # None: auto (generation.decode_threads)
         self.layers = m.layers
         self.nh = c.num_attention_heads
         self.nkv = c.num_key_value_heads

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .backbone import lm_parts
-from .fastpath import FastLlama, fast_path_options, supports_fast_path
+from .fastpath import FastLlama, decode_threads, fast_path_options, supports_fast_path
 from .tokenizer import END_ANSWER, END_THINK, THINK, single_token_id
 
 
@@ -158,7 +158,8 @@ def generate(
         opts = fast_path_options(base)
         comp = opts["compile"] if fast_compile is None else fast_compile
         cdt = fast_dtype if fast_dtype is not None else opts["dtype"]
-        fast = FastLlama(base, B0, L + max_new_tokens, inputs_embeds.dtype, dev, compute_dtype=cdt, compiled=comp)
+        fast = FastLlama(base, B0, L + max_new_tokens, inputs_embeds.dtype, dev, compute_dtype=cdt, compiled=comp,
+                         decode_threads=opts["decode_threads"])
         hs = fast.prefill(inputs_embeds, am, pos)  # (B0, L, d)
         fast.expand(N)
     else:
@@ -185,38 +186,39 @@ def generate(
     next_pos = pos[:, -1] + 1  # (B,)
     T = 0
     any_done = False
-    for t in range(max_new_tokens):
-        nxt = _sample(logits, temp, top_p, generator)  # (B,)
-        lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)  # (B,)
-        if any_done:  # finished rows emit pad (few kernels saved while none has finished)
-            nxt = torch.where(done, pad_id, nxt)
-            lp = torch.where(done, 0.0, lp)
-            valid[:, t] = ~done
-        else:
-            valid[:, t] = True
-        ids[:, t], lps[:, t] = nxt, lp
-        T = t + 1
-        if stop.single is None:
-            for b in range(B):
-                if not done[b]:
-                    rows[b].append(int(nxt[b]))
-        hit = stop.hit(rows, nxt)
-        if any_done:
-            hit &= ~done
-        done |= hit
-        any_done = bool(done.any())
-        if (any_done and bool(done.all())) or t == max_new_tokens - 1:
-            break
-        if fast is not None:
-            h, logits = fast.step(nxt, next_pos)  # (B, d), (B, V) fp32
-        else:
-            if padded:
-                am = torch.cat([am, torch.ones(B, 1, dtype=am.dtype, device=dev)], 1)
-            o = body(input_ids=nxt[:, None], attention_mask=am if padded else None, position_ids=next_pos[:, None], cache=cache, use_cache=True)
-            h = o.last_hidden_state[:, 0]  # (B, d)
-            logits = head(h).float()
-        hidden[:, t] = h
-        next_pos = next_pos + 1
+    with decode_threads(fast, B):
+        for t in range(max_new_tokens):
+            nxt = _sample(logits, temp, top_p, generator)  # (B,)
+            lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)  # (B,)
+            if any_done:  # finished rows emit pad (few kernels saved while none has finished)
+                nxt = torch.where(done, pad_id, nxt)
+                lp = torch.where(done, 0.0, lp)
+                valid[:, t] = ~done
+            else:
+                valid[:, t] = True
+            ids[:, t], lps[:, t] = nxt, lp
+            T = t + 1
+            if stop.single is None:
+                for b in range(B):
+                    if not done[b]:
+                        rows[b].append(int(nxt[b]))
+            hit = stop.hit(rows, nxt)
+            if any_done:
+                hit &= ~done
+            done |= hit
+            any_done = bool(done.any())
+            if (any_done and bool(done.all())) or t == max_new_tokens - 1:
+                break
+            if fast is not None:
+                h, logits = fast.step(nxt, next_pos)  # (B, d), (B, V) fp32
+            else:
+                if padded:
+                    am = torch.cat([am, torch.ones(B, 1, dtype=am.dtype, device=dev)], 1)
+                o = body(input_ids=nxt[:, None], attention_mask=am if padded else None, position_ids=next_pos[:, None], cache=cache, use_cache=True)
+                h = o.last_hidden_state[:, 0]  # (B, d)
+                logits = head(h).float()
+            hidden[:, t] = h
+            next_pos = next_pos + 1
     t2 = time.perf_counter()
 
     ids, lps, hidden, valid = ids[:, :T], lps[:, :T], hidden[:, :T], valid[:, :T]

@@ -41,8 +41,8 @@ class MobileVLAProcessor:
         self.eos_id = int(tokenizer.eos_token_id)
         self.obs_ids = {m: int(tokenizer.convert_tokens_to_ids(t)) for m, t in OBS_TOKENS.items()}
         self.n_tokens = {"rgb": cfg.rgb_frames * cfg.rgb_tokens, "depth": cfg.depth_tokens, "point": cfg.point_tokens}
-        if getattr(cfg, "history_format", "json") not in ("json", "nav"):
-            raise ValueError(f"model.history_format must be json or nav, got {cfg.history_format!r}")
+        if getattr(cfg, "history_format", "json") not in HISTORY_FORMATS:
+            raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {cfg.history_format!r}")
 
     @property
     def num_obs_tokens(self) -> int:
@@ -117,18 +117,23 @@ class MobileVLAProcessor:
         """History as one line; empty for none. ``model.history_format``: ``json`` writes the
         authors' state-action pairs verbatim (``History: <compact JSON>``); ``nav`` writes only
         each pair's executed command (``History: move forward 20 cm; turn left 15 degrees``),
-        about a seventh of the tokens and without world-frame poses."""
+        about a seventh of the tokens and without world-frame poses; ``nav_step`` adds the index
+        of the step being decided, i.e. the time since the instruction was given
+        (``History (step 12): ...``), which the last few commands alone do not show."""
         if history is None or history == [] or history == "":
             return ""
         fmt = getattr(self.cfg, "history_format", "json")
         if isinstance(history, str):
             h = history
-        elif fmt == "nav" and isinstance(history, list) and all(isinstance(e, dict) for e in history):
+        elif fmt in ("nav", "nav_step") and isinstance(history, list) and all(isinstance(e, dict) for e in history):
             h = "; ".join(_nav_of(e) for e in history)
-        elif fmt in ("json", "nav"):
+            last = history[-1].get("step")
+            if fmt == "nav_step" and isinstance(last, (int, float)) and not isinstance(last, bool):
+                return f"History (step {int(last) + 1}): {h}\n"
+        elif fmt in HISTORY_FORMATS:
             h = json.dumps(history, ensure_ascii=False, separators=(",", ":"))
         else:
-            raise ValueError(f"model.history_format must be json or nav, got {fmt!r}")
+            raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {fmt!r}")
         return f"History: {h}\n"
 
     def prompt_text(self, instruction: str, history: Any = None, granularity: str = "step") -> str:
@@ -252,6 +257,9 @@ class MobileVLAProcessor:
             if all(have):
                 out[k] = torch.stack([e[k] for e in examples])
         return out
+
+
+HISTORY_FORMATS = ("json", "nav", "nav_step")
 
 
 def _nav_of(entry: dict[str, Any]) -> str:

@@ -33,6 +33,8 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     ro.add_argument("--size", type=int, default=128)
     ro.add_argument("--seed", type=int, default=0)
     ro.add_argument("--no-frames", action="store_true", help="labels only (no rendering)")
+    ro.add_argument("--perturb", type=float, default=0.0, metavar="RATE",
+                    help="DART noise injection: chance per navigation step of 1-3 random commands (0: off)")
     ro.add_argument("--out", required=True)
     ro.set_defaults(func=_rollout)
 
@@ -120,15 +122,16 @@ def _rollout(args: argparse.Namespace) -> int:
     from .config import SimConfig
     from .env import MobileVLAEnv
     from .episode import sample_episodes
-    from .expert import record_expert_trajectory
+    from .expert import Perturbation, record_expert_trajectory
 
     out = Path(args.out)
+    perturb = Perturbation(rate=args.perturb, seed=args.seed) if args.perturb > 0 else None
     eps = sample_episodes(args.split, args.episodes, args.robot, n_scenes=args.scenes, seed=args.seed, scene_options=_scene_options(args))
     env = MobileVLAEnv(SimConfig(robot=args.robot, image_size=args.size, render=not args.no_frames))
     ok = 0
     try:
         for ep in eps:
-            traj = record_expert_trajectory(env, ep, out / ep.episode_id)
+            traj = record_expert_trajectory(env, ep, out / ep.episode_id, perturb=perturb)
             ok += traj.success
             print(json.dumps({"episode_id": ep.episode_id, "steps": len(traj.steps), "success": traj.success}))
     finally:

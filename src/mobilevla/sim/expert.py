@@ -22,6 +22,20 @@ N degrees`` with N the yaw change rounded to 5 degrees, whichever is the larger 
 VLN-CE primitive (25 cm / 15 degrees); ``stop`` when the stop behavior ran or the robot did not
 move (both round to 0). ``StepLabel.action`` stays the TaskAction the expert commanded.
 
+VLN episodes with a goal landmark (``params["goal_landmark"]``, "stop next to the X") end
+facing X: on arrival the expert turns toward it (at up to ``face_turn_frac`` of the turn rate
+limit; the path follower uses 0.8) and stops.
+With ``visible_stop_m`` it stops earlier, as soon as X is in view that close and within
+``visible_stop_deg`` of straight ahead (still inside the success radius), so that a stop is
+tied to what the camera shows rather than to a final turn.
+
+Noise injection (``Perturbation``, DART, Laskey et al. 2017): with ``perturb`` set, the
+expert's command is now and then replaced for 1-3 control periods by a random turn or veer
+(``StepLabel.perturbed``), and the expert recovers from wherever that left the robot. The
+recovery steps are ordinary expert labels from states a learned policy visits after its own
+mistakes, which plain expert rollouts never show; the perturbed steps themselves are not
+training targets.
+
 ``record_expert_trajectory`` runs one episode and writes the trajectory folder of
 ``mobilevla.trajectory`` (rgb png, depth npy, points npy per step).
 """
@@ -30,13 +44,15 @@ from __future__ import annotations
 
 import json
 import math
+import random
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
-from ..types import NavCommand, TaskAction
+from ..types import NavCommand, TaskAction, executed_nav_command
 from .episode import EpisodeSpec
 from .navgrid import path_length
 
@@ -49,28 +65,44 @@ def _wrap(a: float) -> float:
     return math.remainder(a, 2 * math.pi)
 
 
-def executed_nav_command(before, after, behavior: str = "locomotion", forward_m: float = 0.25, turn_deg: float = 15.0) -> NavCommand:
-    """The strict-grammar command describing the motion from pose ``before`` to ``after`` (one step)."""
-    if behavior == "stop":
-        return NavCommand("stop")
-    fwd = math.cos(before.yaw) * (after.x - before.x) + math.sin(before.yaw) * (after.y - before.y)
-    dyaw = math.degrees(_wrap(after.yaw - before.yaw))
-    cm = 5 * round(max(fwd, 0.0) * 100.0 / 5)
-    deg = 5 * round(abs(dyaw) / 5)
-    turn = NavCommand("left" if dyaw > 0 else "right", float(deg))
-    move = NavCommand("forward", float(cm))
-    first, second = (move, turn) if max(fwd, 0.0) / forward_m >= abs(dyaw) / turn_deg else (turn, move)
-    for c in (first, second):
-        if c.amount > 0:
-            return c
-    return NavCommand("stop")
+@dataclass(frozen=True)
+class Perturbation:
+    """DART-style noise injection into expert rollouts (see the module docstring)."""
+
+    rate: float = 0.05  # chance per navigation decision of starting a perturbation
+    min_steps: int = 1
+    max_steps: int = 3
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.0 <= self.rate <= 1.0:
+            raise ValueError(f"Perturbation.rate must be in [0, 1], got {self.rate}")
+        if not 1 <= self.min_steps <= self.max_steps:
+            raise ValueError(f"Perturbation needs 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}")
+
+    def rng(self, episode_id: str) -> random.Random:
+        return random.Random(f"perturb-{self.seed}-{episode_id}")
+
+    def draw(self, rng: random.Random, limits) -> list[TaskAction]:
+        """1..max_steps identical random commands: a turn in place or a veer, either side."""
+        n = rng.randint(self.min_steps, self.max_steps)
+        side = rng.choice((-1.0, 1.0))
+        w = side * rng.uniform(0.5, 0.9) * (limits.omega[1] if side > 0 else -limits.omega[0])
+        vx = 0.0 if rng.random() < 0.5 else rng.uniform(0.2, 0.5) * limits.vx[1]
+        return [TaskAction(float(vx), 0.0, float(w), "locomotion")] * n
 
 
 class ExpertPolicy:
     """Shortest-path follower + skill sequencer for one ``MobileVLAEnv`` episode."""
 
-    def __init__(self, env, stop_distance_m: float = 0.3, lookahead_m: float = 0.6, speed_frac: float = 0.6):
+    def __init__(self, env, stop_distance_m: float = 0.3, lookahead_m: float = 0.6, speed_frac: float = 0.6,
+                 visible_stop_m: float | None = None, visible_stop_deg: float = 20.0, face_turn_frac: float = 1.0):
         self.env = env
+        self.face_turn_frac = face_turn_frac  # the final turn toward the goal object: fraction of the omega limit
+        # VLN "stop next to the X": also stop as soon as X is in view, at most visible_stop_m away
+        # and within visible_stop_deg of straight ahead (None: only on arrival, after facing X)
+        self.visible_stop_m = visible_stop_m
+        self.visible_stop_deg = visible_stop_deg
         self.stop_distance_m = stop_distance_m
         self.lookahead_m = lookahead_m
         self.speed_frac = speed_frac
@@ -236,11 +268,17 @@ class ExpertPolicy:
             err = _wrap(math.atan2(self._target[1] - p.y, self._target[0] - p.x) - p.yaw)
             if abs(err) > math.radians(2.5):
                 T = env.config.control_period_s
-                w = float(np.clip(0.8 * err / T, *env.robot.limits.omega))
+                # face_turn_frac < 1 caps the turn as the path follower does (0.8): at the full
+                # limit (~30 degrees per step) "turn left 30 degrees" in a history marks the stop
+                lim = env.robot.limits.omega
+                w = float(np.clip(0.8 * err / T, self.face_turn_frac * lim[0], self.face_turn_frac * lim[1]))
                 return TaskAction(0.0, 0.0, w, "locomotion")
             self._phase = "done"
             return TaskAction.stop()
         if self._phase == "nav":
+            if self._goal_visible_close():
+                self._phase = "done"
+                return TaskAction.stop()
             a = self._follow()
             if a is not None:
                 return a
@@ -307,6 +345,16 @@ class ExpertPolicy:
             if self._phase in ("reach", "grasp", "lift", "place"):
                 return TaskAction(0.0, 0.0, 0.0, self._phase)
         return TaskAction.stop()
+
+    def _goal_visible_close(self) -> bool:
+        """The named goal landmark is in view, close and nearly straight ahead (``visible_stop_m``)."""
+        lm = self.env.episode.params.get("goal_landmark") if self.env.episode.task == "nav" else None
+        if self.visible_stop_m is None or not lm or self._skills:
+            return False
+        if self._geo(self.env.pose) > self.visible_stop_m + 1.0:  # a look-alike far from the goal does not count
+            return False
+        return any(o["object_id"] == lm and o["distance_m"] <= self.visible_stop_m
+                   and abs(math.degrees(o["bearing_rad"])) <= self.visible_stop_deg for o in self.env.objects_in_view())
 
     def _place_target(self) -> np.ndarray:
         ep = self.env.episode
@@ -379,18 +427,34 @@ class ExpertPolicy:
         return False
 
 
-def run_expert(env, episode: EpisodeSpec, on_step=None) -> dict[str, Any]:
+def run_expert(env, episode: EpisodeSpec, on_step=None, perturb: Perturbation | None = None,
+               visible_stop_m: float | None = None, face_turn_frac: float = 1.0) -> dict[str, Any]:
     """Run the expert to the end of ``episode``; ``on_step(obs, action, label)`` sees each decision.
+    ``perturb``: inject random commands now and then during navigation (DART; ``Perturbation``).
+    ``visible_stop_m``: VLN episodes stop once the goal landmark is this close and ahead in view;
+    ``face_turn_frac``: the final turn toward it at most this fraction of the turn rate limit.
     Returns {"success", "stopped", "steps", "geodesic_distance_m", "positions", "labels", "info"}."""
     obs, info = env.reset(options={"episode": episode})
-    expert = ExpertPolicy(env)
+    expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     expert.reset()
     labels = []
     infos = [info]
     cfg = env.config
+    rng = perturb.rng(episode.episode_id) if perturb is not None else None
+    noise: list[TaskAction] = []
     for _ in range(episode.max_steps):
         action, label = expert.act(info)
         label.step_index = info["step"]
+        if rng is not None:
+            # only while the expert navigates (never instead of a stop, a skill or the final turn)
+            navigating = expert._phase == "nav" and action.behavior == "locomotion"
+            if not navigating:
+                noise = []
+            elif not noise and info["step"] > 0 and rng.random() < perturb.rate:
+                noise = perturb.draw(rng, env.robot.limits)
+            if noise:
+                action = noise.pop(0)
+                label.action, label.perturbed = action, True
         labels.append(label)
         if on_step is not None:
             on_step(obs, action, label)
@@ -446,9 +510,12 @@ def _quard_success(ep: EpisodeSpec, infos: list[dict[str, Any]]) -> bool:
     return bool(quard_success(goal, states)[0])
 
 
-def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom") -> Trajectory:
+def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom", perturb: Perturbation | None = None,
+                             visible_stop_m: float | None = None, face_turn_frac: float = 1.0) -> Trajectory:
     """Run the expert on ``episode`` and write the trajectory folder (``mobilevla.trajectory``):
-    trajectory.json, rgb/NNNN.png, depth/NNNN.npy, points/NNNN.npy, plus semantic_map.json."""
+    trajectory.json, rgb/NNNN.png, depth/NNNN.npy, points/NNNN.npy, plus semantic_map.json.
+    ``perturb``: DART noise injection (``Perturbation``); ``visible_stop_m``, ``face_turn_frac``:
+    see ``run_expert``."""
     from PIL import Image
 
     out = Path(out_dir)
@@ -464,7 +531,7 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
         np.save(out / paths["depth"], obs.depth[-1])
         np.save(out / paths["point"], obs.points)
 
-    res = run_expert(env, episode, on_step=save)
+    res = run_expert(env, episode, on_step=save, perturb=perturb, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
     goal = ""
     goal_id = episode.goal_object_id or episode.params.get("goal_landmark")
@@ -481,10 +548,13 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
             "geodesic_start_m": round(float(env.geodesic_start_m), 4), "final_geodesic_m": round(float(res["geodesic_distance_m"]), 4),
             "semantic_map": "semantic_map.json", "frames": bool(render), "control_period_s": env.config.control_period_s,
             "intrinsics": env.robot.intrinsics(env.config.image_size).to_dict(), "path_length_m": round(path_length(res["positions"]), 4),
+            **({"perturbation": asdict(perturb)} if perturb is not None else {}),
+            **({"visible_stop_m": visible_stop_m} if visible_stop_m is not None else {}),
+            **({"face_turn_frac": face_turn_frac} if face_turn_frac != 1.0 else {}),
         },
     )
     traj.save(out)
     return traj
 
 
-__all__ = ["ExpertPolicy", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]
+__all__ = ["ExpertPolicy", "Perturbation", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..eval.model_policy import history_entry, known_pose, nav_text
+from ..eval.model_policy import history_entry, known_pose, nav_text, pose_list
 from ..types import TaskAction, executed_nav_command
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
@@ -181,7 +181,7 @@ class RobotRuntime:
                 self.controller.send_command(action)
                 t_tx = time.perf_counter()
                 self.watchdog.feed()
-                history.append(history_entry(result.steps, _pose_or_zero(pose), action, nav_text(action, period or 0.25)))
+                history.append(history_entry(result.steps, pose_list(obs), action, nav_text(action, period or 0.25)))
                 del history[:-16]
                 t_hand = time.perf_counter()
                 rec = LatencyRecord.from_parts(
@@ -212,6 +212,3 @@ class RobotRuntime:
             self.controller.disconnect()
         return result
 
-
-def _pose_or_zero(pose) -> list[float]:
-    return [0.0, 0.0, 0.0] if pose is None else [pose.x, pose.y, pose.yaw]

@@ -228,7 +228,7 @@ class CheckpointPolicy:
         action = _finite_action(out.action)
         if action is not out.action:
             out = PolicyOutput(out.reasoning, out.answer, action, out.raw, out.behavior_probs, out.timing_ms, False)
-        pose = _pose_list(observation, info)
+        pose = pose_list(observation, info)
         if self.trace_dir is not None:
             self._write_trace(out, pose, observation)
         self.history.append(history_entry(self.t, pose, action, nav_text(action, self.control_period_s)))
@@ -287,12 +287,10 @@ def known_pose(observation: Any, info: dict[str, Any] | None = None) -> Pose2D |
     return Pose2D(*v) if len(v) == 3 and all(math.isfinite(x) for x in v) else None
 
 
-def _pose_list(observation: Any, info: dict[str, Any]) -> list[float]:
-    p = info.get("pose") if isinstance(info, dict) else None
-    p = p if p is not None else getattr(observation, "pose", None)
-    if p is None:
-        return [0.0, 0.0, 0.0]
-    return list(p.to_list()) if hasattr(p, "to_list") else [float(v) for v in p][:3]
+def pose_list(observation: Any, info: dict[str, Any] | None = None) -> list[float]:
+    """``known_pose`` as ``[x, y, yaw]``; zeros when there is none."""
+    p = known_pose(observation, info)
+    return [0.0, 0.0, 0.0] if p is None else p.to_list()
 
 
 def _finite_action(a: TaskAction) -> TaskAction:
@@ -555,4 +553,4 @@ def read_traces(trace_dir: str | os.PathLike) -> dict[str, list[dict[str, Any]]]
     return out
 
 
-__all__ = ["CheckpointPolicy", "load_checkpoint_policy", "run_checkpoint", "history_entry", "nav_text", "read_traces", "episode_instruction"]
+__all__ = ["CheckpointPolicy", "load_checkpoint_policy", "run_checkpoint", "history_entry", "nav_text", "known_pose", "pose_list", "read_traces", "episode_instruction"]

@@ -299,6 +299,7 @@ def main():
         from _results import record
 
         extra = (f" --preset {a.preset}" if a.preset != "tiny" else "") + "".join(f" --set {o}" for o in a.set)
+        extra += " --no-compile" if a.no_compile else ""
         name = "model: decision latency and memory" + (f" ({extra.strip()})" if extra else "")
         record(name, f"python benchmarks/bench_model.py --threads {a.threads} --reps {a.reps} --tokens {a.tokens}{extra}", body)
 

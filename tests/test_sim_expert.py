@@ -171,3 +171,57 @@ def test_visible_goal_stop_and_the_final_turn_speed():
             assert r["geodesic_distance_m"] <= 3.0 and len(r["labels"]) < len(plain["labels"])
     env.close()
     assert early >= 2, f"only {early} of {len(eps)} episodes stopped on sight"
+
+
+def test_stop_views_are_stops_seen_from_other_poses(tmp_path):
+    """``StopViews``: after a successful VLN stop, views from other poses where the stop rule
+    holds (goal landmark in view, close, ahead; the goal inside the success radius), saved with
+    stop labels and files; the data engine turns them into step samples with the final history."""
+    import glob
+
+    from PIL import Image
+
+    from mobilevla.data.config import DataConfig
+    from mobilevla.data.engine import generate, load_sources
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.sim.expert import StopViews, stop_view_frames
+
+    eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 2, PRESETS["quick"])]
+    env = MobileVLAEnv(SimConfig(render=True, image_size=32))
+    sv = StopViews(n=3, max_m=2.0)
+    for ep in eps:
+        traj = record_expert_trajectory(env, ep, tmp_path / "t" / ep.episode_id, suite="r2r", stop_views=sv)
+        assert traj.success and traj.steps[-1].action.behavior == "stop"
+        views = Trajectory.load(tmp_path / "t" / ep.episode_id).extras["stop_views"]
+        assert len(views) == 3
+        lm = ep.params["goal_landmark"]
+        poses = set()
+        for k, v in enumerate(views):
+            assert v["action"]["behavior"] == "stop" and v["step_index"] == traj.steps[-1].step_index
+            seen = [o for o in v["objects_in_view"] if o["object_id"] == lm]
+            assert seen and seen[0]["distance_m"] <= 2.0 and abs(math.degrees(seen[0]["bearing_rad"])) <= 20.0
+            assert v["distance_to_goal_m"] <= ep.goal_radius_m - sv.margin_m
+            poses.add((round(v["pose"]["x"], 2), round(v["pose"]["y"], 2)))
+            for path in stop_view_frames(k).values():
+                assert (tmp_path / "t" / ep.episode_id / path).is_file()
+            assert np.asarray(Image.open(tmp_path / "t" / ep.episode_id / stop_view_frames(k)["rgb"])).shape == (32, 32, 3)
+        assert len(poses) == 3  # three different places
+    # the same seed gives the same views
+    again = record_expert_trajectory(env, eps[0], tmp_path / "again", suite="r2r", stop_views=sv)
+    assert again.extras["stop_views"] == Trajectory.load(tmp_path / "t" / eps[0].episode_id).extras["stop_views"]
+    env.close()
+    with pytest.raises(ValueError, match="min_m"):
+        StopViews(min_m=3.0, max_m=2.0)
+
+    res = generate(load_sources(sorted(glob.glob(str(tmp_path / "t" / "*")))), tmp_path / "data",
+                   DataConfig(mix={"episode": 1.0, "step": 1000.0, "nav": 0.0}), progress=False)
+    recs = [json.loads(line) for line in open(res.dataset)]
+    views = [r for r in recs if "-stopview-" in r["id"]]
+    assert len(views) == 6
+    finals = {r["episode_id"]: r for r in recs if r["granularity"] == "step" and r["action"]["behavior"] == "stop" and "-stopview-" not in r["id"]}
+    for r in views:
+        assert r["action"]["behavior"] == "stop" and "stop" in r["output"].split("</think>")[0].lower()
+        assert r["history"] == finals[r["episode_id"]]["history"]  # the final decision's history
+        cur = r["observation"]["rgb"]["paths"][-1]
+        assert "/stop_views/rgb/" in cur and (res.dataset.parent / cur).is_file()
+        assert r["observation"]["rgb"]["paths"][:-1] == finals[r["episode_id"]]["observation"]["rgb"]["paths"][:-1]

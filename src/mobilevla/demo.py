@@ -6,13 +6,15 @@ the command is run again; the training stages also resume from their own checkpo
     1 episodes   tiny R2R-style episodes (2-3 rooms, goals 5-9 m away; QUARD episodes too
                  with ``quard_train_per_task``), train split; the simulator's expert rolls them out
     2 data       the CoT data engine (template teacher -> 4-stage QC) -> MobileVLA-CoT JSONL
-    3 sft-long   SFT stage 1 (episode + nav records, L_CoT)
-    4 sft-action SFT stage 2 (step records, L_CoT + L_loc + L_beh, the action decoder)
-    5 grpo       offline GRPO from the stage-2 checkpoint (decoder frozen)
-    6 eval       closed-loop evaluation on val_unseen: the trained policy (learned decoder
+    3 vision     vision pretraining of the tiny RGB / depth encoders on the expert's object
+                 labels (train.vision_pretrain; ``vision_pretrain_steps=0`` skips it)
+    4 sft-long   SFT stage 1 (episode + nav records, L_CoT)
+    5 sft-action SFT stage 2 (step records, L_CoT + L_loc + L_beh, the action decoder)
+    6 grpo       offline GRPO from the stage-2 checkpoint (decoder frozen)
+    7 eval       closed-loop evaluation on val_unseen: the trained policy (learned decoder
                  and deterministic parsing) beside the random, forward-only and oracle
                  baselines, over ``folds`` disjoint episode sets (seeds 0..folds-1)
-    7 report     report.md, metrics.json, BEV maps, per-episode HTML pages
+    8 report     report.md, metrics.json, BEV maps, per-episode HTML pages
 
 Everything is seeded; the resolved configuration is written to ``DIR/demo_config.json``.
 ``smoke`` is the test-sized run (under 3 minutes on 2 cores); ``quick`` (the default) is the
@@ -57,12 +59,19 @@ class DemoPreset:
     expert_visible_stop_m: float | None = None
     # the expert's final turn toward the goal object, as a fraction of the turn rate limit
     expert_face_turn_frac: float = 1.0
+    # extra views of each VLN stop from other poses near the goal (sim.expert.StopViews; 0: none),
+    # out to expert_visible_stop_m (2 m when that is None)
+    expert_stop_views: int = 0
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
     # what step / nav rationales may state (data.step_facts): observable | privileged
     step_facts: str = "observable"
     # training
+    # vision pretraining of the tiny encoders before SFT (train.vision_pretrain; 0: off, the
+    # encoders then start from random weights and learn through the language loss only)
+    vision_pretrain_steps: int = 0
+    vision_pretrain_batch: int = 32
     sft_long_steps: int = 4
     sft_action_steps: int = 8
     batch_size: int = 8
@@ -105,12 +114,18 @@ PRESETS: dict[str, DemoPreset] = {
     "smoke": DemoPreset(
         name="smoke", vln_train={"r2r": 3}, sft_long_steps=2, sft_action_steps=4, batch_size=4, grpo_steps=1,
         grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(DEMO_MODEL), folds=1, eval_episodes=2,
-        model_max_steps=4, html_pages=2,
+        model_max_steps=4, html_pages=2, vision_pretrain_steps=4, vision_pretrain_batch=8,
     ),
     "quick": DemoPreset(
         name="quick",
         vln_train={"r2r": 144},
         expert_perturb=0.08,
+        # the stop made visual (docs/results.md, fourth session): the expert stops once the goal
+        # object is in view within 2 m, each stop is also recorded from 4 other poses, and the
+        # tiny encoders are pretrained on the simulator's object labels before SFT
+        expert_visible_stop_m=2.0,
+        expert_stop_views=4,
+        vision_pretrain_steps=800,
         sft_long_steps=200,
         sft_action_steps=2000,
         batch_size=8,
@@ -241,7 +256,7 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: DemoPreset, offset: int
 
 
 def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str, Any]:
-    from .sim.expert import Perturbation, record_expert_trajectory
+    from .sim.expert import Perturbation, StopViews, record_expert_trajectory
     from .tasks.suites import make_env
 
     specs: list[tuple[str, Any]] = []
@@ -263,8 +278,10 @@ def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str
             if not (d / "trajectory.json").exists():
                 env = env or make_env("go2", p.image_size, render=True)
                 perturb = Perturbation(rate=p.expert_perturb) if p.expert_perturb > 0 and suite != "quard" else None
+                views = (StopViews(n=p.expert_stop_views, max_m=p.expert_visible_stop_m or 2.0)
+                         if p.expert_stop_views > 0 and suite != "quard" else None)
                 record_expert_trajectory(env, spec, d, suite=suite, perturb=perturb, visible_stop_m=p.expert_visible_stop_m,
-                                         face_turn_frac=p.expert_face_turn_frac)
+                                         face_turn_frac=p.expert_face_turn_frac, stop_views=views)
             from .trajectory import Trajectory
 
             t = Trajectory.load(d)
@@ -357,7 +374,8 @@ class Pipeline:
         self.out = Path(out)
         self.shared = Path(shared) if shared else self.out
         self.progress = progress
-        self.stages = Stages(self.out, 7, progress)
+        self.stages = Stages(self.out, 8, progress)
+        self._encoder_init: Path | None = None
 
     # ---------------------------------------------------------------- stages
     def episodes(self) -> dict[str, Any]:
@@ -370,6 +388,8 @@ class Pipeline:
             inputs["visible_stop_m"] = p.expert_visible_stop_m
         if p.expert_face_turn_frac != 1.0:
             inputs["face_turn_frac"] = p.expert_face_turn_frac
+        if p.expert_stop_views > 0:
+            inputs["stop_views"] = p.expert_stop_views
         folder = self.shared / "trajectories"
         return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
 
@@ -404,11 +424,35 @@ class Pipeline:
             os.replace(tmp, dst)
         return dst
 
-    def sft(self, dataset: Path) -> Path:
+    def vision(self, traj: dict[str, Any]) -> Path | None:
+        """Vision pretraining of the tiny encoders on the trajectories' labels (None: off)."""
+        p = self.p
+        if p.vision_pretrain_steps <= 0:
+            self.stages.k += 1
+            self.stages.say(f"[demo {self.stages.k}/{self.stages.total}] vision pretraining: off in this preset")
+            return None
+        from .train.vision_pretrain import VisionPretrainConfig, pretrain_vision
+
+        cfg, _ = build_config(p, self.v)
+        vcfg = VisionPretrainConfig(steps=p.vision_pretrain_steps, batch_size=p.vision_pretrain_batch, seed=p.seed,
+                                    progress=self.progress)
+        inputs = {"trajectories": len(traj["trajectories"]), "image_size": cfg.model.image_size,
+                  "config": {k: v for k, v in asdict(vcfg).items() if k != "progress"}}
+        folder = self.shared / f"vision-{key_of([traj['trajectories'], inputs])}"
+
+        def fn(d: Path) -> dict[str, Any]:
+            info = pretrain_vision(cfg, traj["trajectories"], d, vcfg)
+            return {"val_metrics": info["val_metrics"], "frames": info["frames"]}
+
+        self.vision_info = self.stages.run("vision pretraining (tiny encoders, simulator labels)", folder, fn, inputs)
+        return folder
+
+    def sft(self, dataset: Path, encoder_init: Path | None = None) -> Path:
         from .train.sft import train_sft
 
         p = self.p
-        cfg1, ov1 = build_config(p, self.v, [f"sft.max_steps={p.sft_long_steps}", f"sft.progress={str(self.progress).lower()}"])
+        enc = [f"sft.encoder_init={encoder_init}"] if encoder_init is not None else []
+        cfg1, ov1 = build_config(p, self.v, [f"sft.max_steps={p.sft_long_steps}", f"sft.progress={str(self.progress).lower()}", *enc])
         k1 = key_of([str(dataset), _sft_only(ov1)])
         d1 = self.shared / f"sft-long-{k1}"
 
@@ -537,7 +581,8 @@ class Pipeline:
         traj = self.episodes()
         self.traj_info = traj
         ds = self.data(traj)
-        ck = self.sft(ds)
+        enc = self.vision(traj)
+        ck = self.sft(ds, enc)
         ck = self.rl(ds, ck)
         return ds, ck
 

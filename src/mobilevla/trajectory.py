@@ -79,14 +79,7 @@ class Trajectory:
         d = dict(d)
         if d.get("version", 1) > TRAJECTORY_VERSION:
             raise ValueError(f"trajectory version {d['version']} is newer than this mobilevla ({TRAJECTORY_VERSION})")
-        steps = []
-        for s in d.pop("steps"):
-            s = dict(s)
-            s["pose"] = Pose2D(**s["pose"])
-            s["action"] = TaskAction(**s["action"])
-            s["objects_in_view"] = [ObjectInView(**o) for o in s.get("objects_in_view", [])]
-            steps.append(StepLabel(**s))
-        return cls(steps=steps, **d)
+        return cls(steps=[step_label_from_dict(s) for s in d.pop("steps")], **d)
 
     def save(self, folder: str | os.PathLike) -> Path:
         folder = Path(folder)
@@ -103,6 +96,15 @@ class Trajectory:
             return cls.from_dict(json.loads(p.read_text(encoding="utf-8")))
         except (KeyError, TypeError) as e:
             raise ValueError(f"{p}: not a valid trajectory: {e}") from None
+
+
+def step_label_from_dict(d: dict[str, Any]) -> StepLabel:
+    """A ``StepLabel`` from its ``asdict`` form (a trajectory's step, or a stop view in ``extras``)."""
+    s = dict(d)
+    s["pose"] = Pose2D(**s["pose"])
+    s["action"] = TaskAction(**s["action"])
+    s["objects_in_view"] = [ObjectInView(**o) for o in s.get("objects_in_view", [])]
+    return StepLabel(**s)
 
 
 def frame_paths(step_index: int) -> dict[str, str]:

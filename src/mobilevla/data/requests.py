@@ -210,9 +210,13 @@ STEP_FACTS = ("observable", "privileged")
 
 
 def _step_facts(t: Trajectory, i: int, mode: str = "observable") -> dict[str, Any]:
+    return _label_facts(t, t.steps[i], mode)
+
+
+def _label_facts(t: Trajectory, s, mode: str = "observable") -> dict[str, Any]:
+    """The facts of one ``StepLabel`` ``s`` of trajectory ``t`` (a step, or a stop view)."""
     if mode not in STEP_FACTS:
         raise ValueError(f"data.step_facts must be one of {list(STEP_FACTS)}, got {mode!r}")
-    s = t.steps[i]
     objs = sorted(s.objects_in_view, key=lambda o: o.distance_m)
     facts = {
         "room": s.room,
@@ -382,6 +386,26 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
             facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
         ))
+    # stop views (sim.expert.StopViews): the final stop seen from other poses, with its history
+    views = t.extras.get("stop_views") or []
+    last = len(t.steps) - 1
+    if views and t.steps[last].action.behavior == "stop":
+        from ..sim.expert import stop_view_frames
+        from ..trajectory import step_label_from_dict
+
+        before = _step_frames(folder, t, max(0, last - 1), max(0, cfg.history_frames - 1)).get("rgb", []) if last > 0 and cfg.history_frames > 0 else []
+        for k, v in enumerate(views):
+            lab = step_label_from_dict(v)
+            paths = stop_view_frames(k)
+            frames = {m: _existing(folder, [paths[m]]) for m in ("rgb", "depth", "point")}
+            if frames["rgb"]:
+                frames["rgb"] = before + frames["rgb"]
+            out["step"].append(AnnotationRequest(
+                id=f"{src.key}-stopview-{k:02d}", granularity="step", step_index=lab.step_index,
+                history=_history(t, last, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
+                facts=_label_facts(t, lab, cfg.step_facts), expert_answer=format_step_answer(lab.action), expert_action=lab.action.to_dict(),
+                **common,
+            ))
     # nav
     for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg, targets_only=True):
         s = t.steps[i]

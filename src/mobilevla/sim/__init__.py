@@ -25,7 +25,7 @@ _EXPORTS = {
     "depth_to_points": "sensors",
     "EpisodeSpec": "episode", "sample_episodes": "episode",
     "MobileVLAEnv": "env",
-    "ExpertPolicy": "expert", "record_expert_trajectory": "expert",
+    "ExpertPolicy": "expert", "record_expert_trajectory": "expert", "Perturbation": "expert", "StopViews": "expert",
     "render_topdown": "render", "write_video": "render",
 }
 

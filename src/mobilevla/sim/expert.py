@@ -45,14 +45,14 @@ from __future__ import annotations
 import json
 import math
 import random
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
-from ..types import NavCommand, TaskAction, executed_nav_command
+from ..types import NavCommand, Pose2D, TaskAction, executed_nav_command
 from .episode import EpisodeSpec
 from .navgrid import path_length
 
@@ -510,12 +510,93 @@ def _quard_success(ep: EpisodeSpec, infos: list[dict[str, Any]]) -> bool:
     return bool(quard_success(goal, states)[0])
 
 
+STOP_VIEWS_DIR = "stop_views"  # <trajectory>/stop_views/{rgb,depth,points}/NNNN.*
+
+
+@dataclass
+class StopViews:
+    """Extra views of a VLN episode's final decision (ours): after the expert has stopped, the
+    robot is placed at ``n`` other poses from which its stop rule holds too (the goal landmark in
+    view, ``min_m``..``max_m`` away and within ``max_deg`` of straight ahead, the goal inside
+    the success radius less ``margin_m``), and each view is saved with the label of a stop.
+    In the data they are step samples with the final step's history: the same decision seen
+    from several places, so that the stop has to be learned from what the camera shows."""
+
+    n: int = 4
+    min_m: float = 0.9  # from the landmark's centre (the expert's own stops see it about 1.1 m away)
+    max_m: float = 2.0
+    max_deg: float = 20.0
+    margin_m: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.n < 0 or not 0.0 < self.min_m < self.max_m:
+            raise ValueError(f"StopViews needs n >= 0 and 0 < min_m < max_m, got n={self.n}, min_m={self.min_m}, max_m={self.max_m}")
+
+
+def record_stop_views(env, episode: EpisodeSpec, final: StepLabel, out: Path, views: StopViews) -> list[StepLabel]:
+    """Render ``views.n`` stop views of ``episode`` (see ``StopViews``) into ``out/stop_views``;
+    returns their labels (``step_index`` = the final step's). Fewer when no pose qualifies."""
+    from PIL import Image
+
+    lm = episode.params.get("goal_landmark") if episode.task == "nav" else None
+    if not lm or views.n == 0:
+        return []
+    obj = env.scene.object(lm)
+    L = (float(obj.position[0]), float(obj.position[1]))
+    r_obj = 0.5 * float(max(obj.size[0], obj.size[1]))
+    rng = random.Random(f"stop-views-{views.seed}-{episode.episode_id}")
+    for sub in ("rgb", "depth", "points"):
+        (out / STOP_VIEWS_DIR / sub).mkdir(parents=True, exist_ok=True)
+    labels: list[StepLabel] = []
+    for _ in range(60 * views.n):
+        if len(labels) == views.n:
+            break
+        r = rng.uniform(min(max(views.min_m, r_obj + 0.6), views.max_m - 0.05), views.max_m)
+        phi = rng.uniform(-math.pi, math.pi)
+        x, y = L[0] + r * math.cos(phi), L[1] + r * math.sin(phi)
+        if not env.navgrid.is_free((x, y)):
+            continue
+        geo = env.navgrid.geodesic_distance((x, y), env.goal_xy, connected=True)
+        if not math.isfinite(geo) or geo > episode.goal_radius_m - views.margin_m:
+            continue
+        yaw = _wrap(math.atan2(L[1] - y, L[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
+        try:
+            obs, info = env.reset(options={"episode": replace(episode, start=Pose2D(x, y, yaw))})
+        except ValueError:  # inside an obstacle or outside the rooms
+            continue
+        seen = [o for o in env.objects_in_view()]
+        if not any(o["object_id"] == lm and o["distance_m"] <= views.max_m and abs(math.degrees(o["bearing_rad"])) <= views.max_deg
+                   for o in seen):
+            continue
+        k = len(labels)
+        Image.fromarray(obs.rgb[-1]).save(out / STOP_VIEWS_DIR / "rgb" / f"{k:04d}.png", compress_level=1)
+        np.save(out / STOP_VIEWS_DIR / "depth" / f"{k:04d}.npy", obs.depth[-1])
+        np.save(out / STOP_VIEWS_DIR / "points" / f"{k:04d}.npy", obs.points)
+        p = env.pose
+        room = env.scene.room_at(p.x, p.y)
+        labels.append(replace(
+            final, pose=p, action=TaskAction.stop(), nav_action="stop", perturbed=False, skill=None,
+            objects_in_view=[ObjectInView(**o) for o in seen], distance_to_goal_m=round(float(geo), 4),
+            obstacle_ahead_m=round(env.world.grid.free_distance((p.x, p.y), p.yaw, 5.0), 3), room=room.type if room else None,
+        ))
+    return labels
+
+
+def stop_view_frames(k: int) -> dict[str, str]:
+    """Relative paths of stop view ``k``'s observation files inside a trajectory folder."""
+    return {"rgb": f"{STOP_VIEWS_DIR}/rgb/{k:04d}.png", "depth": f"{STOP_VIEWS_DIR}/depth/{k:04d}.npy",
+            "point": f"{STOP_VIEWS_DIR}/points/{k:04d}.npy"}
+
+
 def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom", perturb: Perturbation | None = None,
-                             visible_stop_m: float | None = None, face_turn_frac: float = 1.0) -> Trajectory:
+                             visible_stop_m: float | None = None, face_turn_frac: float = 1.0,
+                             stop_views: StopViews | None = None) -> Trajectory:
     """Run the expert on ``episode`` and write the trajectory folder (``mobilevla.trajectory``):
     trajectory.json, rgb/NNNN.png, depth/NNNN.npy, points/NNNN.npy, plus semantic_map.json.
     ``perturb``: DART noise injection (``Perturbation``); ``visible_stop_m``, ``face_turn_frac``:
-    see ``run_expert``."""
+    see ``run_expert``; ``stop_views``: extra views of a successful VLN stop (``StopViews``),
+    listed in ``extras["stop_views"]`` (labels) with their files under ``stop_views/``."""
     from PIL import Image
 
     out = Path(out_dir)
@@ -538,6 +619,9 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
     if goal_id:
         o = env.scene.object(goal_id)
         goal = f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
+    views: list[StepLabel] = []
+    if stop_views is not None and render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop":
+        views = record_stop_views(env, episode, res["labels"][-1], out, stop_views)
     traj = Trajectory(
         episode_id=episode.episode_id, split=episode.split, embodiment=episode.robot, instruction=episode.instruction,
         scene_id=env.scene.scene_id, suite=suite, steps=res["labels"], success=bool(res["success"]), goal_description=goal,
@@ -551,10 +635,11 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
             **({"perturbation": asdict(perturb)} if perturb is not None else {}),
             **({"visible_stop_m": visible_stop_m} if visible_stop_m is not None else {}),
             **({"face_turn_frac": face_turn_frac} if face_turn_frac != 1.0 else {}),
+            **({"stop_views": [asdict(v) for v in views], "stop_views_config": asdict(stop_views)} if stop_views is not None else {}),
         },
     )
     traj.save(out)
     return traj
 
 
-__all__ = ["ExpertPolicy", "Perturbation", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]
+__all__ = ["ExpertPolicy", "Perturbation", "StopViews", "record_stop_views", "stop_view_frames", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]

@@ -1,7 +1,10 @@
-"""``mobilevla train sft|grpo``: the supervised stages and offline GRPO (and its baselines).
+"""``mobilevla train vision|sft|grpo``: vision pretraining of the tiny encoders, the supervised
+stages and offline GRPO (and its baselines).
 
 Only argparse is imported at module level; torch and the model load inside the handlers.
 
+    mobilevla train vision --trajectories runs/demo-quick/trajectories --out runs/vision
+    mobilevla train sft --stage long   --data long.jsonl --out runs/sft1 --set sft.encoder_init=runs/vision
     mobilevla train sft --stage long   --data long.jsonl --out runs/sft1
     mobilevla train sft --stage action --data step.jsonl --out runs/sft2 --init runs/sft1/final
     mobilevla train grpo               --data step.jsonl --out runs/grpo --init runs/sft2/final
@@ -29,7 +32,20 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     p = subparsers.add_parser(name, help="supervised fine-tuning (two stages) and offline GRPO", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="train_command", metavar="{sft,grpo}")
+    sub = p.add_subparsers(dest="train_command", metavar="{vision,sft,grpo}")
+    vis = sub.add_parser("vision", help="pretrain the tiny RGB / depth encoders on recorded trajectories' object labels")
+    vis.add_argument("--trajectories", nargs="+", required=True, metavar="DIR",
+                     help="trajectory folders, or folders of them (e.g. a demo run's trajectories/)")
+    vis.add_argument("--out", required=True, help="output folder (encoders.safetensors, vision_pretrain.json, log.jsonl)")
+    vis.add_argument("--preset", default="tiny", help="config preset whose model the encoders are for (tiny)")
+    vis.add_argument("--config", default=None, help="YAML config (partial) applied over the preset")
+    vis.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="dotted config override, e.g. model.image_size=96")
+    vis.add_argument("--steps", type=int, default=800)
+    vis.add_argument("--batch-size", type=int, default=32)
+    vis.add_argument("--lr", type=float, default=1e-3)
+    vis.add_argument("--seed", type=int, default=0)
+    vis.add_argument("--no-progress", action="store_true")
+    vis.set_defaults(func=_run_vision)
     sft = sub.add_parser("sft", help="supervised fine-tuning: stage 1 (long: episode+nav) or stage 2 (action: step + decoder)")
     _common(sft)
     sft.add_argument("--stage", choices=("long", "action"), default="action", help="long = L_CoT on episode/nav records; action = L_SFT on step records")
@@ -44,6 +60,32 @@ def _cfg(args):
     from ..config import load_config
 
     return load_config(preset=args.preset, path=args.config, overrides=args.overrides)
+
+
+def _trajectory_folders(paths) -> list[str]:
+    from pathlib import Path
+
+    out = []
+    for p in map(Path, paths):
+        if (p / "trajectory.json").is_file():
+            out.append(str(p))
+        elif p.is_dir():
+            out += sorted(str(d) for d in p.iterdir() if (d / "trajectory.json").is_file())
+        else:
+            raise SystemExit(f"mobilevla train vision: error: {p} is not a trajectory folder or a folder of them")
+    if not out:
+        raise SystemExit(f"mobilevla train vision: error: no trajectory.json under {', '.join(map(str, paths))}")
+    return out
+
+
+def _run_vision(args) -> int:
+    from .vision_pretrain import VisionPretrainConfig, pretrain_vision
+
+    folders = _trajectory_folders(args.trajectories)
+    vcfg = VisionPretrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed, progress=not args.no_progress)
+    info = pretrain_vision(_cfg(args), folders, args.out, vcfg)
+    print(json.dumps({"out": args.out, "frames": info["frames"], "val_metrics": info["val_metrics"], "seconds": info["seconds"]}))
+    return 0
 
 
 def _run_sft(args) -> int:

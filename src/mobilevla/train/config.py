@@ -28,6 +28,9 @@ class SFTConfig:
     # Step records whose action is `stop` appear this many times per epoch (ours, not the paper's:
     # one stop per trajectory is ~3% of the step records; 1 = the plain data).
     stop_repeat: int = 1
+    # A folder written by vision pretraining (mobilevla train vision): its tiny_cnn encoder
+    # weights initialise a freshly built policy ("" = random encoders, as before)
+    encoder_init: str = ""
     bf16: bool = False  # bf16 autocast (CPU with AVX-512 BF16/AMX, or GPU)
     max_grad_norm: float = 1.0  # 0 = no clipping
     log_every: int = 10  # optimizer steps

@@ -131,6 +131,10 @@ def train_sft(
     if not resume and not init:
         torch.manual_seed(cfg.seed)
     policy = load_policy(cfg, resume or init, corpus or _corpus(records))
+    if sc.encoder_init and not resume and not init:
+        from .vision_pretrain import load_pretrained_encoders
+
+        load_pretrained_encoders(policy, sc.encoder_init)
     policy.set_stage(pstage)
     policy.train()
     policy.to(acc.device)

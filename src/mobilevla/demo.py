@@ -375,7 +375,6 @@ class Pipeline:
         self.shared = Path(shared) if shared else self.out
         self.progress = progress
         self.stages = Stages(self.out, 8, progress)
-        self._encoder_init: Path | None = None
 
     # ---------------------------------------------------------------- stages
     def episodes(self) -> dict[str, Any]:
@@ -444,7 +443,7 @@ class Pipeline:
             info = pretrain_vision(cfg, traj["trajectories"], d, vcfg)
             return {"val_metrics": info["val_metrics"], "frames": info["frames"]}
 
-        self.vision_info = self.stages.run("vision pretraining (tiny encoders, simulator labels)", folder, fn, inputs)
+        self.stages.run("vision pretraining (tiny encoders, simulator labels)", folder, fn, inputs)
         return folder
 
     def sft(self, dataset: Path, encoder_init: Path | None = None) -> Path:

@@ -562,10 +562,10 @@ def record_stop_views(env, episode: EpisodeSpec, final: StepLabel, out: Path, vi
             continue
         yaw = _wrap(math.atan2(L[1] - y, L[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
         try:
-            obs, info = env.reset(options={"episode": replace(episode, start=Pose2D(x, y, yaw))})
+            obs, _ = env.reset(options={"episode": replace(episode, start=Pose2D(x, y, yaw))})
         except ValueError:  # inside an obstacle or outside the rooms
             continue
-        seen = [o for o in env.objects_in_view()]
+        seen = env.objects_in_view()
         if not any(o["object_id"] == lm and o["distance_m"] <= views.max_m and abs(math.degrees(o["bearing_rad"])) <= views.max_deg
                    for o in seen):
             continue

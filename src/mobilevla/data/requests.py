@@ -393,7 +393,9 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         from ..sim.expert import stop_view_frames
         from ..trajectory import step_label_from_dict
 
-        before = _step_frames(folder, t, max(0, last - 1), max(0, cfg.history_frames - 1)).get("rgb", []) if last > 0 and cfg.history_frames > 0 else []
+        before: list[str] = []  # the frames before the final step, as that step's sample has them
+        if last > 0 and cfg.history_frames > 0:
+            before = _step_frames(folder, t, last - 1, cfg.history_frames - 1).get("rgb", [])
         for k, v in enumerate(views):
             lab = step_label_from_dict(v)
             paths = stop_view_frames(k)

@@ -24,7 +24,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -62,7 +62,7 @@ class VisionPretrainConfig:
 class FrameLabels:
     """Targets of one frame. C = the encoder grid's columns (left to right in the image)."""
 
-    category: np.ndarray  # (C, n_cat) {0, 1}: an object of that category is centred in the column
+    category: np.ndarray  # (C, n_cat) {0, 1}: a near, wide enough object of that category spans the column
     color: np.ndarray  # (C, n_col) {0, 1}
     distance: np.ndarray  # (C,) nearest object in the column, / max_distance_m (1 where none)
     has_object: np.ndarray  # (C,) {0, 1}

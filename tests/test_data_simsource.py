@@ -142,3 +142,43 @@ def test_semantic_map_list_in_extras_still_works(tmp_path):
     (tmp_path / "ep0" / "trajectory.json").write_text(json.dumps(t))
     with pytest.raises(ValueError, match="semantic_map"):
         load_sources([tmp_path / "ep0"])
+
+
+def test_the_rationale_names_the_instructions_last_mentioned_object_as_the_target(tmp_path):
+    """"... past the gray chair ... past the black nightstand. Stop next to the pink chair.": the
+    goal is the chair, mentioned first *and* last. The template's goal sentence must name it, not
+    the last object mentioned for the first time (the nightstand); real expert trajectories of
+    the quick preset's episodes whose goal category occurs earlier in the instruction."""
+    import glob
+    import re
+
+    from mobilevla.data.engine import generate
+    from mobilevla.data.lexicon import Lexicon
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.sim.config import SimConfig
+    from mobilevla.sim.env import MobileVLAEnv
+    from mobilevla.sim.expert import record_expert_trajectory
+
+    assert Lexicon().targets("Walk past the gray chair, then past the black nightstand. Stop next to the pink chair.")[-1] == "chair"
+    assert Lexicon().targets("Walk to the tv. Stop next to the sofa.") == ["tv", "sofa"]
+    lex = Lexicon()
+    picked = []
+    for e in tiny_vln_episodes("r2r", "train", 40, PRESETS["quick"]):
+        m = re.search(r"Stop next to the \w+ ([a-z ]+)\.$", e.spec.instruction)
+        if m and lex.mentions(e.spec.instruction)[-1] != canonical(m.group(1)):
+            picked.append((e.spec, canonical(m.group(1))))
+        if len(picked) == 2:
+            break
+    assert len(picked) == 2, "the quick preset's first 40 train episodes should hold two such instructions"
+    env = MobileVLAEnv(SimConfig(render=True, image_size=32))
+    for spec, _ in picked:
+        record_expert_trajectory(env, spec, tmp_path / "t" / spec.episode_id, suite="r2r")
+    env.close()
+    res = generate(load_sources(sorted(glob.glob(str(tmp_path / "t" / "*")))), tmp_path / "data",
+                   DataConfig(mix={"episode": 1.0, "step": 1000.0, "nav": 0.0}), progress=False)
+    goal = {spec.episode_id: g for spec, g in picked}
+    recs = [json.loads(line) for line in open(res.dataset) if '"granularity": "step"' in line or '"granularity":"step"' in line]
+    assert recs
+    for r in recs:
+        m = re.search(r"(?:get to|target is|heading for) the ([a-z ]+?)(?: by way of|,|\.)", r["output"])
+        assert m and canonical(m.group(1)) == goal[r["episode_id"]], (r["instruction"], r["output"][:120])

@@ -225,3 +225,63 @@ def test_stop_views_are_stops_seen_from_other_poses(tmp_path):
         cur = r["observation"]["rgb"]["paths"][-1]
         assert "/stop_views/rgb/" in cur and (res.dataset.parent / cur).is_file()
         assert r["observation"]["rgb"]["paths"][:-1] == finals[r["episode_id"]]["observation"]["rgb"]["paths"][:-1]
+
+
+def test_decoy_views_are_other_objects_ahead_labelled_with_the_experts_move(tmp_path):
+    """``DecoyViews``: after a successful VLN stop, views of non-goal objects near the path,
+    close and ahead as a stop view shows the goal, each labelled with the move a fresh expert
+    makes there and anchored to the nearest trajectory step; the data engine turns them into
+    step samples with that step's history and earlier frames."""
+    import glob
+
+    from mobilevla.data.config import DataConfig
+    from mobilevla.data.engine import generate, load_sources
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.sim.expert import DecoyViews, decoy_view_frames
+
+    eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 2, PRESETS["quick"])]
+    env = MobileVLAEnv(SimConfig(render=True, image_size=32))
+    dv = DecoyViews(n=3, max_m=2.0)
+    total = 0
+    for ep in eps:
+        d = tmp_path / "t" / ep.episode_id
+        traj = record_expert_trajectory(env, ep, d, suite="r2r", visible_stop_m=2.0, decoy_views=dv)
+        assert traj.success
+        views = Trajectory.load(d).extras["decoy_views"]
+        assert 1 <= len(views) <= 3  # fewer where few poses qualify
+        total += len(views)
+        lm = ep.params["goal_landmark"]
+        positions = traj.extras["positions"]
+        by_index = {s.step_index: k for k, s in enumerate(traj.steps)}
+        for k, v in enumerate(views):
+            assert v["action"]["behavior"] != "stop" and v["nav_action"] != "stop"
+            assert v["distance_to_goal_m"] > ep.goal_radius_m + dv.margin_m
+            close = [o for o in v["objects_in_view"] if o["distance_m"] <= 2.0 and abs(math.degrees(o["bearing_rad"])) <= 20.0]
+            assert close and all(o["object_id"] != lm for o in close)
+            assert not any(o["object_id"] == lm and o["distance_m"] <= 2.0 for o in v["objects_in_view"])
+            # anchored to the nearest unperturbed step
+            xy = np.array([v["pose"]["x"], v["pose"]["y"]])
+            dists = {s.step_index: float(np.hypot(*(np.array(positions[j][:2]) - xy)))
+                     for j, s in enumerate(traj.steps) if not s.perturbed and s.action.behavior != "stop"}
+            assert v["step_index"] in by_index and dists[v["step_index"]] == pytest.approx(min(dists.values()))
+            for path in decoy_view_frames(k).values():
+                assert (d / path).is_file()
+    again = record_expert_trajectory(env, eps[0], tmp_path / "again", suite="r2r", visible_stop_m=2.0, decoy_views=dv)
+    assert again.extras["decoy_views"] == Trajectory.load(tmp_path / "t" / eps[0].episode_id).extras["decoy_views"]
+    env.close()
+    with pytest.raises(ValueError, match="min_m"):
+        DecoyViews(min_m=3.0, max_m=2.0)
+
+    res = generate(load_sources(sorted(glob.glob(str(tmp_path / "t" / "*")))), tmp_path / "data",
+                   DataConfig(mix={"episode": 1.0, "step": 1000.0, "nav": 0.0}), progress=False)
+    recs = [json.loads(line) for line in open(res.dataset)]
+    views = [r for r in recs if "-decoyview-" in r["id"]]
+    assert len(views) == total
+    steps = {(r["episode_id"], r["step_index"]): r for r in recs if r["granularity"] == "step" and "view-" not in r["id"]}
+    for r in views:
+        assert r["action"]["behavior"] != "stop" and "stop" not in r["output"].split("<answer>")[-1].lower()
+        anchor = steps[(r["episode_id"], r["step_index"])]
+        assert r["history"] == anchor["history"]
+        cur = r["observation"]["rgb"]["paths"][-1]
+        assert "/decoy_views/rgb/" in cur and (res.dataset.parent / cur).is_file()
+        assert r["observation"]["rgb"]["paths"][:-1] == anchor["observation"]["rgb"]["paths"][:-1]

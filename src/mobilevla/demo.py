@@ -62,6 +62,9 @@ class DemoPreset:
     # extra views of each VLN stop from other poses near the goal (sim.expert.StopViews; 0: none),
     # out to expert_visible_stop_m (2 m when that is None)
     expert_stop_views: int = 0
+    # hard negatives for that stop: views of other objects close ahead, labelled with the
+    # expert's move there (sim.expert.DecoyViews; 0: none)
+    expert_decoy_views: int = 0
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
@@ -118,7 +121,9 @@ PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick",
-        vln_train={"r2r": 144},
+        # 400 train episodes (fifth session; 144 before): 400 distinct instructions, and a seed
+        # spread of 2.4 SR points instead of 9.8 (docs/results.md)
+        vln_train={"r2r": 400},
         expert_perturb=0.08,
         # the stop made visual (docs/results.md, fourth session): the expert stops once the goal
         # object is in view within 2 m, each stop is also recorded from 4 other poses, and the
@@ -256,7 +261,7 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: DemoPreset, offset: int
 
 
 def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str, Any]:
-    from .sim.expert import Perturbation, StopViews, record_expert_trajectory
+    from .sim.expert import DecoyViews, Perturbation, StopViews, record_expert_trajectory
     from .tasks.suites import make_env
 
     specs: list[tuple[str, Any]] = []
@@ -280,8 +285,10 @@ def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str
                 perturb = Perturbation(rate=p.expert_perturb) if p.expert_perturb > 0 and suite != "quard" else None
                 views = (StopViews(n=p.expert_stop_views, max_m=p.expert_visible_stop_m or 2.0)
                          if p.expert_stop_views > 0 and suite != "quard" else None)
+                decoys = (DecoyViews(n=p.expert_decoy_views, max_m=p.expert_visible_stop_m or 2.0)
+                          if p.expert_decoy_views > 0 and suite != "quard" else None)
                 record_expert_trajectory(env, spec, d, suite=suite, perturb=perturb, visible_stop_m=p.expert_visible_stop_m,
-                                         face_turn_frac=p.expert_face_turn_frac, stop_views=views)
+                                         face_turn_frac=p.expert_face_turn_frac, stop_views=views, decoy_views=decoys)
             from .trajectory import Trajectory
 
             t = Trajectory.load(d)
@@ -389,6 +396,8 @@ class Pipeline:
             inputs["face_turn_frac"] = p.expert_face_turn_frac
         if p.expert_stop_views > 0:
             inputs["stop_views"] = p.expert_stop_views
+        if p.expert_decoy_views > 0:
+            inputs["decoy_views"] = p.expert_decoy_views
         folder = self.shared / "trajectories"
         return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
 

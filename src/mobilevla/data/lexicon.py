@@ -73,6 +73,19 @@ class Lexicon:
                 seen.append(name)
         return seen
 
+    def targets(self, text: str) -> list[str]:
+        """``mentions(text)`` with the name mentioned *last* moved to the end: the goal of "...
+        past the gray chair ... past the black nightstand. Stop next to the pink chair." is the
+        chair, which ``mentions`` lists first (it was mentioned first)."""
+        names = self.mentions(text)
+        last = None
+        for m in self._re.finditer(text or ""):
+            form = re.sub(r"[\s_-]+", " ", m.group(1).lower())
+            last = self._forms.get(form, form)
+        if last is not None and names and names[-1] != last:
+            names = [n for n in names if n != last] + [last]
+        return names
+
     def object_mentions(self, text: str) -> list[str]:
         return [m for m in self.mentions(text) if m in self.objects and m not in STRUCTURE_WORDS]
 

@@ -107,7 +107,7 @@ class AnnotationRequest:
     expert_action: dict[str, Any] | None = None
     scene_objects: list[str] = field(default_factory=list)
     scene_rooms: list[str] = field(default_factory=list)
-    targets: list[str] = field(default_factory=list)  # the instruction's objects/rooms
+    targets: list[str] = field(default_factory=list)  # the instruction's objects/rooms, the last-mentioned (the goal) last
     scene_colors: dict[str, list[str]] = field(default_factory=dict)  # category -> colours in the scene
     source: str = "sim-expert"
 
@@ -353,13 +353,45 @@ def _episode_facts(t: Trajectory, max_cm: float, max_deg: float) -> dict[str, An
 # --------------------------------------------------------------------------------------
 
 
+def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: DataConfig, kind: str, frames_of,
+                   common: dict[str, Any]) -> list[AnnotationRequest]:
+    """Step samples for the extra views in ``t.extras[kind]`` ("stop_views" / "decoy_views"): each
+    view's label has the ``step_index`` of the trajectory step whose history and earlier frames
+    it takes; its own frame replaces that step's."""
+    from ..schema import format_step_answer
+    from ..trajectory import step_label_from_dict
+
+    index = {s.step_index: i for i, s in enumerate(t.steps)}
+    name = kind.removesuffix("_views") + "view"  # stopview | decoyview
+    out = []
+    for k, v in enumerate(t.extras.get(kind) or []):
+        lab = step_label_from_dict(v)
+        i = index.get(lab.step_index)
+        if i is None:
+            raise ValueError(f"{folder / 'trajectory.json'}: extras.{kind}[{k}].step_index {lab.step_index} is not a step of the trajectory")
+        before: list[str] = []  # the frames before step i, as that step's sample has them
+        if i > 0 and cfg.history_frames > 0:
+            before = _step_frames(folder, t, i - 1, cfg.history_frames - 1).get("rgb", [])
+        paths = frames_of(k)
+        frames = {m: _existing(folder, [paths[m]]) for m in ("rgb", "depth", "point")}
+        if frames["rgb"]:
+            frames["rgb"] = before + frames["rgb"]
+        out.append(AnnotationRequest(
+            id=f"{src.key}-{name}-{k:02d}", granularity="step", step_index=lab.step_index,
+            history=_history(t, i, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
+            facts=_label_facts(t, lab, cfg.step_facts), expert_answer=format_step_answer(lab.action), expert_action=lab.action.to_dict(),
+            **common,
+        ))
+    return out
+
+
 def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[AnnotationRequest]]:
     from ..schema import format_step_answer
 
     t, folder = src.traj, src.folder.resolve()
     objs, rooms = scene_vocabulary(t)
     lex = lexicon_for(objs, rooms)
-    targets = lex.mentions(t.instruction) or lex.mentions(t.goal_description)
+    targets = lex.targets(t.instruction) or lex.targets(t.goal_description)  # the goal last
     common = dict(
         traj_key=src.key, folder=str(folder), episode_id=t.episode_id, split=t.split, embodiment=t.embodiment,
         suite=t.suite, scene_id=t.scene_id, instruction=t.instruction, scene_objects=objs, scene_rooms=rooms,
@@ -386,28 +418,14 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
             facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
         ))
-    # stop views (sim.expert.StopViews): the final stop seen from other poses, with its history
-    views = t.extras.get("stop_views") or []
+    # stop views (sim.expert.StopViews): the final stop seen from other poses, with its history;
+    # decoy views (sim.expert.DecoyViews): other objects close ahead, with the nearest step's history
     last = len(t.steps) - 1
-    if views and t.steps[last].action.behavior == "stop":
-        from ..sim.expert import stop_view_frames
-        from ..trajectory import step_label_from_dict
+    if t.steps[last].action.behavior == "stop":
+        from ..sim.expert import decoy_view_frames, stop_view_frames
 
-        before: list[str] = []  # the frames before the final step, as that step's sample has them
-        if last > 0 and cfg.history_frames > 0:
-            before = _step_frames(folder, t, last - 1, cfg.history_frames - 1).get("rgb", [])
-        for k, v in enumerate(views):
-            lab = step_label_from_dict(v)
-            paths = stop_view_frames(k)
-            frames = {m: _existing(folder, [paths[m]]) for m in ("rgb", "depth", "point")}
-            if frames["rgb"]:
-                frames["rgb"] = before + frames["rgb"]
-            out["step"].append(AnnotationRequest(
-                id=f"{src.key}-stopview-{k:02d}", granularity="step", step_index=lab.step_index,
-                history=_history(t, last, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
-                facts=_label_facts(t, lab, cfg.step_facts), expert_answer=format_step_answer(lab.action), expert_action=lab.action.to_dict(),
-                **common,
-            ))
+        for kind, frames_of in (("stop_views", stop_view_frames), ("decoy_views", decoy_view_frames)):
+            out["step"].extend(_view_requests(src, t, folder, cfg, kind, frames_of, common))
     # nav
     for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg, targets_only=True):
         s = t.steps[i]

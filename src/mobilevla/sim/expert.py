@@ -513,6 +513,32 @@ def _quard_success(ep: EpisodeSpec, infos: list[dict[str, Any]]) -> bool:
 STOP_VIEWS_DIR = "stop_views"  # <trajectory>/stop_views/{rgb,depth,points}/NNNN.*
 
 
+def _check_views(v) -> None:
+    if v.n < 0 or not 0.0 < v.min_m < v.max_m:
+        raise ValueError(f"{type(v).__name__} needs n >= 0 and 0 < min_m < max_m, got n={v.n}, min_m={v.min_m}, max_m={v.max_m}")
+
+
+def _ring_point(rng: random.Random, target: tuple[float, float], r_obj: float, views) -> tuple[float, float]:
+    """A point ``views.min_m``..``views.max_m`` from ``target`` (at least ``r_obj`` + 0.6 m)."""
+    r = rng.uniform(min(max(views.min_m, r_obj + 0.6), views.max_m - 0.05), views.max_m)
+    phi = rng.uniform(-math.pi, math.pi)
+    return target[0] + r * math.cos(phi), target[1] + r * math.sin(phi)
+
+
+def _facing_yaw(rng: random.Random, target: tuple[float, float], x: float, y: float, views) -> float:
+    """A heading from (x, y) toward ``target``, to within 0.75 ``views.max_deg``."""
+    return _wrap(math.atan2(target[1] - y, target[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
+
+
+def _save_view(out: Path, folder: str, k: int, obs) -> None:
+    """View ``k``'s frames into ``out/<folder>/{rgb,depth,points}/NNNN.*``."""
+    from PIL import Image
+
+    Image.fromarray(obs.rgb[-1]).save(out / folder / "rgb" / f"{k:04d}.png", compress_level=1)
+    np.save(out / folder / "depth" / f"{k:04d}.npy", obs.depth[-1])
+    np.save(out / folder / "points" / f"{k:04d}.npy", obs.points)
+
+
 @dataclass
 class StopViews:
     """Extra views of a VLN episode's final decision (ours): after the expert has stopped, the
@@ -530,15 +556,12 @@ class StopViews:
     seed: int = 0
 
     def __post_init__(self):
-        if self.n < 0 or not 0.0 < self.min_m < self.max_m:
-            raise ValueError(f"StopViews needs n >= 0 and 0 < min_m < max_m, got n={self.n}, min_m={self.min_m}, max_m={self.max_m}")
+        _check_views(self)
 
 
 def record_stop_views(env, episode: EpisodeSpec, final: StepLabel, out: Path, views: StopViews) -> list[StepLabel]:
     """Render ``views.n`` stop views of ``episode`` (see ``StopViews``) into ``out/stop_views``;
     returns their labels (``step_index`` = the final step's). Fewer when no pose qualifies."""
-    from PIL import Image
-
     lm = episode.params.get("goal_landmark") if episode.task == "nav" else None
     if not lm or views.n == 0:
         return []
@@ -552,15 +575,13 @@ def record_stop_views(env, episode: EpisodeSpec, final: StepLabel, out: Path, vi
     for _ in range(60 * views.n):
         if len(labels) == views.n:
             break
-        r = rng.uniform(min(max(views.min_m, r_obj + 0.6), views.max_m - 0.05), views.max_m)
-        phi = rng.uniform(-math.pi, math.pi)
-        x, y = L[0] + r * math.cos(phi), L[1] + r * math.sin(phi)
+        x, y = _ring_point(rng, L, r_obj, views)
         if not env.navgrid.is_free((x, y)):
             continue
         geo = env.navgrid.geodesic_distance((x, y), env.goal_xy, connected=True)
         if not math.isfinite(geo) or geo > episode.goal_radius_m - views.margin_m:
             continue
-        yaw = _wrap(math.atan2(L[1] - y, L[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
+        yaw = _facing_yaw(rng, L, x, y, views)
         try:
             obs, _ = env.reset(options={"episode": replace(episode, start=Pose2D(x, y, yaw))})
         except ValueError:  # inside an obstacle or outside the rooms
@@ -569,10 +590,7 @@ def record_stop_views(env, episode: EpisodeSpec, final: StepLabel, out: Path, vi
         if not any(o["object_id"] == lm and o["distance_m"] <= views.max_m and abs(math.degrees(o["bearing_rad"])) <= views.max_deg
                    for o in seen):
             continue
-        k = len(labels)
-        Image.fromarray(obs.rgb[-1]).save(out / STOP_VIEWS_DIR / "rgb" / f"{k:04d}.png", compress_level=1)
-        np.save(out / STOP_VIEWS_DIR / "depth" / f"{k:04d}.npy", obs.depth[-1])
-        np.save(out / STOP_VIEWS_DIR / "points" / f"{k:04d}.npy", obs.points)
+        _save_view(out, STOP_VIEWS_DIR, len(labels), obs)
         p = env.pose
         room = env.scene.room_at(p.x, p.y)
         labels.append(replace(
@@ -589,14 +607,117 @@ def stop_view_frames(k: int) -> dict[str, str]:
             "point": f"{STOP_VIEWS_DIR}/points/{k:04d}.npy"}
 
 
+DECOY_VIEWS_DIR = "decoy_views"  # <trajectory>/decoy_views/{rgb,depth,points}/NNNN.*
+
+
+@dataclass
+class DecoyViews:
+    """Hard negatives for the stop (ours): views of the episode's *other* objects, close and
+    straight ahead as a stop view shows the goal, labelled with what the expert does there.
+    After a successful VLN episode the robot is placed ``n`` times ``min_m``..``max_m`` from
+    one of the non-goal objects near the reference path (within ``path_m`` of it; the object's
+    own goal distance more than the success radius plus ``margin_m``), facing it (within
+    ``max_deg``), with the goal landmark not close in view; a fresh expert planned from that
+    pose gives the label (a move, never a stop). Each view takes the history of the trajectory
+    step nearest to its pose (``step_index``). Without them every close object straight ahead in
+    the data is the goal, and a policy learns to stop at whatever it faces."""
+
+    n: int = 4
+    min_m: float = 0.9
+    max_m: float = 2.0
+    max_deg: float = 20.0
+    margin_m: float = 1.0
+    path_m: float = 3.0
+    seed: int = 0
+
+    def __post_init__(self):
+        _check_views(self)
+
+
+def record_decoy_views(env, episode: EpisodeSpec, labels: list[StepLabel], positions, reference_path, out: Path,
+                       views: DecoyViews, visible_stop_m: float | None = None, face_turn_frac: float = 1.0) -> list[StepLabel]:
+    """Render ``views.n`` decoy views of ``episode`` (see ``DecoyViews``) into ``out/decoy_views``;
+    ``labels`` / ``positions`` are the expert trajectory's (``positions[k]`` the pose before
+    ``labels[k]``). Returns the views' labels; fewer when no pose qualifies."""
+    lm = episode.params.get("goal_landmark") if episode.task == "nav" else None
+    anchors = [k for k, lab in enumerate(labels) if not lab.perturbed and lab.action.behavior != "stop"]
+    if not lm or views.n == 0 or not anchors or not reference_path:
+        return []
+    g = env.navgrid
+    ref = np.asarray(reference_path, dtype=float)  # [P, 2]
+    decoys = []
+    for o in env.scene.objects:
+        if o.object_id == lm or o.kind == "bar":
+            continue
+        xy = (float(o.position[0]), float(o.position[1]))
+        if float(np.min(np.hypot(ref[:, 0] - xy[0], ref[:, 1] - xy[1]))) > views.path_m:
+            continue
+        geo = g.geodesic_distance(g.nearest_free(xy), env.goal_xy, connected=True)
+        if math.isfinite(geo) and geo <= episode.goal_radius_m + views.margin_m:
+            continue  # stopping there would succeed, or nearly
+        decoys.append(o)
+    if not decoys:
+        return []
+    rng = random.Random(f"decoy-views-{views.seed}-{episode.episode_id}")
+    for sub in ("rgb", "depth", "points"):
+        (out / DECOY_VIEWS_DIR / sub).mkdir(parents=True, exist_ok=True)
+    pos = np.asarray([[p[0], p[1]] for p in positions[: len(labels)]], dtype=float)  # [T, 2]
+    cfg = env.config
+    out_labels: list[StepLabel] = []
+    for _ in range(60 * views.n):
+        if len(out_labels) == views.n:
+            break
+        o = rng.choice(decoys)
+        L = (float(o.position[0]), float(o.position[1]))
+        r_obj = 0.5 * float(max(o.size[0], o.size[1]))
+        x, y = _ring_point(rng, L, r_obj, views)
+        if not g.is_free((x, y)):
+            continue
+        geo = g.geodesic_distance((x, y), env.goal_xy, connected=True)
+        if not math.isfinite(geo) or geo <= episode.goal_radius_m + views.margin_m:
+            continue
+        yaw = _facing_yaw(rng, L, x, y, views)
+        try:
+            obs, info = env.reset(options={"episode": replace(episode, start=Pose2D(x, y, yaw))})
+        except ValueError:  # inside an obstacle or outside the rooms
+            continue
+        seen = env.objects_in_view()
+        if not any(s["object_id"] == o.object_id and s["distance_m"] <= views.max_m and abs(math.degrees(s["bearing_rad"])) <= views.max_deg
+                   for s in seen):
+            continue
+        if any(s["object_id"] == lm and s["distance_m"] <= max(views.max_m, visible_stop_m or 0.0) for s in seen):
+            continue  # the goal itself close in view: not a decoy
+        expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
+        expert.reset()
+        j = min(anchors, key=lambda k: float(np.hypot(*(pos[k] - (x, y)))))
+        action, label = expert.act({**info, "step": labels[j].step_index})
+        if action.behavior == "stop":
+            continue
+        _save_view(out, DECOY_VIEWS_DIR, len(out_labels), obs)
+        before = env.pose
+        _, _, _, _, info = env.step(action)
+        label.step_index = labels[j].step_index
+        label.nav_action = executed_nav_command(before, env.pose, info["action"]["behavior"], cfg.forward_step_m, cfg.turn_step_deg).text()
+        out_labels.append(label)
+    return out_labels
+
+
+def decoy_view_frames(k: int) -> dict[str, str]:
+    """Relative paths of decoy view ``k``'s observation files inside a trajectory folder."""
+    return {"rgb": f"{DECOY_VIEWS_DIR}/rgb/{k:04d}.png", "depth": f"{DECOY_VIEWS_DIR}/depth/{k:04d}.npy",
+            "point": f"{DECOY_VIEWS_DIR}/points/{k:04d}.npy"}
+
+
 def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom", perturb: Perturbation | None = None,
                              visible_stop_m: float | None = None, face_turn_frac: float = 1.0,
-                             stop_views: StopViews | None = None) -> Trajectory:
+                             stop_views: StopViews | None = None, decoy_views: DecoyViews | None = None) -> Trajectory:
     """Run the expert on ``episode`` and write the trajectory folder (``mobilevla.trajectory``):
     trajectory.json, rgb/NNNN.png, depth/NNNN.npy, points/NNNN.npy, plus semantic_map.json.
     ``perturb``: DART noise injection (``Perturbation``); ``visible_stop_m``, ``face_turn_frac``:
     see ``run_expert``; ``stop_views``: extra views of a successful VLN stop (``StopViews``),
-    listed in ``extras["stop_views"]`` (labels) with their files under ``stop_views/``."""
+    listed in ``extras["stop_views"]`` (labels) with their files under ``stop_views/``;
+    ``decoy_views``: hard negatives for that stop (``DecoyViews``), in ``extras["decoy_views"]``
+    and ``decoy_views/``."""
     from PIL import Image
 
     out = Path(out_dir)
@@ -622,6 +743,10 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
     views: list[StepLabel] = []
     if stop_views is not None and render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop":
         views = record_stop_views(env, episode, res["labels"][-1], out, stop_views)
+    decoys: list[StepLabel] = []
+    if decoy_views is not None and render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop":
+        decoys = record_decoy_views(env, episode, res["labels"], res["positions"], res["reference_path"], out, decoy_views,
+                                    visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     traj = Trajectory(
         episode_id=episode.episode_id, split=episode.split, embodiment=episode.robot, instruction=episode.instruction,
         scene_id=env.scene.scene_id, suite=suite, steps=res["labels"], success=bool(res["success"]), goal_description=goal,
@@ -636,10 +761,12 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
             **({"visible_stop_m": visible_stop_m} if visible_stop_m is not None else {}),
             **({"face_turn_frac": face_turn_frac} if face_turn_frac != 1.0 else {}),
             **({"stop_views": [asdict(v) for v in views], "stop_views_config": asdict(stop_views)} if stop_views is not None else {}),
+            **({"decoy_views": [asdict(v) for v in decoys], "decoy_views_config": asdict(decoy_views)} if decoy_views is not None else {}),
         },
     )
     traj.save(out)
     return traj
 
 
-__all__ = ["ExpertPolicy", "Perturbation", "StopViews", "record_stop_views", "stop_view_frames", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]
+__all__ = ["ExpertPolicy", "Perturbation", "StopViews", "record_stop_views", "stop_view_frames", "DecoyViews",
+           "record_decoy_views", "decoy_view_frames", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]

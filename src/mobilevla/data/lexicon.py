@@ -63,27 +63,26 @@ class Lexicon:
     def extended(self, objects: Iterable[str] = (), rooms: Iterable[str] = ()) -> "Lexicon":
         return Lexicon(self.objects | {o.lower().replace("_", " ") for o in objects}, self.rooms | {r.lower().replace("_", " ") for r in rooms})
 
-    def mentions(self, text: str) -> list[str]:
-        """Canonical names mentioned in ``text``, in order of first mention, without repeats."""
-        seen: list[str] = []
+    def _names(self, text: str) -> list[str]:
+        """Every canonical name in ``text``, in order, with repeats."""
+        out = []
         for m in self._re.finditer(text or ""):
             form = re.sub(r"[\s_-]+", " ", m.group(1).lower())
-            name = self._forms.get(form, form)
-            if name not in seen:
-                seen.append(name)
-        return seen
+            out.append(self._forms.get(form, form))
+        return out
+
+    def mentions(self, text: str) -> list[str]:
+        """Canonical names mentioned in ``text``, in order of first mention, without repeats."""
+        return list(dict.fromkeys(self._names(text)))
 
     def targets(self, text: str) -> list[str]:
         """``mentions(text)`` with the name mentioned *last* moved to the end: the goal of "...
         past the gray chair ... past the black nightstand. Stop next to the pink chair." is the
         chair, which ``mentions`` lists first (it was mentioned first)."""
-        names = self.mentions(text)
-        last = None
-        for m in self._re.finditer(text or ""):
-            form = re.sub(r"[\s_-]+", " ", m.group(1).lower())
-            last = self._forms.get(form, form)
-        if last is not None and names and names[-1] != last:
-            names = [n for n in names if n != last] + [last]
+        every = self._names(text)
+        names = list(dict.fromkeys(every))
+        if names and names[-1] != every[-1]:
+            names = [n for n in names if n != every[-1]] + [every[-1]]
         return names
 
     def object_mentions(self, text: str) -> list[str]:

@@ -741,10 +741,11 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
         o = env.scene.object(goal_id)
         goal = f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
     views: list[StepLabel] = []
-    if stop_views is not None and render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop":
-        views = record_stop_views(env, episode, res["labels"][-1], out, stop_views)
     decoys: list[StepLabel] = []
-    if decoy_views is not None and render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop":
+    stopped_ok = render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop"
+    if stop_views is not None and stopped_ok:
+        views = record_stop_views(env, episode, res["labels"][-1], out, stop_views)
+    if decoy_views is not None and stopped_ok:
         decoys = record_decoy_views(env, episode, res["labels"], res["positions"], res["reference_path"], out, decoy_views,
                                     visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     traj = Trajectory(

@@ -252,3 +252,40 @@ def test_history_format_nav_writes_only_the_executed_commands():
     cfg.model.history_format = "yaml"
     with pytest.raises(ValueError, match="history_format"):
         MobileVLAPolicy.build(cfg)
+
+
+def test_prompt_layout_puts_the_instruction_just_before_the_reasoning():
+    """instruction_last (the default): mode, history, instruction, so the goal of the
+    instruction is the same few tokens from the reasoning at every step; a history that does not
+    fit is cut from its oldest end and the instruction is kept whole. history_last is the older
+    layout (mode, instruction, history)."""
+    from mobilevla.config import load_config
+    from mobilevla.model import MobileVLAPolicy
+
+    hist = [{"step": k, "pose": [0.1 * k, 0.0, 0.0], "action": {"velocity": [0.9, 0.0, 0.0], "behavior": "locomotion"},
+             "nav_action": f"move forward {20 + k} cm"} for k in range(12)]
+    cfg = load_config("tiny", overrides=["model.hidden_size=32", "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64",
+                                         "model.vocab_size=300", "model.history_format=nav_step", "model.max_seq_len=1024"])
+    pol = MobileVLAPolicy.build(cfg)
+    proc = pol.processor
+    instr = "Walk past the red sofa. Stop next to the white toilet."
+
+    def prompt_of(history, **kw):
+        ex = proc.encode(_obs(), instr, history, **kw)
+        return proc.tok.decode(ex["input_ids"][proc.num_obs_tokens + 1 : ex["prompt_len"]].tolist())
+
+    assert cfg.model.prompt_layout == "instruction_last"
+    text = prompt_of(hist)
+    assert text.startswith("Mode: step\nHistory (step 12): move forward 20 cm; ")
+    assert text.endswith("move forward 31 cm\nInstruction: " + instr + "\n")
+    assert prompt_of(None) == "Mode: step\nInstruction: " + instr + "\n"
+    # too long for max_seq_len: the oldest commands go, the instruction stays whole
+    cfg.model.max_seq_len = proc.num_obs_tokens + 1 + len(proc._ids("Mode: step\nInstruction: " + instr + "\n")) + 30
+    short = prompt_of(hist)
+    assert short.endswith("move forward 31 cm\nInstruction: " + instr + "\n") and "move forward 20 cm;" not in short
+    cfg.model.max_seq_len = 1024
+    cfg.model.prompt_layout = "history_last"
+    assert prompt_of(hist).startswith("Mode: step\nInstruction: " + instr + "\nHistory (step 12): ")
+    cfg.model.prompt_layout = "instruction_first"
+    with pytest.raises(ValueError, match="prompt_layout"):
+        MobileVLAPolicy.build(cfg)

@@ -65,6 +65,14 @@ class ModelConfig:
     # commands ("move forward 20 cm; turn left 15 degrees"), ~7x fewer tokens, no world poses;
     # nav_step: nav plus the index of the step being decided ("History (step 12): ...")
     history_format: str = "json"
+    # Order of the prompt after the observation tokens. instruction_last: mode, history,
+    # instruction, so the instruction's goal ("Stop next to the pink chair.") always sits just
+    # before the reasoning, whatever the history's length; history_last: mode, instruction,
+    # history (the layout up to the fifth session). Measured: a tiny backbone trained with
+    # history_last names the instruction's goal at step 0 in 1 of 32 training records (no
+    # history, so the goal is 3 tokens away instead of ~60) and in 31 of 32 at step 10
+    # (docs/results.md, sixth session).
+    prompt_layout: str = "instruction_last"
     torch_dtype: str = "float32"  # float32 | bfloat16
     # Inference
     action_interface: str = "decoder"  # decoder | parsing (the paper's deterministic baseline)

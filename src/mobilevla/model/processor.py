@@ -43,6 +43,8 @@ class MobileVLAProcessor:
         self.n_tokens = {"rgb": cfg.rgb_frames * cfg.rgb_tokens, "depth": cfg.depth_tokens, "point": cfg.point_tokens}
         if getattr(cfg, "history_format", "json") not in HISTORY_FORMATS:
             raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {cfg.history_format!r}")
+        if getattr(cfg, "prompt_layout", "instruction_last") not in PROMPT_LAYOUTS:
+            raise ValueError(f"model.prompt_layout must be one of {list(PROMPT_LAYOUTS)}, got {cfg.prompt_layout!r}")
 
     @property
     def num_obs_tokens(self) -> int:
@@ -136,8 +138,20 @@ class MobileVLAProcessor:
             raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {fmt!r}")
         return f"History: {h}\n"
 
+    def prompt_parts(self, instruction: str, history: Any = None, granularity: str = "step") -> tuple[str, str, str]:
+        """(mode line, history line, instruction line); the history is empty for none."""
+        return f"Mode: {granularity}\n", self.history_text(history), f"Instruction: {instruction.strip()}\n"
+
     def prompt_text(self, instruction: str, history: Any = None, granularity: str = "step") -> str:
-        return f"Mode: {granularity}\nInstruction: {instruction.strip()}\n{self.history_text(history)}"
+        """The prompt after the observation tokens, in the order of ``model.prompt_layout``:
+        ``instruction_last`` (mode, history, instruction) or ``history_last`` (mode,
+        instruction, history)."""
+        mode, hist, ins = self.prompt_parts(instruction, history, granularity)
+        return mode + (hist + ins if self._instruction_last else ins + hist)
+
+    @property
+    def _instruction_last(self) -> bool:
+        return getattr(self.cfg, "prompt_layout", "instruction_last") == "instruction_last"
 
     def _ids(self, text: str) -> list[int]:
         return list(self.tok(text, add_special_tokens=False).input_ids)
@@ -160,21 +174,22 @@ class MobileVLAProcessor:
         ttype = [0] * (len(head) - self.num_obs_tokens) + [
             MODALITY_IDS[m] for m in ("rgb", "depth", "point") for _ in range(self.n_tokens[m])
         ]
-        text_ids = self._ids(self.prompt_text(instruction, None, granularity))
-        hist = self.history_text(history)
+        mode, hist, ins = self.prompt_parts(instruction, history, granularity)
+        mode_ids, ins_ids = self._ids(mode), self._ids(ins)
         hist_ids = self._ids(hist) if hist else []
         tgt_ids, rea = ([], [])
         if target is not None:
             tgt_ids, rea = self._target_ids(target)
-        budget = self.cfg.max_seq_len - len(head) - len(text_ids) - len(tgt_ids)
+        budget = self.cfg.max_seq_len - len(head) - len(mode_ids) - len(ins_ids) - len(tgt_ids)
         if budget < 0:
             raise ValueError(
                 f"example does not fit model.max_seq_len={self.cfg.max_seq_len}: {len(head)} observation tokens, "
-                f"{len(text_ids)} instruction tokens, {len(tgt_ids)} target tokens"
+                f"{len(mode_ids) + len(ins_ids)} instruction tokens, {len(tgt_ids)} target tokens"
             )
         if len(hist_ids) > budget:  # keep the most recent history
             hist_ids = hist_ids[len(hist_ids) - budget :]
-        prompt = head + text_ids + hist_ids
+        text = hist_ids + ins_ids if self._instruction_last else ins_ids + hist_ids
+        prompt = head + mode_ids + text
         ids = prompt + tgt_ids
         ex: dict[str, Any] = {
             "input_ids": torch.tensor(ids, dtype=torch.long),
@@ -260,6 +275,7 @@ class MobileVLAProcessor:
 
 
 HISTORY_FORMATS = ("json", "nav", "nav_step")
+PROMPT_LAYOUTS = ("instruction_last", "history_last")
 
 
 def _nav_of(entry: dict[str, Any]) -> str:

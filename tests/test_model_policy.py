@@ -289,3 +289,21 @@ def test_prompt_layout_puts_the_instruction_just_before_the_reasoning():
     cfg.model.prompt_layout = "instruction_first"
     with pytest.raises(ValueError, match="prompt_layout"):
         MobileVLAPolicy.build(cfg)
+
+
+def test_a_checkpoint_saved_before_prompt_layout_loads_with_the_older_order(tmp_path):
+    """config.yaml files written before model.prompt_layout existed have no such field: those
+    models were trained with the history last, and must be prompted that way."""
+    from mobilevla.config import load_config
+    from mobilevla.model import MobileVLAPolicy
+
+    cfg = load_config("tiny", overrides=["model.hidden_size=32", "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64",
+                                         "model.vocab_size=300"])
+    MobileVLAPolicy.build(cfg).save_pretrained(tmp_path / "new")
+    assert MobileVLAPolicy.from_pretrained(tmp_path / "new").cfg.model.prompt_layout == "instruction_last"
+    text = (tmp_path / "new" / "config.yaml").read_text(encoding="utf-8")
+    assert "prompt_layout: instruction_last" in text
+    (tmp_path / "new" / "config.yaml").write_text("\n".join(l for l in text.splitlines() if "prompt_layout" not in l) + "\n", encoding="utf-8")
+    old = MobileVLAPolicy.from_pretrained(tmp_path / "new")
+    assert old.cfg.model.prompt_layout == "history_last"
+    assert old.processor.prompt_text("Go to the door.", None) == "Mode: step\nInstruction: Go to the door.\n"

@@ -389,10 +389,14 @@ class MobileVLAPolicy(nn.Module):
         p = Path(path)
         meta = read_metadata(p)
         try:
-            preset = str(load_yaml_dict(p / CONFIG_FILENAME).get("preset", "tiny"))
+            saved = load_yaml_dict(p / CONFIG_FILENAME)
+            preset = str(saved.get("preset", "tiny"))
             cfg = load_config(preset=preset if preset in ("tiny", "navila-8b") else "tiny", path=p / CONFIG_FILENAME)
         except ConfigError as e:
             raise CheckpointError(f"{p}/config.yaml: {e}") from None
+        if "prompt_layout" not in (saved.get("model") or {}):
+            # saved before model.prompt_layout existed: it was trained with the older order
+            cfg.model.prompt_layout = "history_last"
         behaviors = read_behaviors(p)
         if behaviors != list(cfg.behaviors):
             raise CheckpointError(f"{p}: behaviors.json {behaviors} does not match config.yaml behaviors {list(cfg.behaviors)}")

@@ -3,19 +3,29 @@
 ``decoder_episodes(run)`` yields ``(log_file, record, spec)`` for every line of
 ``RUN/eval/model-decoder-r2r-f*/episodes.jsonl`` of a ``mobilevla demo`` run of the quick preset,
 with the episode's ``EpisodeSpec`` regenerated from the fold (evaluation seed) in the file name.
-It raises ``FileNotFoundError`` naming the pattern when the run has no such logs.
+It raises ``FileNotFoundError`` naming the pattern when the run has no such logs;
+``load_decoder_episodes(run)`` prints that error and returns None instead. ``goal_category``
+is the object category of an instruction's "Stop next to the <colour> <category>." sentence.
 """
 
 from __future__ import annotations
 
 import glob
 import json
+import re
+import sys
 from pathlib import Path
 from typing import Any, Iterator
 
 from mobilevla import demo
 
-GOAL_PATTERN = r"next to the (\w+) ([\w ]+?)\."
+GOAL = re.compile(r"next to the (\w+) ([\w ]+?)\.")
+
+
+def goal_category(instruction: str) -> str | None:
+    """"... Stop next to the black coffee table." -> "coffee_table"; None without such a sentence."""
+    m = GOAL.search(instruction)
+    return m.group(2).replace(" ", "_") if m else None
 
 
 def decoder_episodes(run: str) -> Iterator[tuple[Path, dict[str, Any], Any]]:
@@ -31,3 +41,11 @@ def decoder_episodes(run: str) -> Iterator[tuple[Path, dict[str, Any], Any]]:
                 r = json.loads(line)
                 if r["episode_id"] in specs:
                     yield Path(f), r, specs[r["episode_id"]]
+
+
+def load_decoder_episodes(run: str) -> list[tuple[Path, dict[str, Any], Any]] | None:
+    try:
+        return list(decoder_episodes(run))
+    except FileNotFoundError as e:
+        print(e, file=sys.stderr)
+        return None

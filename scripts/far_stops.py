@@ -15,13 +15,10 @@ from __future__ import annotations
 import collections
 import json
 import math
-import re
 import sys
 
-from demo_logs import GOAL_PATTERN, decoder_episodes
+from demo_logs import goal_category, load_decoder_episodes
 from mobilevla.sim.scenes import generate_scene
-
-GOAL = re.compile(GOAL_PATTERN)
 
 
 def _bearing_deg(dx: float, dy: float, yaw: float) -> float:
@@ -34,10 +31,8 @@ def main(argv: list[str], max_m: float = 2.2, max_deg: float = 35.0) -> int:
         return 2
     for run in argv:
         c: collections.Counter[str] = collections.Counter()
-        try:
-            episodes = list(decoder_episodes(run))
-        except FileNotFoundError as e:
-            print(e, file=sys.stderr)
+        episodes = load_decoder_episodes(run)
+        if episodes is None:
             return 2
         for f, r, spec in episodes:
             if r["success"] or not r["stopped"] or r["geodesic_distances"][-1] <= 3.0:
@@ -49,8 +44,7 @@ def main(argv: list[str], max_m: float = 2.2, max_deg: float = 35.0) -> int:
                 return 2
             last = [json.loads(t) for t in trace.read_text(encoding="utf-8").splitlines() if t.strip()][-1]
             x, y, yaw = last["pose"][:3]
-            m = GOAL.search(spec.instruction)
-            goal_cat = m.group(2).replace(" ", "_") if m else None
+            goal_cat = goal_category(spec.instruction)
             ahead = [o for o in scene.objects
                      if math.hypot(o.position[0] - x, o.position[1] - y) < max_m
                      and abs(_bearing_deg(o.position[0] - x, o.position[1] - y, yaw)) < max_deg]

@@ -15,10 +15,9 @@ from __future__ import annotations
 import re
 import sys
 
-from demo_logs import GOAL_PATTERN, decoder_episodes
+from demo_logs import goal_category, load_decoder_episodes
 
 TARGET = re.compile(r"(?:target is|heading for|get to|going to) the ([\w ]+?)(?: by way| as|,|$)")
-GOAL = re.compile(GOAL_PATTERN)
 
 
 def main(argv: list[str]) -> int:
@@ -28,16 +27,13 @@ def main(argv: list[str]) -> int:
     for run in argv:
         hits = n = claims = good = 0
         groups = {"0": [0, 0], "1-4": [0, 0], "5+": [0, 0]}
-        try:
-            episodes = list(decoder_episodes(run))
-        except FileNotFoundError as e:
-            print(e, file=sys.stderr)
+        episodes = load_decoder_episodes(run)
+        if episodes is None:
             return 2
         for _, r, spec in episodes:
-            m = GOAL.search(spec.instruction)
-            if not m or not r["reasoning"]:
+            goal = goal_category(spec.instruction)
+            if goal is None or not r["reasoning"]:
                 continue
-            goal = m.group(2).replace(" ", "_")
             t = TARGET.search(r["reasoning"][0].split(".")[0])
             n += 1
             hits += bool(t and t.group(1).replace(" ", "_") == goal)

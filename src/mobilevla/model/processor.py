@@ -147,11 +147,11 @@ class MobileVLAProcessor:
         ``instruction_last`` (mode, history, instruction) or ``history_last`` (mode,
         instruction, history)."""
         mode, hist, ins = self.prompt_parts(instruction, history, granularity)
-        return mode + (hist + ins if self._instruction_last else ins + hist)
+        return mode + self._in_layout_order(hist, ins)
 
-    @property
-    def _instruction_last(self) -> bool:
-        return getattr(self.cfg, "prompt_layout", "instruction_last") == "instruction_last"
+    def _in_layout_order(self, hist, ins):
+        """History and instruction (texts or token lists) concatenated in ``model.prompt_layout``'s order."""
+        return hist + ins if getattr(self.cfg, "prompt_layout", "instruction_last") == "instruction_last" else ins + hist
 
     def _ids(self, text: str) -> list[int]:
         return list(self.tok(text, add_special_tokens=False).input_ids)
@@ -188,8 +188,7 @@ class MobileVLAProcessor:
             )
         if len(hist_ids) > budget:  # keep the most recent history
             hist_ids = hist_ids[len(hist_ids) - budget :]
-        text = hist_ids + ins_ids if self._instruction_last else ins_ids + hist_ids
-        prompt = head + mode_ids + text
+        prompt = head + mode_ids + self._in_layout_order(hist_ids, ins_ids)
         ids = prompt + tgt_ids
         ex: dict[str, Any] = {
             "input_ids": torch.tensor(ids, dtype=torch.long),

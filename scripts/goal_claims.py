@@ -3,8 +3,9 @@
     python scripts/goal_claims.py CKPT DATA.jsonl [--n 256] [--shuffle-observations]
 
 Greedy reasoning for ``n`` step records of a MobileVLA-CoT file (a fixed random sample), from the
-record's own prompt and observation. The goal claim of the template rationale ("I see the goal,
-the green stool, 1.1 m straight ahead" / "I cannot see the green stool yet") is read from the
+record's own prompt and observation. The goal claim of the template rationale ("The goal is in
+view: the green stool, 1.1 m straight ahead" / "The goal is not in view yet"; template-v2's "I see
+the goal, the green stool, 1.1 m ..." is read too) is read from the
 label and from the model's text, as one of none / near (< 2 m) / far, and the two are
 cross-tabulated; so are the stops ("I have reached the goal, so I stop" or the stop answer).
 ``--shuffle-observations`` gives every record the observation of another record in its batch: a
@@ -21,7 +22,9 @@ import re
 import sys
 from pathlib import Path
 
-CLAIM = re.compile(r"goal, the ([a-z_ ]+?), (?:is )?([0-9.]+) m")
+# template-v2 "The goal, the green stool, is 1.1 m ..." / "I see the goal, the green stool, 1.1 m ...";
+# template-v3 "The goal is in view: the green stool, 1.1 m ..." / "The goal is in sight: the ..."
+CLAIM = re.compile(r"goal(?:, the| is in (?:view|sight): the) ([a-z_ ]+?), (?:is )?([0-9.]+) m")
 
 
 def claim(text: str) -> tuple[str, float | None]:

@@ -6,8 +6,9 @@ For each R2R-style episode of ``RUN/eval/model-decoder-r2r-f*/episodes.jsonl`` (
 run of the quick preset, whose val_unseen episodes it regenerates to read the instructions) it
 compares the target of the first sentence of the reasoning ("My target is the tv ...") with the
 object of the instruction's last sentence ("Stop next to the black tv."): at step 0, and over
-all steps grouped by step index (0, 1-4, 5 and later). It also counts how many of the "The goal,
-the <colour> <category> ..." claims name the goal's category.
+all steps grouped by step index (0, 1-4, 5 and later). It also counts how many of the goal-in-view
+claims ("The goal is in view: the <colour> <category>, ..."; template-v2 "The goal, the <colour>
+<category>, ...") name the goal's category.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ import sys
 from demo_logs import goal_category, load_decoder_episodes
 
 TARGET = re.compile(r"(?:target is|heading for|get to|going to) the ([\w ]+?)(?: by way| as|,|$)")
+# a goal-in-view claim: template-v2 "The goal, the white box, is ..." / "I see the goal, the white box, ...";
+# template-v3 "The goal is in view: the white box, ..." / "The goal is in sight: the white box, ..."
+GOAL_CLAIM = re.compile(r"goal(?:, the| is in (?:view|sight): the) (\w+) ([\w ]+?),")
 
 
 def main(argv: list[str]) -> int:
@@ -42,12 +46,12 @@ def main(argv: list[str]) -> int:
                 g = groups["0" if k == 0 else "1-4" if k < 5 else "5+"]
                 g[0] += bool(t and t.group(1).replace(" ", "_") == goal)
                 g[1] += 1
-                for c in re.finditer(r"The goal, the (\w+) (\w+)", text):
+                for c in GOAL_CLAIM.finditer(text):  # "<colour> <category>," of a goal-in-view claim
                     claims += 1
-                    good += c.group(2) == goal
+                    good += c.group(2).replace(" ", "_") == goal
         by_step = ", ".join(f"steps {k}: {a}/{b}" for k, (a, b) in groups.items())
         print(f"{run}: step-0 target = the instruction's goal in {hits}/{n} episodes; by step ({by_step}); "
-              f"'The goal, the X' claims naming the goal's category {good}/{claims}")
+              f"goal-in-view claims naming the goal's category {good}/{claims}")
     return 0
 
 

@@ -182,3 +182,30 @@ def test_the_rationale_names_the_instructions_last_mentioned_object_as_the_targe
     for r in recs:
         m = re.search(r"(?:get to|target is|heading for) the ([a-z ]+?)(?: by way of|,|\.)", r["output"])
         assert m and canonical(m.group(1)) == goal[r["episode_id"]], (r["instruction"], r["output"][:120])
+
+
+def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings(smoke):
+    """template-v3: the goal's visibility is "The goal is" + "not" / "in" and the step's decision
+    opens with "I" (the stop) or "So" (a move), whatever phrasing the sample's generator picks,
+    so that greedy decoding is not pulled to the one answer with fewer surface forms (v2 wrote
+    "The green stool is not in view yet": the mass of "not in view" split over the colour words).
+    On the smoke preset's real expert trajectories, against the simulator's labels."""
+    from mobilevla.data.template_teacher import TemplateTeacher
+
+    out, _, _ = smoke
+    plan = plan_requests(load_sources([out / "trajectories"]), DataConfig(mix={"episode": 0.0, "step": 1000.0, "nav": 0.0}))
+    steps = [q for q in plan if q.granularity == "step" and q.suite == "r2r"]
+    assert len(steps) > 20
+    seen_states, decisions = set(), set()
+    for q in steps:
+        think = TemplateTeacher().annotate(q).text.split("<think>")[1].split("</think>")[0]
+        goal = q.facts["goal"].removeprefix("the ").split(" in the ")[0].replace("_", " ")
+        in_view = any(f"{o.get('color') or ''} {o['category']}".strip().replace("_", " ") == goal for o in q.facts["objects"])
+        sentence = next(s for s in think.split(". ") if s.startswith("The goal is"))
+        assert sentence.startswith("The goal is in " if in_view else "The goal is not in "), (goal, q.facts["objects"], think)
+        stop = json.loads(q.expert_answer)["behavior"] == "stop"
+        last = think.rsplit(". ", 1)[-1]
+        assert last.startswith("I " if stop else "So I "), (q.expert_answer, think)
+        seen_states.add(in_view)
+        decisions.add(stop)
+    assert seen_states == {True, False} and decisions == {True, False}

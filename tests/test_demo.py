@@ -55,12 +55,20 @@ def test_smoke_demo_end_to_end(tmp_path):
     # per-episode logs carry the reasoning of every step, the actions and the timings
     line = json.loads((out / "eval" / "model-decoder-r2r-f0" / "episodes.jsonl").read_text().splitlines()[0])
     assert len(line["reasoning"]) == len(line["actions"]) == len(line["step_ms"]) == line["steps"]
-    # resumable: a second run skips every stage
+    # resumable: a second run skips every stage, with progress bars or without (--quiet)
     t1 = time.perf_counter()
-    r2 = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    r2 = subprocess.run([c for c in cmd if c != "--quiet"], capture_output=True, text=True, env=env, timeout=600)
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert r2.stderr.count("skipped") >= 5
     assert time.perf_counter() - t1 < took
+    # a dataset written by another version of the template teacher is refused, not reused
+    done = out / "data" / "DONE.json"
+    info = json.loads(done.read_text())
+    assert info["inputs"]["teacher"].startswith("template-v")
+    info["inputs"]["teacher"] = "template-v2"
+    done.write_text(json.dumps(info))
+    r3 = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r3.returncode != 0 and "made with other settings" in r3.stderr and "template-v2" in r3.stderr
 
 
 def test_stage_folder_made_with_other_settings_is_refused(tmp_path):

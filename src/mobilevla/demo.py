@@ -366,9 +366,15 @@ def build_config(p: DemoPreset, v: Variant, stage_overrides: list[str] = ()):
     return load_config("tiny", overrides=ov), ov
 
 
+def _without_display(overrides: list[str]) -> list[str]:
+    """The overrides less the progress bars' switches, which change no result: a run with
+    ``--quiet`` finds the folders of one without it."""
+    return [o for o in overrides if o.split("=", 1)[0] not in ("sft.progress", "grpo.progress")]
+
+
 def _sft_only(overrides: list[str]) -> list[str]:
     """The overrides that matter to the SFT stages (GRPO settings do not: shared SFT folders)."""
-    return [o for o in overrides if not o.startswith("grpo.")]
+    return [o for o in _without_display(overrides) if not o.startswith("grpo.")]
 
 
 class Pipeline:
@@ -414,7 +420,11 @@ class Pipeline:
             res = generate(load_sources(traj["trajectories"]), d, dcfg, progress=self.progress)
             return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
 
-        info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, {"mix": p.mix, "step_facts": p.step_facts})
+        from .data.template_teacher import TEMPLATE_VERSION
+
+        # the teacher's version too: a folder written by an older template is refused, not reused
+        info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen,
+                               {"mix": p.mix, "step_facts": p.step_facts, "teacher": TEMPLATE_VERSION})
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:
             return ds
@@ -490,7 +500,7 @@ class Pipeline:
 
         p = self.p
         cfg, ov = build_config(p, self.v, [f"grpo.objective={self.v.objective}", f"grpo.progress={str(self.progress).lower()}"])
-        k = key_of([self._sft_key, ov])
+        k = key_of([self._sft_key, _without_display(ov)])
         d = self.shared / f"{self.v.objective}-{k}"
 
         def g(dd: Path) -> dict[str, Any]:
@@ -500,7 +510,7 @@ class Pipeline:
             return {"final": str(r.final), "steps": r.steps, "mean": mean, "first": r.history[0] if r.history else {},
                     "last": r.history[-1] if r.history else {}}
 
-        self.rl_info = self.stages.run(f"{self.v.objective.upper()} (offline, decoder frozen)", d, g, ov)
+        self.rl_info = self.stages.run(f"{self.v.objective.upper()} (offline, decoder frozen)", d, g, ov, relevant=_without_display)
         return d / "final"
 
     def evaluate(self, ckpt: Path, baselines: bool = True) -> dict[str, Any]:

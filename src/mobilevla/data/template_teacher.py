@@ -5,6 +5,15 @@ distance, whether the goal object is among them, the room, the free distance ahe
 action; the route's progress, the goal distance and the next bend only when the request carries
 them, ``data.step_facts=privileged``), with phrasing varied by a generator seeded from the sample
 id: the same sample always gets the same text.
+
+Every decision the text states is made by one token shared by all of its phrasings, written
+before anything uncertain (template-v3). The goal's visibility is "The goal is" + "not" / "in",
+and the step's decision opens with "So" (a move) or "I" (the stop). In template-v2 the goal
+not in view was "The green stool is not in view yet": after "The", the tiny model's probability
+of "not in view" was split over the colour words (white 0.18, black 0.14, gray 0.10, ... green
+0.06 on a step-1 training record) while the goal in view was one token, "goal" (0.25), so greedy
+decoding claimed the goal in view, and stopped, at 28 of 64 training records of steps 1-4
+where the labels did so at 2 (docs/results.md, seventh session).
 """
 
 from __future__ import annotations
@@ -15,7 +24,7 @@ from typing import Any
 
 from ..schema import format_output
 
-TEMPLATE_VERSION = "template-v2"  # v2: says whether the goal object is in view
+TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view; v3: one decision token (module doc)
 
 
 def _rng(key: str) -> random.Random:
@@ -71,12 +80,12 @@ def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> 
     else:
         return ""
     if not seen:
-        return rng.choice([f"The {name} is not in view yet.", f"I cannot see the {name} yet."])
+        return rng.choice(["The goal is not in view yet.", "The goal is not in sight yet."])
     o = min(seen, key=lambda o: o["distance_m"])
     color = f"{o['color']} " if o.get("color") else ""
     where = f"{o['distance_m']:g} m {_direction(o['bearing_deg'])}"
     cat = _norm(o["category"])
-    return rng.choice([f"The goal, the {color}{cat}, is {where}.", f"I see the goal, the {color}{cat}, {where}."])
+    return rng.choice([f"The goal is in view: the {color}{cat}, {where}.", f"The goal is in sight: the {color}{cat}, {where}."])
 
 
 def _where(rng: random.Random, f: dict[str, Any]) -> str:
@@ -134,7 +143,7 @@ _BEHAVIOR_PHRASES = {
 def _decision(rng: random.Random, a: dict[str, Any]) -> str:
     vx, vy, w, beh = a["vx"], a["vy"], a["omega"], a["behavior"]
     if beh == "stop" or (beh == "locomotion" and abs(vx) < 0.03 and abs(vy) < 0.03 and abs(w) < 0.03):
-        return rng.choice(["I have reached the goal, so I stop.", "The goal is reached; I stop here."])
+        return rng.choice(["I have reached the goal, so I stop.", "I am at the goal, so I stop here."])
     if beh in _BEHAVIOR_PHRASES:
         return f"So I {_BEHAVIOR_PHRASES[beh]}."
     side = "left" if w > 0 else "right"

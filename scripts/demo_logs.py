@@ -5,7 +5,8 @@
 with the episode's ``EpisodeSpec`` regenerated from the fold (evaluation seed) in the file name.
 It raises ``FileNotFoundError`` naming the pattern when the run has no such logs;
 ``load_decoder_episodes(run)`` prints that error and returns None instead. ``goal_category``
-is the object category of an instruction's "Stop next to the <colour> <category>." sentence.
+is the object category of an instruction's "Stop next to the <colour> <category>." sentence;
+``GOAL_IN_VIEW`` opens a goal-in-view claim of the template rationale, in either version.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ from typing import Any, Iterator
 from mobilevla import demo
 
 GOAL = re.compile(r"next to the (\w+) ([\w ]+?)\.")
+# template-v2 "The goal, the white box, is 1.1 m ..." / "I see the goal, the white box, 1.1 m ...";
+# template-v3 "The goal is in view: the white box, 1.1 m ..." / "The goal is in sight: the ..."
+GOAL_IN_VIEW = r"goal(?:, the| is in (?:view|sight): the)"
 
 
 def goal_category(instruction: str) -> str | None:

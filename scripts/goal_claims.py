@@ -22,9 +22,9 @@ import re
 import sys
 from pathlib import Path
 
-# template-v2 "The goal, the green stool, is 1.1 m ..." / "I see the goal, the green stool, 1.1 m ...";
-# template-v3 "The goal is in view: the green stool, 1.1 m ..." / "The goal is in sight: the ..."
-CLAIM = re.compile(r"goal(?:, the| is in (?:view|sight): the) ([a-z_ ]+?), (?:is )?([0-9.]+) m")
+from demo_logs import GOAL_IN_VIEW
+
+CLAIM = re.compile(GOAL_IN_VIEW + r" ([a-z_ ]+?), (?:is )?([0-9.]+) m")
 
 
 def claim(text: str) -> tuple[str, float | None]:

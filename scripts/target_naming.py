@@ -16,12 +16,10 @@ from __future__ import annotations
 import re
 import sys
 
-from demo_logs import goal_category, load_decoder_episodes
+from demo_logs import GOAL_IN_VIEW, goal_category, load_decoder_episodes
 
 TARGET = re.compile(r"(?:target is|heading for|get to|going to) the ([\w ]+?)(?: by way| as|,|$)")
-# a goal-in-view claim: template-v2 "The goal, the white box, is ..." / "I see the goal, the white box, ...";
-# template-v3 "The goal is in view: the white box, ..." / "The goal is in sight: the white box, ..."
-GOAL_CLAIM = re.compile(r"goal(?:, the| is in (?:view|sight): the) (\w+) ([\w ]+?),")
+GOAL_CLAIM = re.compile(GOAL_IN_VIEW + r" (\w+) ([\w ]+?),")  # "<colour> <category>,"
 
 
 def main(argv: list[str]) -> int:

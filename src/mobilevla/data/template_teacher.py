@@ -13,7 +13,7 @@ not in view was "The green stool is not in view yet": after "The", the tiny mode
 of "not in view" was split over the colour words (white 0.18, black 0.14, gray 0.10, ... green
 0.06 on a step-1 training record) while the goal in view was one token, "goal" (0.25), so greedy
 decoding claimed the goal in view, and stopped, at 28 of 64 training records of steps 1-4
-where the labels did so at 2 (docs/results.md, seventh session).
+where the labels did so at 4 (docs/results.md, seventh session).
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from mobilevla.deploy.robots import make_controller
 from mobilevla.deploy.runtime import RobotRuntime
 from mobilevla.deploy.server import PolicyServer, ServerHandle, run_server_in_thread
 from mobilevla.deploy.testing import build_tiny_checkpoint
+from mobilevla.deploy.safety import SAFETY_STOPS
 from mobilevla.types import TaskAction
 
 
@@ -52,7 +53,11 @@ def test_real_model_drives_the_simulator(tiny_ckpt):
     assert obs.rgb.std() > 1 and (obs.depth > 0).mean() > 0.5
     assert ctl.robot_T_camera[2, 3] == pytest.approx(0.30, abs=0.02)  # the Go2 camera mount the sim reports
     for rec, sent in zip(res.records, ctl.commands):
-        assert rec.action == sent and ctl.limits.contains(sent) and sent.behavior in ctl.behaviors | {"stop"}
+        if set(rec.safety) & SAFETY_STOPS:  # a stop made by the safety filter: stand still, the episode goes on
+            assert rec.action == TaskAction.stop() and sent == TaskAction(0.0, 0.0, 0.0, "locomotion")
+        else:
+            assert rec.action == sent
+        assert ctl.limits.contains(sent) and sent.behavior in ctl.behaviors | {"stop"}
         assert set(rec.latency.stages) == set(STAGES)
         assert abs(sum(rec.latency.stages.values()) - rec.latency.total) < 0.05 * rec.latency.total + 0.5
     assert res.latency.summary()["inference"]["mean"] > 0
@@ -103,12 +108,23 @@ def test_safety_applies_to_scripted_commands():
     script = [TaskAction(5.0, 0.0, 0.0), TaskAction(float("nan"), 0.0, 0.0), TaskAction(0.2, 0.0, 0.0, "grasp"),
               TaskAction(0.2, 0.1, 0.3, "crawl")]
     with run_server_in_thread(ScriptedBackend(script), ServerConfig(port=0)) as h:
-        ctl = make_controller("sim", robot="go2", end_on_stop=False)  # the safety stops do not end the episode
+        ctl = make_controller("sim", robot="go2")  # the policy's stop would end the episode
         res = RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=4)).run()
     lim = ctl.limits
-    assert ctl.commands == [TaskAction(lim.vx[1], 0.0, 0.0), TaskAction.stop(), TaskAction.stop(), TaskAction(0.2, 0.1, 0.3, "crawl")]
+    hold = TaskAction(0.0, 0.0, 0.0, "locomotion")  # a safety stop stands still; it is not the policy's stop
+    assert ctl.commands == [TaskAction(lim.vx[1], 0.0, 0.0), hold, hold, TaskAction(0.2, 0.1, 0.3, "crawl")]
     assert res.safety_counts == {"clamped": 1, "non_finite": 1, "unsupported_behavior": 1}
+    assert res.ended_by == "max_steps" and not ctl.done  # the safety stops did not end (and score) the episode
     assert ctl.last_info["step"] == 4 and ctl.last_info["skill"]["name"] == "crawl"  # the simulator crawled
+
+
+def test_only_the_policys_stop_ends_a_simulated_episode():
+    script = [TaskAction(0.2, 0.0, 0.0, "grasp"), TaskAction(0.2, 0.0, 0.0), TaskAction(0.4, 0.0, 0.0, "stop")]
+    with run_server_in_thread(ScriptedBackend(script), ServerConfig(port=0)) as h:
+        ctl = make_controller("sim", robot="go2")
+        res = RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=10)).run()
+    assert res.ended_by == "episode_done" and res.steps == 3
+    assert ctl.commands[0].behavior == "locomotion" and ctl.commands[-1] == TaskAction.stop()  # stop carries no motion
 
 
 class _StopLog:
@@ -210,3 +226,71 @@ def test_requests_carry_the_history_in_the_training_data_form():
     # the same keys and shapes as a training sample's history
     t = SimpleNamespace(steps=[StepLabel(k, Pose2D(*e["pose"]), TaskAction.from_dict(e["action"]), e["nav_action"]) for k, e in enumerate(last)])
     assert [set(x) for x in _history(t, 3, 3)] == [set(e) for e in last]
+
+
+class _FixedMetadata(ScriptedBackend):
+    def __init__(self, limits=None, behaviors=None):
+        super().__init__([TaskAction(0.2, 0.0, 0.0, "dance")], limits=limits)
+        if behaviors is not None:
+            self.behaviors = list(behaviors)
+
+
+def test_limits_that_exclude_zero_are_refused_at_connect_time():
+    from mobilevla.deploy.safety import UnsafeLimits
+
+    bad = {"vx": [0.9, 1.5], "vy": [-0.3, 0.3], "omega": [-1.0, 1.0]}
+    with run_server_in_thread(_FixedMetadata(limits=bad), ServerConfig(port=0)) as h:
+        ctl = make_controller("sim", robot="go2")
+        with pytest.raises(UnsafeLimits, match=r"action_limits: vx range \[0.9, 1.5\] excludes 0"):
+            RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=3)).run()
+        assert ctl.commands == []  # not one command was sent
+
+
+def test_behaviors_the_robot_lacks_become_stop_even_when_none_is_shared():
+    with run_server_in_thread(_FixedMetadata(behaviors=["dance", "grasp", "moonwalk"]), ServerConfig(port=0)) as h:
+        ctl = make_controller("sim", robot="go2")
+        res = RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=3)).run()
+    assert res.steps == 3 and res.safety_counts == {"unsupported_behavior": 3}
+    assert all(c == TaskAction(0.0, 0.0, 0.0, "locomotion") for c in ctl.commands)  # stood still, never danced
+
+
+def test_robot_run_exits_non_zero_after_giving_up_and_reads_the_key_from_a_file(tmp_path):
+    key_file = tmp_path / "key"
+    key_file.write_text("s3cret\n")
+    backend = ScriptedBackend([TaskAction(0.1, 0.0, 0.0)])
+    h = run_server_in_thread(backend, ServerConfig(port=0), api_key="s3cret").__enter__()
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    env.pop("MOBILEVLA_API_KEY", None)
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from mobilevla.cli import main; sys.exit(main())", "robot",
+                             "run", "--server", h.url, "--robot", "sim", "--instruction", "go", "--rate", "20",
+                             "--api-key-file", str(key_file), "--give-up-after", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        for line in proc.stdout:  # served with the key from the file ...
+            if line.startswith("step    2"):
+                break
+        h.stop(kill=True)  # ... then the server goes away for good
+        out, err = proc.communicate(timeout=60)
+    finally:
+        h.stop()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, out + err
+    assert "gave up: server unreachable" in err
+
+
+def test_api_key_sources(tmp_path):
+    from mobilevla.deploy.apikey import resolve_api_key
+
+    f = tmp_path / "k"
+    f.write_text("from-file\nignored\n")
+    assert resolve_api_key(None, None, {}) is None
+    assert resolve_api_key(None, None, {"MOBILEVLA_API_KEY": "from-env"}) == "from-env"
+    assert resolve_api_key(None, None, {"MOBILEVLA_API_KEY_FILE": str(f)}) == "from-file"
+    assert resolve_api_key("from-flag", None, {"MOBILEVLA_API_KEY": "from-env"}) == "from-flag"
+    assert resolve_api_key("from-flag", str(f), {}) == "from-file"
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError, match="first line is empty"):
+        resolve_api_key(None, str(tmp_path / "empty"), {})
+    with pytest.raises(ValueError, match="cannot read"):
+        resolve_api_key(None, str(tmp_path / "missing"), {})

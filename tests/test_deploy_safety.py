@@ -1,7 +1,6 @@
 """Safety filter, watchdog, backoff, preprocessing and the latency summary."""
 
 import math
-import threading
 import time
 
 import numpy as np
@@ -150,3 +149,30 @@ def test_latency_record_and_table():
     table = st.table("Workspace")
     assert "| Workspace | 3 | 20.0 ± 10.0 |" in table and all(f"| {n} |" in table for n in STAGES)
     assert percentile([1, 2, 3, 4], 50) == 2.5
+
+
+def test_an_empty_behavior_set_allows_only_stop():
+    f = SafetyFilter(LIM, frozenset())  # e.g. the server and the robot share no behavior
+    for b in ("dance", "grasp", "moonwalk", "locomotion"):
+        a, ev = f(TaskAction(0.2, 0.0, 0.0, b))
+        assert a == TaskAction.stop() and [e.kind for e in ev] == ["unsupported_behavior"], b
+    assert f(TaskAction(0.0, 0.0, 0.0, "stop"))[0] == TaskAction.stop()
+    anything = SafetyFilter(LIM, None)  # None (not empty) means any behavior
+    assert anything(TaskAction(0.2, 0.0, 0.0, "dance"))[0] == TaskAction(0.2, 0.0, 0.0, "dance")
+
+
+def test_zero_is_always_reachable():
+    from mobilevla.deploy.safety import UnsafeLimits, check_reaches_zero
+
+    f = SafetyFilter(LIM, None)
+    assert f(TaskAction(0.0, 0.0, 0.0, "locomotion"))[0] == TaskAction(0.0, 0.0, 0.0, "locomotion")
+    assert f(TaskAction(0.9, 0.2, 0.5, "stop"))[0] == TaskAction.stop()  # a stop never carries motion
+    away = VelocityLimits(vx=(0.9, 1.5), vy=(-0.3, 0.3), omega=(-1.0, 1.0))
+    with pytest.raises(UnsafeLimits, match=r"vx range \[0.9, 1.5\] excludes 0"):
+        SafetyFilter(away, None)
+    with pytest.raises(UnsafeLimits, match="omega"):
+        check_reaches_zero(VelocityLimits((-1.0, 1.0), (-1.0, 1.0), (-2.0, -0.5)), "server")
+    with pytest.raises(UnsafeLimits):
+        check_reaches_zero(VelocityLimits((-1.0, float("nan")), (-1.0, 1.0), (-1.0, 1.0)), "server")
+    # disjoint ranges intersect to standing still, which holds 0
+    assert check_reaches_zero(intersect_limits(LIM, VelocityLimits((2.0, 3.0), (-1.0, 1.0), (-1.0, 1.0))), "x").vx == (0.0, 0.0)

@@ -11,17 +11,15 @@ import numpy as np
 import pytest
 
 from mobilevla.deploy import protocol as P
-from mobilevla.deploy.backends import MobileVLABackend
 from mobilevla.deploy.client import AuthError, PolicyClient, ServerError
 from mobilevla.deploy.config import ServerConfig
 from mobilevla.deploy.server import run_server_in_thread
-from mobilevla.deploy.testing import build_tiny_checkpoint, observation_for
+from mobilevla.deploy.testing import observation_for
 
 
 @pytest.fixture(scope="module")
-def backend(tmp_path_factory):
-    ckpt = build_tiny_checkpoint(tmp_path_factory.mktemp("deploy") / "tiny")
-    return MobileVLABackend.from_checkpoint(str(ckpt))
+def backend(deploy_backend):
+    return deploy_backend
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +56,6 @@ def test_infer_returns_action_reasoning_and_timing(server, backend):
     c = _client(server)
     obs = observation_for(c.metadata, seed=1)
     r = c.infer(obs, "walk forward to the door")
-    from mobilevla.types import Observation
 
     direct = backend.policy.act(P.wire_to_observation(obs), "walk forward to the door")
     assert r.action.behavior in c.metadata["behaviors"]

@@ -14,6 +14,7 @@ import time
 from typing import Any, Sequence
 
 from ..types import DEFAULT_BEHAVIORS, Observation, PolicyOutput, TaskAction
+from .limits import MAX_HISTORY_ENTRIES, MAX_INSTRUCTION_CHARS, truncate_request
 
 
 def observation_spec(rgb_frames: int | None, image_size: int | None, num_points: int | None, point_channels: int = 3,
@@ -76,10 +77,13 @@ class ScriptedBackend:
 class MobileVLABackend:
     """Serves a ``MobileVLAPolicy`` with one ``act_batch`` call per batch."""
 
-    def __init__(self, policy: Any, model_id: str = "mobilevla", control_rate_hz: float = 4.0):
+    def __init__(self, policy: Any, model_id: str = "mobilevla", control_rate_hz: float = 4.0,
+                 max_instruction_chars: int = MAX_INSTRUCTION_CHARS, max_history_entries: int = MAX_HISTORY_ENTRIES):
         self.policy = policy
         self.model_id = model_id
         self.control_rate_hz = control_rate_hz
+        self.max_instruction_chars = max_instruction_chars
+        self.max_history_entries = max_history_entries
 
     @classmethod
     def from_checkpoint(cls, path: str, device: str | None = None, **kw) -> "MobileVLABackend":
@@ -132,6 +136,10 @@ class MobileVLABackend:
     def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories) -> list[PolicyOutput]:
         import torch
 
+        # bounded before tokenising: the head of each instruction, the newest history entries
+        bounded = [truncate_request(i, h, self.max_instruction_chars, self.max_history_entries)
+                   for i, h in zip(instructions, histories)]
+        instructions, histories = [b[0] for b in bounded], [b[1] for b in bounded]
         with torch.inference_mode():
             if hasattr(self.policy, "act_batch"):
                 return list(self.policy.act_batch(list(observations), list(instructions), list(histories)))

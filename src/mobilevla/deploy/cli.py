@@ -27,12 +27,17 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
                      help="no model: answer with 'vx,vy,omega[,behavior];...' in turn (robot bring-up)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback; 0.0.0.0 for the LAN)")
     p.add_argument("--port", type=int, default=8765)
-    p.add_argument("--api-key", default=None, help="require 'X-API-Key: KEY' (or env MOBILEVLA_API_KEY)")
+    p.add_argument("--api-key", default=None, help="require 'X-API-Key: KEY' or 'Authorization: Api-Key KEY' (visible in ps: "
+                   "prefer --api-key-file or env MOBILEVLA_API_KEY)")
+    p.add_argument("--api-key-file", default=None, help="read the API key from the first line of this file")
     p.add_argument("--device", default=None, help="torch device for the model (cpu, cuda, cuda:1)")
     p.add_argument("--max-batch", type=int, default=8)
     p.add_argument("--batch-window-ms", type=float, default=5.0)
     p.add_argument("--max-frame-mb", type=float, default=16.0)
     p.add_argument("--control-rate-hz", type=float, default=4.0)
+    p.add_argument("--max-instruction-chars", type=int, default=None, help="longer instructions get bad_request (default 4096)")
+    p.add_argument("--max-history-entries", type=int, default=None, help="longer histories get bad_request (default 32)")
+    p.add_argument("--no-openpi", action="store_true", help="refuse frames without the protocol envelope (openpi requests)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=_run_serve)
 
@@ -44,9 +49,22 @@ def _run_serve(args: argparse.Namespace) -> int:
     from .config import ServerConfig
     from .server import PolicyServer
 
+    from .apikey import is_loopback, resolve_api_key
+
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    limits = {k: v for k, v in (("max_instruction_chars", args.max_instruction_chars),
+                                ("max_history_entries", args.max_history_entries)) if v is not None}
     cfg = ServerConfig(host=args.host, port=args.port, max_batch=args.max_batch, batch_window_ms=args.batch_window_ms,
-                       max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), control_rate_hz=args.control_rate_hz)
+                       max_frame_bytes=int(args.max_frame_mb * 1024 * 1024), control_rate_hz=args.control_rate_hz,
+                       openpi=not args.no_openpi, **limits)
+    try:
+        api_key = resolve_api_key(args.api_key, args.api_key_file)
+    except ValueError as e:
+        print(f"mobilevla serve: error: {e}", file=sys.stderr)
+        return 2
+    if api_key is None and not is_loopback(cfg.host):
+        print(f"mobilevla serve: warning: listening on {cfg.host} without an API key: anyone on that network can drive "
+              "the robots (use --api-key-file or MOBILEVLA_API_KEY)", file=sys.stderr)
     if args.checkpoint:
         if not os.path.isdir(args.checkpoint):
             raise FileNotFoundError(f"checkpoint directory not found: {args.checkpoint}")
@@ -57,7 +75,6 @@ def _run_serve(args: argparse.Namespace) -> int:
         from .backends import ScriptedBackend
 
         backend = ScriptedBackend.parse(args.scripted)
-    api_key = args.api_key or os.environ.get("MOBILEVLA_API_KEY") or None
     server = PolicyServer(backend, cfg, api_key=api_key)
     meta = server.metadata
     print(f"serving {meta.get('model_id')} on ws://{cfg.host}:{cfg.port} (protocol v{meta['protocol_version']}, "
@@ -78,7 +95,9 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--server", required=True, help="ws://HOST:PORT of 'mobilevla serve'")
     r.add_argument("--robot", choices=["sim", "go2", "g1"], required=True)
     r.add_argument("--instruction", required=True)
-    r.add_argument("--api-key", default=None, help="or env MOBILEVLA_API_KEY")
+    r.add_argument("--api-key", default=None, help="the server's API key (visible in ps: prefer --api-key-file or env "
+                   "MOBILEVLA_API_KEY)")
+    r.add_argument("--api-key-file", default=None, help="read the API key from the first line of this file")
     r.add_argument("--interface", default="eth0", help="go2/g1: the network interface wired to the robot (lo for the twin)")
     r.add_argument("--domain", type=int, default=0, help="go2/g1: DDS domain id (real robots: 0)")
     r.add_argument("--sim-robot", choices=["go2", "g1"], default="go2", help="sim: the simulated embodiment")
@@ -123,15 +142,21 @@ def _run_twin(args: argparse.Namespace) -> int:
 
 
 def _run_robot(args: argparse.Namespace) -> int:
-    import os
     import signal
 
+    from .apikey import resolve_api_key
     from .client import AuthError, PolicyClient
     from .config import RuntimeConfig
     from .robots import make_controller
     from .runtime import RobotRuntime
+    from .safety import UnsafeLimits
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    try:
+        api_key = resolve_api_key(args.api_key, args.api_key_file)
+    except ValueError as e:
+        print(f"mobilevla robot run: error: {e}", file=sys.stderr)
+        return 2
     if args.robot == "sim":
         episode = None
         if args.episode:
@@ -150,7 +175,7 @@ def _run_robot(args: argparse.Namespace) -> int:
     cfg = RuntimeConfig(watchdog_s=args.watchdog, control_rate_hz=args.rate, max_steps=args.steps,
                         max_duration_s=args.duration, give_up_after_s=args.give_up_after,
                         stop_on_stop_behavior=args.stop_on_stop)
-    client = PolicyClient(args.server, api_key=args.api_key or os.environ.get("MOBILEVLA_API_KEY"),
+    client = PolicyClient(args.server, api_key=api_key,
                           request_timeout_s=cfg.request_timeout_s, open_timeout_s=cfg.open_timeout_s)
 
     def show(step) -> None:
@@ -162,7 +187,7 @@ def _run_robot(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: rt.request_stop())
     try:
         res = rt.run()
-    except AuthError as e:
+    except (AuthError, UnsafeLimits) as e:
         print(f"mobilevla robot run: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -179,4 +204,7 @@ def _run_robot(args: argparse.Namespace) -> int:
         with open(args.latency_out, "w", encoding="utf-8") as fh:
             json.dump({"robot": args.robot, "decisions": res.steps, "ended_by": res.ended_by, "robot_info": info,
                        "summary": res.latency.summary()}, fh, indent=2, default=str)
+    if res.gave_up:
+        print(f"mobilevla robot run: error: gave up: {res.ended_by}", file=sys.stderr)
+        return 1
     return 0 if res.steps else 1

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .limits import MAX_HISTORY_ENTRIES, MAX_HISTORY_ENTRY_BYTES, MAX_INSTRUCTION_CHARS
+
 
 @dataclass
 class ServerConfig:
@@ -16,8 +18,15 @@ class ServerConfig:
     open_timeout_s: float = 10.0  # a client that does not finish the handshake in time is dropped
     ping_interval_s: float = 20.0  # websocket keepalive pings; 0: off
     ping_timeout_s: float = 20.0
+    # bounded work per request (deploy.limits): checked before a request is queued
+    max_instruction_chars: int = MAX_INSTRUCTION_CHARS
+    max_history_entries: int = MAX_HISTORY_ENTRIES
+    max_history_entry_bytes: int = MAX_HISTORY_ENTRY_BYTES
+    openpi: bool = True  # a frame without our envelope is an openpi request (deploy.openpi)
 
     def __post_init__(self) -> None:
+        if min(self.max_instruction_chars, self.max_history_entries, self.max_history_entry_bytes) < 1:
+            raise ValueError("max_instruction_chars, max_history_entries and max_history_entry_bytes must be >= 1")
         if self.max_batch < 1:
             raise ValueError("max_batch must be >= 1")
         if self.batch_window_ms < 0:

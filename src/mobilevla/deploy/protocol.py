@@ -4,9 +4,12 @@ Written down (and versioned) in ``docs/protocol.md``. Only numpy, msgpack and th
 library are imported here, so the robot side can use this module without torch or mujoco.
 
 An array travels as a msgpack map ``{"__ndarray__": True, "data": <bin>, "dtype": "<f4",
-"shape": [..]}`` (openpi's layout). Only plain numeric dtypes are accepted on decode
-(bool, ints, uints, floats); object, string, void and structured dtypes are refused, so a
-frame can never make the decoder build arbitrary Python objects.
+"shape": [..]}``. The keys may also be msgpack bin (``b"__ndarray__"``, what openpi's
+msgpack-numpy writes), and a numpy scalar may come as openpi's ``{b"__npgeneric__": True,
+b"data": x, b"dtype": "<f4"}``. Only plain numeric dtypes are accepted on decode (bool, ints,
+uints, floats); object, string, void and structured dtypes and msgpack extension types
+(Timestamp included) are refused, so a frame can never make the decoder build arbitrary
+Python objects.
 """
 
 from __future__ import annotations
@@ -72,17 +75,62 @@ def _encode_default(obj: Any) -> Any:
     raise TypeError(f"cannot serialise {type(obj).__name__} (the protocol carries maps, lists, str, numbers, bytes, arrays)")
 
 
+_ARRAY_KEYS = ("__ndarray__", "__npgeneric__", "data", "dtype", "shape")
+
+
+def _str_keys(obj: dict) -> dict:
+    """openpi's arrays use bin keys (``b"__ndarray__"``): read them as their str names."""
+    if not any(isinstance(k, bytes) for k in obj):
+        return obj
+    out = {}
+    for k, v in obj.items():
+        name = k.decode("utf-8", "replace") if isinstance(k, bytes) else k
+        if name in _ARRAY_KEYS and name in out:
+            raise ProtocolError(ERR_BAD_FRAME, f"array map has {name!r} twice (as str and as bin)")
+        out[name] = v
+    return out
+
+
+def _allowed_dtype(name: Any) -> np.dtype:
+    if not isinstance(name, str) or len(name) > 16:
+        raise ProtocolError(ERR_BAD_FRAME, f"array dtype must be a short string such as '<f4', got {type(name).__name__}")
+    try:
+        dtype = np.dtype(name)
+    except (TypeError, ValueError) as e:
+        raise ProtocolError(ERR_BAD_FRAME, f"array dtype {name!r} is not a numpy dtype: {e}") from None
+    if dtype.kind not in _ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        raise ProtocolError(ERR_BAD_FRAME, f"array dtype {name!r} is not allowed (bool/int/uint/float only)")
+    return dtype
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _decode_hook(obj: dict) -> Any:
+    has_array = "__ndarray__" in obj or b"__ndarray__" in obj
+    has_generic = "__npgeneric__" in obj or b"__npgeneric__" in obj
+    if not (has_array or has_generic):
+        return obj
+    obj = _str_keys(obj)
+    if has_generic and not has_array:
+        if obj.get("__npgeneric__") is not True:
+            return obj
+        dtype = _allowed_dtype(obj.get("dtype"))
+        data = obj.get("data")
+        if not isinstance(data, (bool, int, float)):
+            raise ProtocolError(ERR_BAD_FRAME, "numpy scalar data must be a number")
+        if dtype.kind in "iu" and not (isinstance(data, int) and np.iinfo(dtype).min <= data <= np.iinfo(dtype).max):
+            raise ProtocolError(ERR_BAD_FRAME, f"numpy scalar {data!r} does not fit {dtype.str}")
+        return dtype.type(data).item()
     if obj.get("__ndarray__") is not True:
         return obj
-    try:
-        dtype = np.dtype(str(obj["dtype"]))
-        shape = tuple(int(s) for s in obj["shape"])
-        data = obj["data"]
-    except (KeyError, TypeError, ValueError) as e:
-        raise ProtocolError(ERR_BAD_FRAME, f"malformed array: {e}") from None
-    if dtype.kind not in _ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
-        raise ProtocolError(ERR_BAD_FRAME, f"array dtype {obj['dtype']!r} is not allowed (bool/int/uint/float only)")
+    if not all(k in obj for k in ("data", "dtype", "shape")):
+        raise ProtocolError(ERR_BAD_FRAME, "malformed array: it needs data, dtype and shape")
+    dtype = _allowed_dtype(obj["dtype"])
+    shape, data = obj["shape"], obj["data"]
+    if not isinstance(shape, list) or not all(_is_int(s) for s in shape):
+        raise ProtocolError(ERR_BAD_FRAME, "array shape must be a list of integers")
     if not isinstance(data, (bytes, bytearray)):
         raise ProtocolError(ERR_BAD_FRAME, "array data must be msgpack bin")
     if len(shape) > MAX_NDIM or any(s < 0 for s in shape):
@@ -100,6 +148,23 @@ def _ext_hook(code: int, data: bytes) -> Any:
     raise ProtocolError(ERR_BAD_FRAME, f"msgpack extension type {code} is not part of the protocol")
 
 
+_PLAIN = (dict, list, str, bytes, int, float, bool, type(None), np.ndarray)
+
+
+def _refuse_foreign(obj: Any) -> None:
+    """Anything but maps, lists, str, bytes, numbers, nil and arrays (e.g. a Timestamp) is refused."""
+    stack = [obj]
+    while stack:
+        x = stack.pop()
+        if not isinstance(x, _PLAIN) or isinstance(x, np.generic):
+            raise ProtocolError(ERR_BAD_FRAME, f"msgpack value of type {type(x).__name__} (an extension type) is not part of the protocol")
+        if isinstance(x, dict):
+            stack.extend(x.keys())
+            stack.extend(x.values())
+        elif isinstance(x, list):
+            stack.extend(x)
+
+
 def packb(obj: Any) -> bytes:
     """Serialise a message (maps, lists, str, numbers, bytes, numpy arrays) to one binary frame."""
     return msgpack.packb(obj, default=_encode_default, use_bin_type=True)
@@ -112,7 +177,7 @@ def unpackb(data: bytes | bytearray | memoryview, max_bytes: int | None = None) 
     if max_bytes is not None and len(data) > max_bytes:
         raise ProtocolError(ERR_BAD_FRAME, f"frame of {len(data)} bytes exceeds the limit of {max_bytes}")
     try:
-        return msgpack.unpackb(
+        obj = msgpack.unpackb(
             data,
             object_hook=_decode_hook,
             ext_hook=_ext_hook,
@@ -124,9 +189,11 @@ def unpackb(data: bytes | bytearray | memoryview, max_bytes: int | None = None) 
         raise
     except msgpack.ExtraData:
         raise ProtocolError(ERR_BAD_FRAME, "trailing bytes after the msgpack message") from None
-    except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as e:
+    except (ValueError, TypeError, msgpack.UnpackException, RecursionError, OverflowError, MemoryError) as e:
         # truncated frames raise ValueError("Unpack failed: incomplete input"), ext types TypeError
         raise ProtocolError(ERR_BAD_FRAME, f"not a valid msgpack frame: {e}") from None
+    _refuse_foreign(obj)
+    return obj
 
 
 # --------------------------------------------------------------------------------------
@@ -167,10 +234,12 @@ def check_message(msg: Any) -> dict[str, Any]:
     if not isinstance(mtype, str):
         raise ProtocolError(ERR_BAD_REQUEST, "message has no 'type' string")
     v = msg.get("v", PROTOCOL_VERSION)
+    if not _is_int(v):  # true, 1.0, [1] and arrays are not version 1
+        raise ProtocolError(ERR_VERSION, f"'v' must be an integer protocol version, got {type(v).__name__}")
     if v != PROTOCOL_VERSION:
         raise ProtocolError(ERR_VERSION, f"protocol version {v!r} is not supported (server speaks {PROTOCOL_VERSION})")
     rid = msg.get("id")
-    if rid is not None and (not isinstance(rid, int) or isinstance(rid, bool)):
+    if rid is not None and not _is_int(rid):
         raise ProtocolError(ERR_BAD_REQUEST, "'id' must be an integer")
     return msg
 
@@ -218,16 +287,57 @@ def check_observation(wire: Any, spec: dict[str, Any]) -> dict[str, Any]:
             )
         if a.dtype.kind == "f" and not np.isfinite(a).all():
             raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.{key} holds NaN or infinite values")
-    intr = wire.get("intrinsics")
-    if intr is not None and not (isinstance(intr, dict) and all(k in intr for k in ("fx", "fy", "cx", "cy", "width", "height"))):
-        raise ProtocolError(ERR_BAD_OBSERVATION, "observation.intrinsics must be a map with fx, fy, cx, cy, width, height")
+        if key == "points" and a.size and float(np.abs(a[..., :3]).max()) > MAX_COORD_M:
+            raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.points has coordinates beyond {MAX_COORD_M:g} m")
+        if key == "depth" and a.size and (float(a.min()) < 0 or float(a.max()) > MAX_COORD_M):
+            raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.depth must lie in [0, {MAX_COORD_M:g}] m (0: invalid pixel)")
+    _check_intrinsics(wire.get("intrinsics"))
     pose = wire.get("pose")
-    if pose is not None and not (isinstance(pose, list) and len(pose) == 3 and all(isinstance(v, (int, float)) for v in pose)):
-        raise ProtocolError(ERR_BAD_OBSERVATION, "observation.pose must be [x, y, yaw]")
+    if pose is not None and not (
+        isinstance(pose, list) and len(pose) == 3 and all(_finite_number(v, MAX_COORD_M) for v in pose)
+    ):
+        raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.pose must be [x, y, yaw] of finite numbers within {MAX_COORD_M:g}")
     pf = wire.get("points_frame", "robot")
-    if pf not in ("robot", "camera", "world"):
-        raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.points_frame must be robot|camera|world, got {pf!r}")
+    if not isinstance(pf, str) or pf not in ("robot", "camera", "world"):
+        raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.points_frame must be robot|camera|world, got {_short(pf)}")
+    ts = wire.get("timestamp", 0.0)
+    if not _finite_number(ts, 1e12):
+        raise ProtocolError(ERR_BAD_OBSERVATION, "observation.timestamp must be a finite number of seconds")
     return wire
+
+
+# Sanity bounds of a wire observation: anything beyond them is a broken sensor or a hostile
+# frame (a point at 3e38 m turns the model's velocities into NaN).
+MAX_COORD_M = 1e4  # points, depth and pose coordinates (metres)
+MAX_IMAGE_SIDE = 16384  # intrinsics width / height (pixels)
+MAX_FOCAL_PX = 1e6
+
+
+def _finite_number(v: Any, bound: float) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= bound
+
+
+def _short(v: Any) -> str:
+    return repr(v)[:60] if isinstance(v, (str, int, float, type(None))) else f"a {type(v).__name__}"
+
+
+def _check_intrinsics(intr: Any) -> None:
+    if intr is None:
+        return
+    keys = ("fx", "fy", "cx", "cy", "width", "height")
+    if not (isinstance(intr, dict) and all(k in intr for k in keys)):
+        raise ProtocolError(ERR_BAD_OBSERVATION, "observation.intrinsics must be a map with fx, fy, cx, cy, width, height")
+    for k in ("width", "height"):
+        v = intr[k]
+        if not (_is_int(v) or (isinstance(v, float) and v.is_integer())) or not 1 <= v <= MAX_IMAGE_SIDE:
+            raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.intrinsics.{k} must be an integer in [1, {MAX_IMAGE_SIDE}], got {_short(v)}")
+    for k in ("fx", "fy"):
+        if not _finite_number(intr[k], MAX_FOCAL_PX) or intr[k] <= 0:
+            raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.intrinsics.{k} must be a finite number in (0, {MAX_FOCAL_PX:g}], got {_short(intr[k])}")
+    for k, side in (("cx", "width"), ("cy", "height")):
+        lim = 4 * float(intr[side])
+        if not _finite_number(intr[k], lim):
+            raise ProtocolError(ERR_BAD_OBSERVATION, f"observation.intrinsics.{k} must be a finite number within +-4 x {side}, got {_short(intr[k])}")
 
 
 def wire_to_observation(wire: dict[str, Any]):

@@ -26,7 +26,7 @@ from .config import RuntimeConfig
 from .latency import LatencyRecord, LatencyStats
 from .preprocess import Preprocessor
 from .robots.base import Controller
-from .safety import Backoff, SafetyFilter, Watchdog, intersect_limits, limits_from_dict
+from .safety import SAFETY_STOPS, Backoff, SafetyFilter, Watchdog, check_reaches_zero, intersect_limits, limits_from_dict
 
 log = logging.getLogger("mobilevla.deploy.runtime")
 
@@ -52,6 +52,7 @@ class RunResult:
     watchdog_trips: int = 0
     safety_counts: dict[str, int] = field(default_factory=dict)
     ended_by: str = ""
+    gave_up: bool = False  # the server stayed unreachable for give_up_after_s
     metadata: dict | None = None
 
 
@@ -82,11 +83,16 @@ class RobotRuntime:
 
     # ------------------------------------------------------------------ set-up
     def _configure(self, meta: dict) -> None:
+        """Safety from the metadata: limits that exclude 0 are refused (``UnsafeLimits``); the
+        behaviors are the embodiment's and the server's in common (none in common: stop only)."""
         server_limits = limits_from_dict(meta.get("action_limits"))
+        if server_limits is not None:
+            check_reaches_zero(server_limits, f"{getattr(self.client, 'url', 'server')}: the server's action_limits")
         limits = intersect_limits(self.controller.limits, server_limits)
-        behaviors = frozenset(self.controller.behaviors)
+        behaviors = frozenset(self.controller.behaviors) or None  # None: the controller takes any
         if meta.get("behaviors"):
-            behaviors = (behaviors & frozenset(meta["behaviors"])) if behaviors else frozenset(meta["behaviors"])
+            server = frozenset(str(b) for b in meta["behaviors"])
+            behaviors = behaviors & server if behaviors is not None else server
         self.safety = SafetyFilter(limits, behaviors, self.safety.counts if self.safety else {})
         if self.preprocessor is None:
             self.preprocessor = Preprocessor(
@@ -108,6 +114,7 @@ class RobotRuntime:
                 give_up = self.config.give_up_after_s
                 if give_up and time.monotonic() - lost_since > give_up:
                     result.ended_by = f"server unreachable for {give_up:.1f} s: {e}"
+                    result.gave_up = True
                     return False
                 delay = backoff.next()
                 if time.monotonic() + delay > deadline:
@@ -178,7 +185,10 @@ class RobotRuntime:
                     continue
                 t_rx = time.perf_counter()
                 action, events = self.safety(reply.action)
-                self.controller.send_command(action)
+                if any(e.kind in SAFETY_STOPS for e in events):
+                    self.controller.safety_stop()  # not the policy's stop: an episode goes on
+                else:
+                    self.controller.send_command(action)
                 t_tx = time.perf_counter()
                 self.watchdog.feed()
                 history.append(history_entry(result.steps, pose_list(obs), action, nav_text(action, period or 0.25)))
@@ -195,7 +205,7 @@ class RobotRuntime:
                 result.steps += 1
                 if self.on_step is not None:
                     self.on_step(step)
-                if cfg.stop_on_stop_behavior and action.behavior == "stop":
+                if cfg.stop_on_stop_behavior and action.behavior == "stop" and reply.action.behavior == "stop":
                     result.ended_by = "policy_stop"
                     break
                 if period:

@@ -11,11 +11,26 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from typing import Callable
 
 from ..types import TaskAction, VelocityLimits
 
 log = logging.getLogger("mobilevla.deploy.safety")
+
+
+class UnsafeLimits(ValueError):
+    """Velocity limits under which the robot could not stop (a range that excludes 0)."""
+
+
+def check_reaches_zero(limits: VelocityLimits, source: str) -> VelocityLimits:
+    """``limits`` when every range holds 0 (a stop must stay a stop), else ``UnsafeLimits``."""
+    for name in ("vx", "vy", "omega"):
+        lo, hi = getattr(limits, name)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= 0.0 <= hi):
+            raise UnsafeLimits(
+                f"{source}: {name} range [{lo}, {hi}] excludes 0, so the robot could not stop; refusing to drive with it"
+            )
+    return limits
 
 
 def intersect_limits(a: VelocityLimits, b: VelocityLimits | None) -> VelocityLimits:
@@ -33,9 +48,14 @@ def intersect_limits(a: VelocityLimits, b: VelocityLimits | None) -> VelocityLim
 
 
 def limits_from_dict(d: dict | None) -> VelocityLimits | None:
+    """Advertised limits ``{"vx": [lo, hi], ...}``; ``UnsafeLimits`` for a malformed map."""
     if not d:
         return None
-    return VelocityLimits(tuple(d["vx"]), tuple(d["vy"]), tuple(d["omega"]))  # type: ignore[arg-type]
+    try:
+        pairs = {k: (float(d[k][0]), float(d[k][1])) for k in ("vx", "vy", "omega") if len(d[k]) == 2}
+        return VelocityLimits(pairs["vx"], pairs["vy"], pairs["omega"])
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise UnsafeLimits(f"malformed action_limits {d!r}: {type(e).__name__}: {e}") from None
 
 
 @dataclass
@@ -49,21 +69,28 @@ class SafetyFilter:
     """Turn whatever came over the network into a command the embodiment may execute.
 
     * any non-finite component (NaN, +-inf) -> ``TaskAction.stop()``;
-    * a behavior the embodiment does not support -> stop;
+    * a behavior outside ``behaviors`` -> stop (``None``: any behavior; an empty set, e.g. when
+      the server and the embodiment share no behavior, allows ``stop`` only);
+    * ``stop`` is always (0, 0, 0), whatever velocity came with it;
     * each velocity clamped into ``limits`` (the embodiment's safe defaults intersected with
-      the server's advertised action limits).
+      the server's advertised action limits); every range must hold 0 (``UnsafeLimits``).
     """
 
     limits: VelocityLimits
-    behaviors: frozenset[str] = field(default_factory=frozenset)  # empty: any
+    behaviors: frozenset[str] | None = None  # None: any; empty: stop only
     counts: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_reaches_zero(self.limits, "safety limits")
 
     def __call__(self, action: TaskAction) -> tuple[TaskAction, list[SafetyEvent]]:
         events: list[SafetyEvent] = []
         if not action.is_finite():
             events.append(SafetyEvent("non_finite", f"non-finite command {action.velocity} -> stop"))
             return self._count(TaskAction.stop(), events)
-        if self.behaviors and action.behavior not in self.behaviors:
+        if action.behavior == "stop":
+            return self._count(TaskAction.stop(), events)
+        if self.behaviors is not None and action.behavior not in self.behaviors:
             events.append(SafetyEvent("unsupported_behavior", f"behavior {action.behavior!r} not supported here -> stop"))
             return self._count(TaskAction.stop(), events)
         clamped = self.limits.clamp(action)
@@ -158,4 +185,8 @@ class Backoff:
         self._next = self.initial_s
 
 
-__all__ = ["SafetyFilter", "SafetyEvent", "Watchdog", "Backoff", "intersect_limits", "limits_from_dict"]
+# Safety events that turned a command into a stop: the robot halts, the policy did not decide to.
+SAFETY_STOPS = frozenset({"non_finite", "unsupported_behavior"})
+
+__all__ = ["SafetyFilter", "SafetyEvent", "Watchdog", "Backoff", "UnsafeLimits", "SAFETY_STOPS", "check_reaches_zero",
+           "intersect_limits", "limits_from_dict"]

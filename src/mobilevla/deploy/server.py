@@ -4,8 +4,11 @@ One asyncio event loop owns every connection; one worker thread runs the model. 
 from all connected robots go into one queue; the batcher takes what is there (up to
 ``max_batch``, waiting at most ``batch_window_ms`` for robots that have not sent yet) and
 answers the whole batch with one ``act_batch`` call. A connection's bad frame is answered
-with an error message on that connection only; a batch that raises is retried request by
-request so that one robot's bad observation never fails another's.
+with an error message on that connection only (whatever is wrong with it: every failure
+while reading a frame is that frame's fault, never the server's); a batch that raises is
+retried request by request so that one robot's bad observation never fails another's.
+Requests are bounded before they are queued (``deploy.limits``). A map without our
+envelope is an openpi request (``deploy.openpi``), answered in openpi's layout.
 
     backend = MobileVLABackend.from_checkpoint("ckpt/")
     with run_server_in_thread(backend, ServerConfig(port=0)) as handle:
@@ -25,8 +28,10 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, Sequence
 
 from ..types import Observation, PolicyOutput
+from . import openpi
 from . import protocol as P
 from .config import ServerConfig
+from .limits import check_text_fields
 
 log = logging.getLogger("mobilevla.deploy.server")
 
@@ -60,8 +65,9 @@ def api_key_from_headers(headers: Any) -> str | None:
     if key:
         return key
     auth = headers.get("Authorization") or ""
-    if auth.lower().startswith("bearer "):
-        return auth[7:].strip()
+    for scheme in ("bearer ", "api-key "):  # Api-Key: openpi's client
+        if auth.lower().startswith(scheme):
+            return auth[len(scheme):].strip()
     return None
 
 
@@ -80,6 +86,11 @@ class PolicyServer:
             "control_rate_hz": float(meta.pop("control_rate_hz", self.config.control_rate_hz)),
             "max_batch": self.config.max_batch,
             "max_frame_bytes": self.config.max_frame_bytes,
+            "limits": {
+                "max_instruction_chars": self.config.max_instruction_chars,
+                "max_history_entries": self.config.max_history_entries,
+                "max_history_entry_bytes": self.config.max_history_entry_bytes,
+            },
             **meta,
         }
         self._queue: asyncio.Queue[_Pending] | None = None
@@ -100,7 +111,8 @@ class PolicyServer:
         if self.api_key is not None:
             given = api_key_from_headers(request.headers)
             if given is None or not hmac.compare_digest(given.encode(), self.api_key.encode()):
-                return connection.respond(401, "missing or wrong API key (send it as 'X-API-Key: KEY')\n")
+                return connection.respond(401, "missing or wrong API key (send it as 'X-API-Key: KEY' or "
+                                          "'Authorization: Api-Key KEY')\n")
         return None
 
     # ---------------------------------------------------------------- per connection
@@ -112,7 +124,7 @@ class PolicyServer:
             await ws.send(P.packb(self._metadata))
             async for frame in ws:
                 reply = await self._handle_frame(conn_id, frame)
-                await ws.send(P.packb(reply))
+                await ws.send(reply if isinstance(reply, (bytes, str)) else P.packb(reply))
         except Exception as e:  # a connection's failure is that connection's only
             from websockets.exceptions import ConnectionClosed
 
@@ -121,35 +133,49 @@ class PolicyServer:
         finally:
             self._connections.pop(conn_id, None)
 
-    async def _handle_frame(self, conn_id: int, frame: Any) -> dict[str, Any]:
+    def _error(self, code: str, message: str, rid: Any, openpi_mode: bool) -> dict[str, Any] | str:
+        self.stats["errors"] += 1
+        return openpi.error_text(code, message) if openpi_mode else P.make_error(code, message, rid)
+
+    async def _handle_frame(self, conn_id: int, frame: Any) -> dict[str, Any] | bytes | str:
+        """One frame -> its reply: our message map, or openpi's packed reply / error text."""
         t0 = time.perf_counter()
-        rid = None
+        rid, openpi_mode = None, False
         try:
-            msg = P.check_message(P.unpackb(frame, self.config.max_frame_bytes))
-            rid = msg.get("id")
-            mtype = msg["type"]
-            if mtype == P.MSG_PING:
-                return {"type": P.MSG_PONG, "v": P.PROTOCOL_VERSION, "id": rid, "server_time": time.time()}
-            if mtype == P.MSG_RESET:
-                return {"type": P.MSG_RESET, "v": P.PROTOCOL_VERSION, "id": rid, "ok": True}
-            if mtype != P.MSG_INFER:
-                raise P.ProtocolError(P.ERR_BAD_REQUEST, f"unknown message type {mtype!r} (infer, ping, reset)")
-            instruction = msg.get("instruction")
-            if not isinstance(instruction, str) or not instruction.strip():
-                raise P.ProtocolError(P.ERR_BAD_REQUEST, "'instruction' must be a non-empty string")
-            history = msg.get("history")
-            if history is not None and not isinstance(history, list):
-                raise P.ProtocolError(P.ERR_BAD_REQUEST, "'history' must be a list")
-            wire = P.check_observation(msg.get("observation"), self._spec)
+            msg = P.unpackb(frame, self.config.max_frame_bytes)
+            openpi_mode = self.config.openpi and openpi.is_openpi_request(msg)
+            if openpi_mode:
+                instruction, history = self._check_text(msg, openpi.PROMPT_KEY)
+                wire = P.check_observation(openpi.openpi_to_wire(msg, self._spec), self._spec)
+            else:
+                msg = P.check_message(msg)
+                rid = msg.get("id")
+                mtype = msg["type"]
+                if mtype == P.MSG_PING:
+                    return {"type": P.MSG_PONG, "v": P.PROTOCOL_VERSION, "id": rid, "server_time": time.time()}
+                if mtype == P.MSG_RESET:
+                    return {"type": P.MSG_RESET, "v": P.PROTOCOL_VERSION, "id": rid, "ok": True}
+                if mtype != P.MSG_INFER:
+                    raise P.ProtocolError(P.ERR_BAD_REQUEST, f"unknown message type {mtype!r} (infer, ping, reset)")
+                instruction, history = self._check_text(msg, "instruction")
+                wire = P.check_observation(msg.get("observation"), self._spec)
             obs = P.wire_to_observation(wire)
         except P.ProtocolError as e:
-            self.stats["errors"] += 1
-            return P.make_error(e.code, e.message, rid)
+            return self._error(e.code, e.message, rid, openpi_mode)
+        except Exception as e:  # anything else a frame can provoke is still the frame's fault
+            log.debug("bad request on connection %d: %s: %s", conn_id, type(e).__name__, e)
+            return self._error(P.ERR_BAD_REQUEST, f"{type(e).__name__}: {e}", rid, openpi_mode)
         decode_ms = (time.perf_counter() - t0) * 1e3
         fut = asyncio.get_running_loop().create_future()
         assert self._queue is not None
         self._queue.put_nowait(_Pending(conn_id, rid, obs, instruction, history, time.perf_counter(), decode_ms, fut))
-        return await fut
+        reply = await fut
+        return openpi.openpi_reply(reply) if openpi_mode else reply
+
+    def _check_text(self, msg: dict[str, Any], instruction_key: str) -> tuple[str, list | None]:
+        c = self.config
+        return check_text_fields(msg, c.max_instruction_chars, c.max_history_entries, c.max_history_entry_bytes,
+                                 instruction_key)
 
     # ---------------------------------------------------------------- batching
     async def _batch_loop(self) -> None:

@@ -44,6 +44,11 @@ class Controller(abc.ABC):
     @abc.abstractmethod
     def disconnect(self) -> None: ...
 
+    def safety_stop(self) -> None:
+        """The safety filter replaced the policy's command by a stop: halt the robot. The
+        policy did not decide to stop, so an episode (the simulator's) does not end here."""
+        self.send_command(TaskAction.stop())
+
     @property
     def done(self) -> bool:
         """True when the episode is over (simulated success/timeout); real robots: never."""

@@ -10,8 +10,10 @@ from the rendered depth and the intrinsics with the camera mount the simulator r
 
 ``stop()`` (any thread, e.g. the watchdog) brings the simulated base to rest at once; the
 simulation itself advances only on commands. ``done`` is the episode's end: the step limit,
-or a ``stop`` command (``end_on_stop=False``: a stop only halts the robot, the episode goes
-on, e.g. when the safety filter turned a bad command into stop).
+or the policy's ``stop`` command (``end_on_stop=False``: a stop only halts the robot). When
+the safety filter turned a bad command into a stop, the runtime calls ``safety_stop``: the
+robot stands still for one period and the episode goes on, so it is never scored as the
+policy's stop.
 """
 
 from __future__ import annotations
@@ -99,6 +101,11 @@ class SimController(Controller):
             obs, _r, terminated, truncated, info = self.env.step(action)
             self._accept(obs, info)
             self._done = bool(truncated or (terminated and self.end_on_stop))
+
+    def safety_stop(self) -> None:
+        """Stand still for one control period (a zero locomotion command): the episode goes on,
+        because a stop made by the safety filter is no decision of the policy to end it."""
+        self.send_command(TaskAction(0.0, 0.0, 0.0, "locomotion"))
 
     def stop(self) -> None:
         """Bring the base to rest (zero velocity command and zero base velocity)."""

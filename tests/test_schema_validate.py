@@ -1,5 +1,7 @@
 """The authors' JSONL schema: their example records validate unchanged, and every malformation
-is reported at the right line and field while the valid lines around it are not."""
+is reported at the right line and field while the valid lines around it are not. What the
+authors' reader refuses is an error; our stricter checks are warnings unless ``strict``
+(the rule-by-rule comparison with their reader: test_schema_authors_parity.py)."""
 
 from __future__ import annotations
 
@@ -89,9 +91,6 @@ MALFORMED = [
     ("bad json", '{"id": "x", "split": ', "json", "invalid JSON"),
     ("not an object", "[1, 2, 3]", "record", "object"),
     ("NaN literal", json.dumps(STEP).replace("\"velocity\": [0.2,", "\"velocity\": [NaN,"), "json", "NaN"),
-    ("missing id", _mut(STEP, _del(["id"])), "id", "missing"),
-    ("id not string", _mut(STEP, _set(["id"], 7)), "id", "string"),
-    ("empty id", _mut(STEP, _set(["id"], "  ")), "id", "non-empty"),
     ("missing split", _mut(STEP, _del(["split"])), "split", "missing"),
     ("bad split", _mut(STEP, _set(["split"], "dev")), "split", "one of"),
     ("missing granularity", _mut(STEP, _del(["granularity"])), "granularity", "missing"),
@@ -107,7 +106,6 @@ MALFORMED = [
     ("features not string", _mut(STEP, _set(["observation", "rgb"], {"features": 3})), "observation.rgb.features", "path string"),
     ("paths empty", _mut(EPISODE, _set(["observation", "rgb"], {"paths": []})), "observation.rgb.paths", "non-empty list"),
     ("path item not string", _mut(EPISODE, _set(["observation", "rgb"], {"paths": ["a.png", None]})), "observation.rgb.paths[1]", "path string"),
-    ("missing output", _mut(STEP, _del(["output"])), "output", "missing"),
     ("output not string", _mut(STEP, _set(["output"], {"think": "x"})), "output", "string"),
     ("missing think tag", _mut(STEP, _set(["output"], "no tags<answer>a</answer>")), "output", "<think>"),
     ("duplicate answer tag", _mut(NAV, _set(["output"], "<think>a</think><answer>b</answer><answer>c</answer>")), "output", "exactly once"),
@@ -115,7 +113,6 @@ MALFORMED = [
     ("empty answer", _mut(NAV, _set(["output"], "<think>a</think><answer></answer>")), "output", "empty <answer>"),
     ("tags out of order", _mut(NAV, _set(["output"], "<answer>b</answer><think>a</think>")), "output", "order"),
     ("text outside tags", _mut(NAV, _set(["output"], "Sure! <think>a</think><answer>b</answer>")), "output", "outside"),
-    ("step without action", _mut(STEP, _del(["action"])), "action", "step records need"),
     ("step with null action", _mut(STEP, _set(["action"], None)), "action", "null"),
     ("action not object", _mut(STEP, _set(["action"], [0.2, 0, 0])), "action", "object"),
     ("velocity missing", _mut(STEP, _del(["action", "velocity"])), "action.velocity", "missing"),
@@ -127,15 +124,51 @@ MALFORMED = [
     ("behavior missing", _mut(STEP, _del(["action", "behavior"])), "action.behavior", "missing"),
     ("behavior unknown", _mut(STEP, _set(["action", "behavior"], "fly")), "action.behavior", "vocabulary"),
     ("behavior not string", _mut(STEP, _set(["action", "behavior"], 1)), "action.behavior", "string"),
+]
+
+
+# Our checks beyond the authors' reader: reported as warnings, errors only with strict.
+WARNED = [
+    ("missing id", _mut(STEP, _del(["id"])), "id", "missing"),
+    ("id not string", _mut(STEP, _set(["id"], 7)), "id", "string"),
+    ("empty id", _mut(STEP, _set(["id"], "  ")), "id", "non-empty"),
     ("embodiment unknown", _mut(STEP, _set(["embodiment"], "spot")), "embodiment", "one of"),
     ("nav_action bad grammar", _mut(NAV, _set(["nav_action"], "walk ahead a bit")), "nav_action", "not a navigation command"),
     ("step_index negative", _mut(STEP, _set(["step_index"], -1)), "step_index", "non-negative"),
     ("provenance not object", _mut(STEP, _set(["provenance"], "gemini")), "provenance", "object"),
+    ("NaN literal in history", json.dumps(EPISODE).replace('"step": 0', '"step": NaN'), "json", "NaN"),
+]
+# The authors' stage rules: fine without a stage, an error with it.
+STAGE_ONLY = [
+    ("missing output", _mut(STEP, _del(["output"])), "action_sft", "output", "missing"),
+    ("step without action", _mut(STEP, _del(["action"])), "action_sft", "action", "explicit action"),
+    ("grpo step without action", _mut(STEP, _del(["action"])), "grpo", "action", "explicit action"),
+    ("episode without output", _mut(EPISODE, _del(["output"])), "long_sft", "output", "missing"),
 ]
 
 
 def test_at_least_30_distinct_malformations():
     assert len({name for name, *_ in MALFORMED}) >= 30
+
+
+@pytest.mark.parametrize("name,line,field,word", WARNED, ids=[m[0] for m in WARNED])
+def test_stricter_checks_are_warnings_unless_strict(tmp_path, name, line, field, word):
+    p = _write(tmp_path, [json.dumps(EPISODE), line])
+    problems = list(validate_file(p))
+    assert problems and all(pr.warning and pr.line == 2 for pr in problems), [str(x) for x in problems]
+    assert any(pr.field == field and word.lower() in pr.message.lower() for pr in problems), [str(x) for x in problems]
+    assert all(f"{p}:2: {pr.field}: warning: " in str(pr) for pr in problems)
+    strict = list(validate_file(p, strict=True))
+    assert [(pr.field, pr.message) for pr in strict] == [(pr.field, pr.message) for pr in problems]
+    assert not any(pr.warning for pr in strict)
+
+
+@pytest.mark.parametrize("name,line,stage,field,word", STAGE_ONLY, ids=[m[0] for m in STAGE_ONLY])
+def test_stage_requirements(tmp_path, name, line, stage, field, word):
+    p = _write(tmp_path, [line])
+    assert [pr for pr in validate_file(p) if not pr.warning] == []
+    errors = [pr for pr in validate_file(p, stage=stage) if not pr.warning]
+    assert [(pr.line, pr.field) for pr in errors] == [(1, field)] and word in errors[0].message
 
 
 @pytest.mark.parametrize("name,line,field,word", MALFORMED, ids=[m[0] for m in MALFORMED])
@@ -173,7 +206,8 @@ def test_duplicate_ids_reported_on_second_occurrence(tmp_path):
     p = _write(tmp_path, [json.dumps(STEP), json.dumps(NAV), json.dumps(STEP)])
     problems = list(validate_file(p))
     assert [(pr.line, pr.field) for pr in problems] == [(3, "id")]
-    assert "first on line 1" in problems[0].message
+    assert "first on line 1" in problems[0].message and problems[0].warning  # the authors' reader never reads ids
+    assert not list(validate_file(p, strict=True))[0].warning
 
 
 def test_training_stages_take_train_split_and_their_granularities(tmp_path):
@@ -192,7 +226,7 @@ def test_grpo_stage_needs_parsable_step_answer(tmp_path):
     bad = _mut({**STEP, "id": "s2"}, _set(["output"], "<think>go</think><answer>forward please</answer>"))
     p = _write(tmp_path, [json.dumps(STEP), bad])
     problems = list(validate_file(p, stage="grpo"))
-    assert [(pr.line, pr.field) for pr in problems] == [(2, "output")]
+    assert [(pr.line, pr.field, pr.warning) for pr in problems] == [(2, "output", True)]
 
 
 def test_nav_answers_are_free_text_in_validation(tmp_path):
@@ -253,8 +287,13 @@ def test_cli_exit_codes_and_output(tmp_path):
     assert r.returncode == 1
     lines = r.stdout.strip().splitlines()
     assert lines[0].startswith(f"{bad}:2: action.behavior: ")
-    # id duplicated too (both lines use STEP's id)
-    assert any(l.startswith(f"{bad}:2: id: duplicate") for l in lines)
+    # id duplicated too (both lines use STEP's id): a warning
+    assert any(l.startswith(f"{bad}:2: id: warning: duplicate") for l in lines)
+    dup = _write(tmp_path, [json.dumps(STEP), json.dumps(STEP)], "dup.jsonl")
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", "validate", str(dup)], capture_output=True, text=True)
+    assert r.returncode == 0 and "warning: duplicate" in r.stdout and "1 warning" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", "validate", str(dup), "--strict"], capture_output=True, text=True)
+    assert r.returncode == 1 and r.stdout.startswith(f"{dup}:2: id: duplicate")
     r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", "validate", str(tmp_path / "nope.jsonl")], capture_output=True, text=True)
     assert r.returncode == 1 and "file not found" in r.stdout
 

@@ -16,6 +16,13 @@ and ``provenance`` (source split, teacher, prompt version, QC verdicts).
 
 This module holds the structured-output parser/formatter (``<think>``/``<answer>``), the
 record dataclass, and the streaming validator behind ``mobilevla data validate``.
+
+Validation follows the authors' reader (``mobilevla_r1/data.py``, ``validate_record``) rule by
+rule: what it accepts is valid here, and what it refuses is an error here. Stage-aware as
+theirs: ``output`` is required by ``long_sft`` and ``action_sft``, ``action`` by
+``action_sft`` and ``grpo``, and every stage takes ``split == "train"`` only. Our stricter
+checks (``id`` present, a string and unique; our optional fields well-typed; a parsable step
+answer for ``grpo``; no NaN/Infinity literals) are warnings, errors only with ``strict``.
 """
 
 from __future__ import annotations
@@ -24,7 +31,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -146,7 +152,7 @@ class CoTRecord:
     granularity: str
     instruction: str
     observation: dict[str, dict[str, Any]]
-    output: str
+    output: str | None = None  # optional, as in the authors' reader (inference records have none)
     action: TaskAction | None = None
     history: Any = None
     # Our optional fields.
@@ -167,7 +173,8 @@ class CoTRecord:
         if self.history is not None:
             d["history"] = self.history
         d["observation"] = self.observation
-        d["output"] = self.output
+        if self.output is not None:
+            d["output"] = self.output
         if self.action is not None:
             d["action"] = self.action.to_dict()
         for key in ("episode_id", "trajectory_id", "step_index", "embodiment", "nav_action"):
@@ -182,24 +189,29 @@ class CoTRecord:
         return json.dumps(self.to_dict(), ensure_ascii=False, allow_nan=False, separators=(",", ":"))
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "CoTRecord":
-        """Build from a dict that passed ``validate_record`` (no checks repeated here)."""
+    def from_dict(cls, d: dict[str, Any], default_id: str = "") -> "CoTRecord":
+        """Build from a dict that passed ``validate_record``. The authors' reader never reads
+        ``id`` or our optional fields, so an absent or integer id becomes a string
+        (``default_id`` when absent) and an ill-typed optional field (a warning) is dropped."""
         action = TaskAction.from_dict(d["action"]) if d.get("action") is not None else None
+        rid = d.get("id")
+        rid = rid if isinstance(rid, str) and rid.strip() else (str(rid) if _is_number(rid) else default_id)
+        step_index = d.get("step_index")
         return cls(
-            id=d["id"],
+            id=rid,
             split=d["split"],
             granularity=d["granularity"],
             instruction=d["instruction"],
             observation=d.get("observation", {}),
-            output=d["output"],
+            output=d.get("output"),
             action=action,
             history=d.get("history"),
-            episode_id=d.get("episode_id"),
-            trajectory_id=d.get("trajectory_id"),
-            step_index=d.get("step_index"),
-            embodiment=d.get("embodiment"),
-            nav_action=d.get("nav_action"),
-            provenance=d.get("provenance") or {},
+            episode_id=_opt_str(d.get("episode_id")),
+            trajectory_id=_opt_str(d.get("trajectory_id")),
+            step_index=step_index if isinstance(step_index, int) and not isinstance(step_index, bool) and step_index >= 0 else None,
+            embodiment=d.get("embodiment") if d.get("embodiment") in EMBODIMENTS else None,
+            nav_action=d.get("nav_action") if _is_nav_command(d.get("nav_action")) else None,
+            provenance=d.get("provenance") if isinstance(d.get("provenance"), dict) else {},
         )
 
     @property
@@ -218,19 +230,35 @@ class CoTRecord:
 
 @dataclass(frozen=True)
 class Problem:
-    """One validation problem, printed as ``FILE:LINE: field: message``."""
+    """One validation problem, printed as ``FILE:LINE: field: message`` (a warning as
+    ``FILE:LINE: field: warning: message``)."""
 
     file: str
     line: int
     field: str
     message: str
+    warning: bool = False
 
     def __str__(self) -> str:
-        return f"{self.file}:{self.line}: {self.field}: {self.message}"
+        return f"{self.file}:{self.line}: {self.field}: {'warning: ' if self.warning else ''}{self.message}"
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _opt_str(v: Any) -> str | None:
+    return v if isinstance(v, str) else None
+
+
+def _is_nav_command(v: Any) -> bool:
+    if not isinstance(v, str):
+        return False
+    try:
+        NavCommand.parse(v)
+        return True
+    except ValueError:
+        return False
 
 
 def _check_action(obj: Any, vocab: BehaviorVocab, prefix: str) -> Iterator[tuple[str, str]]:
@@ -269,8 +297,16 @@ def _type_name(v: Any) -> str:
     return {dict: "object", list: "list", str: "string", int: "integer", float: "number"}.get(type(v), type(v).__name__)
 
 
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"non-standard JSON number {name}")
+def _loads(raw: str) -> tuple[Any, list[str]]:
+    """``json.loads`` as the authors' reader does it (NaN / Infinity literals accepted), plus
+    the non-standard literals it saw."""
+    seen: list[str] = []
+
+    def constant(name: str) -> float:
+        seen.append(name)
+        return float(name)
+
+    return json.loads(raw, parse_constant=constant), seen
 
 
 def validate_record(
@@ -279,7 +315,10 @@ def validate_record(
     vocab: BehaviorVocab,
     stage: str | None = None,
 ) -> list[tuple[str, str]]:
-    """Check one parsed record. Returns ``(field, message)`` pairs; empty when valid."""
+    """The authors' ``validate_record`` rules for one parsed record: ``(field, message)``
+    errors, empty when their reader accepts it. Our stricter checks: ``record_warnings``."""
+    if stage is not None and stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
     out: list[tuple[str, str]] = []
     if not isinstance(obj, dict):
         return [("record", f"must be a JSON object, got {_type_name(obj)}")]
@@ -297,7 +336,6 @@ def validate_record(
             return None
         return v
 
-    req_str("id")
     split = req_str("split")
     if split is not None and split not in SPLITS:
         out.append(("split", f"must be one of {list(SPLITS)}, got {split!r}"))
@@ -307,98 +345,122 @@ def validate_record(
         out.append(("granularity", f"must be one of {list(GRANULARITIES)}, got {gran!r}"))
         gran = None
     req_str("instruction")
+    out.extend(_check_observation(obj))
 
-    # observation
-    if "observation" not in obj:
-        out.append(("observation", "missing"))
-    else:
-        ob = obj["observation"]
-        if not isinstance(ob, dict):
-            out.append(("observation", f"must be an object, got {_type_name(ob)}"))
-        elif not ob:
-            out.append(("observation", f"must hold at least one of {list(MODALITIES)}"))
-        else:
-            for mod, spec in ob.items():
-                f = f"observation.{mod}"
-                if mod not in MODALITIES:
-                    out.append((f, f"unknown modality (expected one of {list(MODALITIES)})"))
-                    continue
-                if not isinstance(spec, dict):
-                    out.append((f, f"must be an object, got {_type_name(spec)}"))
-                    continue
-                keys = [k for k in ("features", "paths") if k in spec]
-                extra = sorted(set(spec) - {"features", "paths"})
-                if extra:
-                    out.append((f, f"unknown keys {extra} (expected 'features' or 'paths')"))
-                if len(keys) != 1:
-                    out.append((f, "must have exactly one of 'features' or 'paths'" + (", found both" if len(keys) == 2 else "")))
-                    continue
-                if keys[0] == "features":
-                    v = spec["features"]
-                    if not isinstance(v, str) or not v.strip():
-                        out.append((f"{f}.features", f"must be a non-empty path string, got {_type_name(v)}"))
-                else:
-                    v = spec["paths"]
-                    if not isinstance(v, list) or not v:
-                        out.append((f"{f}.paths", "must be a non-empty list of path strings"))
-                    else:
-                        for i, p in enumerate(v):
-                            if not isinstance(p, str) or not p.strip():
-                                out.append((f"{f}.paths[{i}]", f"must be a non-empty path string, got {_type_name(p)}"))
-
-    # output
-    output = req_str("output", nonempty=False)
-    answer = None
-    if output is not None:
-        try:
-            _, answer = parse_output(output)
-        except FormatError as e:
-            out.append(("output", str(e)))
-
-    # action
-    has_action = obj.get("action") is not None
-    if "action" in obj and obj["action"] is None and gran == "step":
-        out.append(("action", "must be an object for step records, got null"))
-    elif has_action:
-        out.extend(_check_action(obj["action"], vocab, "action"))
-    elif gran == "step":
-        out.append(("action", "missing (step records need an action)"))
-
-    # optional fields of ours
-    for key in ("episode_id", "trajectory_id"):
-        if key in obj and obj[key] is not None and not isinstance(obj[key], str):
-            out.append((key, f"must be a string, got {_type_name(obj[key])}"))
-    if "step_index" in obj and obj["step_index"] is not None:
-        v = obj["step_index"]
-        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-            out.append(("step_index", f"must be a non-negative integer, got {v!r}"))
-    if "embodiment" in obj and obj["embodiment"] is not None and obj["embodiment"] not in EMBODIMENTS:
-        out.append(("embodiment", f"must be one of {list(EMBODIMENTS)}, got {obj['embodiment']!r}"))
-    if "nav_action" in obj and obj["nav_action"] is not None:
-        v = obj["nav_action"]
-        if not isinstance(v, str):
-            out.append(("nav_action", f"must be a string, got {_type_name(v)}"))
+    # output: optional, but well-formed when present
+    if "output" in obj:
+        output = obj["output"]
+        if not isinstance(output, str):
+            out.append(("output", f"must be a string, got {_type_name(output)}"))
         else:
             try:
-                NavCommand.parse(v)
-            except ValueError as e:
-                out.append(("nav_action", str(e)))
-    if "provenance" in obj and obj["provenance"] is not None and not isinstance(obj["provenance"], dict):
-        out.append(("provenance", f"must be an object, got {_type_name(obj['provenance'])}"))
+                parse_output(output)
+            except FormatError as e:
+                out.append(("output", str(e)))
+    # action: optional, but a valid command when present (null is not an action)
+    if "action" in obj:
+        if obj["action"] is None:
+            out.append(("action", "must be an object, got null"))
+        else:
+            out.extend(_check_action(obj["action"], vocab, "action"))
 
     # stage rules
     if stage is not None:
-        if stage not in STAGES:
-            raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
         if split is not None and split != "train":
             out.append(("split", f"stage {stage} accepts train records only, got {split!r}"))
         if gran is not None and gran not in STAGES[stage]:
             out.append(("granularity", f"stage {stage} takes {list(STAGES[stage])} records, got {gran!r}"))
-        if stage == "grpo" and gran == "step" and answer is not None and has_action:
+        # (a record of another granularity is already refused above; no second error for it)
+        takes = gran is None or gran in STAGES[stage]
+        if takes and stage in STAGE_NEEDS_OUTPUT and "output" not in obj:
+            out.append(("output", f"missing (stage {stage} trains on the output)"))
+        if takes and stage in STAGE_NEEDS_ACTION and "action" not in obj:
+            out.append(("action", f"missing (stage {stage} needs an explicit action target; text is not parsed into one)"))
+    return out
+
+
+# The stages that need a field, as in the authors' reader.
+STAGE_NEEDS_OUTPUT = ("long_sft", "action_sft")
+STAGE_NEEDS_ACTION = ("action_sft", "grpo")
+
+
+def _check_observation(obj: dict) -> list[tuple[str, str]]:
+    out: list[tuple[str, str]] = []
+    if "observation" not in obj:
+        return [("observation", "missing")]
+    ob = obj["observation"]
+    if not isinstance(ob, dict):
+        return [("observation", f"must be an object, got {_type_name(ob)}")]
+    if not ob:
+        return [("observation", f"must hold at least one of {list(MODALITIES)}")]
+    for mod, spec in ob.items():
+        f = f"observation.{mod}"
+        if mod not in MODALITIES:
+            out.append((f, f"unknown modality (expected one of {list(MODALITIES)})"))
+            continue
+        if not isinstance(spec, dict):
+            out.append((f, f"must be an object, got {_type_name(spec)}"))
+            continue
+        keys = [k for k in ("features", "paths") if k in spec]
+        extra = sorted(set(spec) - {"features", "paths"})
+        if extra:
+            out.append((f, f"unknown keys {extra} (expected 'features' or 'paths')"))
+        if len(keys) != 1:
+            out.append((f, "must have exactly one of 'features' or 'paths'" + (", found both" if len(keys) == 2 else "")))
+            continue
+        if keys[0] == "features":
+            v = spec["features"]
+            if not isinstance(v, str) or not v.strip():
+                out.append((f"{f}.features", f"must be a non-empty path string, got {_type_name(v)}"))
+        else:
+            v = spec["paths"]
+            if not isinstance(v, list) or not v:
+                out.append((f"{f}.paths", "must be a non-empty list of path strings"))
+            else:
+                for i, p in enumerate(v):
+                    if not isinstance(p, str) or not p.strip():
+                        out.append((f"{f}.paths[{i}]", f"must be a non-empty path string, got {_type_name(p)}"))
+    return out
+
+
+def record_warnings(obj: Any, *, vocab: BehaviorVocab, stage: str | None = None) -> list[tuple[str, str]]:
+    """Our checks beyond the authors' reader (which ignores ``id`` and our optional fields):
+    ``(field, message)`` warnings; errors only under ``--strict``."""
+    if not isinstance(obj, dict):
+        return []
+    out: list[tuple[str, str]] = []
+    if "id" not in obj:
+        out.append(("id", "missing (the authors' reader does not need it; ours names the record by its line)"))
+    elif not isinstance(obj["id"], str):
+        out.append(("id", f"should be a string, got {_type_name(obj['id'])}"))
+    elif not obj["id"].strip():
+        out.append(("id", "should be non-empty"))
+    for key in ("episode_id", "trajectory_id"):
+        if key in obj and obj[key] is not None and not isinstance(obj[key], str):
+            out.append((key, f"must be a string, got {_type_name(obj[key])} (ignored)"))
+    if "step_index" in obj and obj["step_index"] is not None:
+        v = obj["step_index"]
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            out.append(("step_index", f"must be a non-negative integer, got {v!r} (ignored)"))
+    if "embodiment" in obj and obj["embodiment"] is not None and obj["embodiment"] not in EMBODIMENTS:
+        out.append(("embodiment", f"must be one of {list(EMBODIMENTS)}, got {obj['embodiment']!r} (ignored)"))
+    if "nav_action" in obj and obj["nav_action"] is not None:
+        v = obj["nav_action"]
+        if not isinstance(v, str):
+            out.append(("nav_action", f"must be a string, got {_type_name(v)} (ignored)"))
+        else:
             try:
-                parse_step_answer(answer, vocab)
-            except FormatError as e:
-                out.append(("output", f"grpo needs a parsable step answer: {e}"))
+                NavCommand.parse(v)
+            except ValueError as e:
+                out.append(("nav_action", f"{e} (ignored)"))
+    if "provenance" in obj and obj["provenance"] is not None and not isinstance(obj["provenance"], dict):
+        out.append(("provenance", f"must be an object, got {_type_name(obj['provenance'])} (ignored)"))
+    output = obj.get("output")
+    if stage == "grpo" and obj.get("granularity") == "step" and isinstance(output, str) and isinstance(obj.get("action"), dict):
+        try:
+            parse_step_answer(parse_output(output)[1], vocab)
+        except FormatError as e:
+            out.append(("output", f"grpo trains best on a parsable step answer: {e}"))
     return out
 
 
@@ -489,6 +551,16 @@ def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[int, str]]:
                 yield n, line
 
 
+def _line_problems(obj: Any, literals: list[str], vocab: BehaviorVocab, stage: str | None) -> Iterator[tuple[str, str, bool]]:
+    """``(field, message, warning)`` for one parsed line."""
+    for name in dict.fromkeys(literals):
+        yield "json", f"non-standard JSON number {name} (the authors' reader accepts it; strict JSON does not)", True
+    for fld, msg in validate_record(obj, vocab=vocab, stage=stage):
+        yield fld, msg, False
+    for fld, msg in record_warnings(obj, vocab=vocab, stage=stage):
+        yield fld, msg, True
+
+
 def validate_file(
     path: str | os.PathLike,
     *,
@@ -496,9 +568,15 @@ def validate_file(
     root: str | os.PathLike | None = None,
     check_files: bool = False,
     vocab: BehaviorVocab | None = None,
+    strict: bool = False,
 ) -> Iterator[Problem]:
-    """Stream every problem in a JSONL file. Memory: one line plus 16 bytes per id seen."""
+    """Stream every problem in a JSONL file. Memory: one line plus 16 bytes per id seen.
+
+    Warnings (``Problem.warning``) are our checks beyond the authors' reader; ``strict``
+    reports them as errors."""
     vocab = vocab or BehaviorVocab(DEFAULT_BEHAVIORS)
+    if stage is not None and stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
     path = Path(path)
     jsonl_dir = path.parent
     root_p = Path(root) if root is not None else None
@@ -508,19 +586,19 @@ def validate_file(
         lines = iter_jsonl(path)
         for n, raw in lines:
             try:
-                obj = json.loads(raw, parse_constant=_reject_constant)
+                obj, literals = _loads(raw)
             except json.JSONDecodeError as e:
                 yield Problem(shown, n, "json", f"invalid JSON: {e.msg} at column {e.colno}")
                 continue
-            except ValueError as e:
+            except (ValueError, RecursionError) as e:
                 yield Problem(shown, n, "json", f"invalid JSON: {e}")
                 continue
-            for fld, msg in validate_record(obj, vocab=vocab, stage=stage):
-                yield Problem(shown, n, fld, msg)
+            for fld, msg, warning in _line_problems(obj, literals, vocab, stage):
+                yield Problem(shown, n, fld, msg, warning and not strict)
             if isinstance(obj, dict) and isinstance(obj.get("id"), str):
                 key = hashlib.blake2b(obj["id"].encode("utf-8"), digest_size=16).digest()
                 if key in seen:
-                    yield Problem(shown, n, "id", f"duplicate id {obj['id']!r} (first on line {seen[key]})")
+                    yield Problem(shown, n, "id", f"duplicate id {obj['id']!r} (first on line {seen[key]})", not strict)
                 else:
                     seen[key] = n
             if check_files and isinstance(obj, dict) and isinstance(obj.get("observation"), dict):
@@ -532,19 +610,28 @@ def validate_file(
         yield Problem(shown, 0, "file", "file not found")
 
 
-def read_records(path: str | os.PathLike, vocab: BehaviorVocab | None = None, stage: str | None = None) -> Iterator[CoTRecord]:
-    """Read valid records; raises ``ValueError`` at the first invalid line, naming file:line."""
+def iter_records(path: str | os.PathLike, vocab: BehaviorVocab | None = None, stage: str | None = None) -> Iterator[tuple[int, CoTRecord]]:
+    """``(line, record)`` for every line the authors' reader accepts; ``ValueError`` at the
+    first line it refuses, naming ``file:line: field``. Warnings do not stop it; a record
+    without an id is named ``FILE:LINE``."""
     vocab = vocab or BehaviorVocab()
+    name = Path(path).name
     for n, raw in iter_jsonl(path):
         try:
-            obj = json.loads(raw, parse_constant=_reject_constant)
-        except ValueError as e:
+            obj, _ = _loads(raw)
+        except (ValueError, RecursionError) as e:
             raise ValueError(f"{path}:{n}: json: invalid JSON: {e}") from None
         problems = validate_record(obj, vocab=vocab, stage=stage)
         if problems:
             fld, msg = problems[0]
             raise ValueError(f"{path}:{n}: {fld}: {msg}")
-        yield CoTRecord.from_dict(obj)
+        yield n, CoTRecord.from_dict(obj, default_id=f"{name}:{n}")
+
+
+def read_records(path: str | os.PathLike, vocab: BehaviorVocab | None = None, stage: str | None = None) -> Iterator[CoTRecord]:
+    """Read valid records; raises ``ValueError`` at the first invalid line, naming file:line."""
+    for _, rec in iter_records(path, vocab, stage):
+        yield rec
 
 
 def write_records(path: str | os.PathLike, records: Iterable[CoTRecord | dict]) -> int:
@@ -584,7 +671,11 @@ __all__ = [
     "CoTRecord",
     "Problem",
     "validate_record",
+    "record_warnings",
     "validate_file",
+    "iter_records",
+    "STAGE_NEEDS_OUTPUT",
+    "STAGE_NEEDS_ACTION",
     "check_observation_files",
     "read_records",
     "write_records",

@@ -16,7 +16,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     v = ds.add_parser(
         "validate",
         help="check a JSONL file against the MobileVLA-CoT schema",
-        description="Reports every problem as FILE:LINE: field: message; exit 0 only when the file is valid.",
+        description="Reports every problem as FILE:LINE: field: message. The authors' reader's rules are errors; "
+        "our stricter checks are warnings (FILE:LINE: field: warning: message) unless --strict. "
+        "Exit 0 when there is no error.",
     )
     v.add_argument("file", help="the JSONL file")
     v.add_argument("--stage", choices=["long_sft", "action_sft", "grpo"], default=None,
@@ -28,6 +30,9 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
     v.add_argument("--behaviors", default=None,
                    help="comma-separated behavior vocabulary (default: the authors' 11 behaviors)")
     v.add_argument("--max-problems", type=int, default=0, help="stop printing after N problems (0: all)")
+    v.add_argument("--strict", action="store_true",
+                   help="our checks beyond the authors' reader (id present and unique, our optional fields, a "
+                   "parsable grpo answer, NaN literals) are errors, not warnings")
     v.set_defaults(func=_validate)
 
     _add_engine_commands(ds)
@@ -44,15 +49,17 @@ def _validate(args: argparse.Namespace) -> int:
     from ..types import BehaviorVocab
 
     vocab = BehaviorVocab(args.behaviors.split(",")) if args.behaviors else BehaviorVocab()
-    count = 0
-    for problem in validate_file(args.file, stage=args.stage, root=args.root, check_files=args.check_files, vocab=vocab):
-        count += 1
-        if not args.max_problems or count <= args.max_problems:
+    errors = warnings = 0
+    for problem in validate_file(args.file, stage=args.stage, root=args.root, check_files=args.check_files, vocab=vocab,
+                                 strict=args.strict):
+        warnings += problem.warning
+        errors += not problem.warning
+        if not args.max_problems or errors + warnings <= args.max_problems:
             print(problem)
-    if count:
-        print(f"{args.file}: {count} problem(s)", file=sys.stderr)
+    if errors:
+        print(f"{args.file}: {errors} error(s), {warnings} warning(s)", file=sys.stderr)
         return 1
-    print(f"{args.file}: valid", file=sys.stderr)
+    print(f"{args.file}: valid" + (f" ({warnings} warning(s))" if warnings else ""), file=sys.stderr)
     return 0
 
 
@@ -151,7 +158,6 @@ def _generate(args: argparse.Namespace) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from .config import DataConfig
     from .engine import ResumeMismatch, generate, load_sources
     from .requests import SplitError
     from .teachers import TeacherError

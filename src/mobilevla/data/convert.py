@@ -12,6 +12,8 @@
   relative to the log's folder.
 
 Trajectory folders are then annotated with ``mobilevla data generate --trajectories``.
+Every output path is built from safe names (``data.safepath``: an episode id such as
+``/../../x`` becomes ``x-<hash>``) and checked to lie under ``--out`` before it is written.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from typing import Any
 from ..schema import MODALITIES, CoTRecord, resolve_path, validate_record, write_records
 from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
 from ..types import BehaviorVocab, Pose2D, TaskAction
+from .safepath import safe_name, safe_relpath, under
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -77,8 +80,9 @@ def import_authors_jsonl(path: str | os.PathLike, out_dir: str | os.PathLike, *,
                     if not src.exists():
                         missing = f"{path}:{n}: observation.{mod}: file not found: {src}"
                         break
-                    dst_rel = f"obs/authors/{Path(rel).as_posix().lstrip('/')}" if not Path(rel).is_absolute() else f"obs/authors/abs/{src.name}"
-                    _copy(src, out / dst_rel)
+                    dst_rel = (f"obs/authors/{safe_relpath(rel)}" if not Path(rel).is_absolute()
+                               else f"obs/authors/abs/{safe_name(src.name)}")
+                    _copy(src, under(out, out / dst_rel))
                     new.append(dst_rel)
                 if missing:
                     break
@@ -86,7 +90,7 @@ def import_authors_jsonl(path: str | os.PathLike, out_dir: str | os.PathLike, *,
             if missing:
                 problems.append(missing)
                 continue
-            rec = CoTRecord.from_dict(obj)
+            rec = CoTRecord.from_dict(obj, default_id=f"{path.name}:{n}")
             rec.observation = obs
             rec.provenance = dict(rec.provenance, source="authors-jsonl", imported_from=f"{path}:{n}")
             records.append(rec)
@@ -135,7 +139,7 @@ def import_r2r_ce(episodes_file: str | os.PathLike, gt_file: str | os.PathLike, 
         src = frames / eid
         if not (src / "rgb" / "0000.png").exists():
             continue  # no frames rendered for this episode
-        folder = out / f"{suite}-{eid}"
+        folder = under(out, out / safe_name(f"{suite}-{eid}"))
         steps, yaw = [], 0.0
         q = ep.get("start_rotation")
         if isinstance(q, list) and len(q) == 4:
@@ -196,7 +200,7 @@ def import_quard_log(path: str | os.PathLike, out_dir: str | os.PathLike, *, emb
     written = []
     for eid, rows in eps.items():
         rows.sort(key=lambda r: int(r[1]["step"]))
-        folder = out / f"quard-{eid}"
+        folder = under(out, out / safe_name(f"quard-{eid}"))
         steps = []
         for i, (n, d) in enumerate(rows):
             src = path.parent / d["rgb"]

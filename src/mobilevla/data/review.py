@@ -47,8 +47,11 @@ _CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1100px}.item{border
 .item.reject{background:#fff0f0}.item.accept{background:#f0fff0}img{height:96px;margin-right:4px;image-rendering:pixelated;border:1px solid #999}
 .meta{color:#555;font-size:.85em}pre{white-space:pre-wrap;background:#f6f6f6;padding:.4em}button{margin-right:.5em}"""
 
-_JS = """const V={};function mark(id,v){const r=v==='reject'?(prompt('reason','hallucination')||'rejected by reviewer'):'';
-V[id]={id:id,verdict:v,reason:r};const e=document.getElementById(id);e.className='item '+v;
+# Record ids live in data- attributes only (HTML-escaped, never inside JavaScript source), read
+# by this script from the clicked button's item.
+_JS = """const V={};function mark(b){const e=b.closest('.item'),id=e.dataset.id,v=b.dataset.verdict;
+const r=v==='reject'?(prompt('reason','hallucination')||'rejected by reviewer'):'';
+V[id]={id:id,verdict:v,reason:r};e.className='item '+v;
 document.getElementById('count').textContent=Object.keys(V).length}
 function save(){const t=Object.values(V).map(x=>JSON.stringify(x)).join('\\n')+'\\n';const a=document.createElement('a');
 a.href=URL.createObjectURL(new Blob([t],{type:'application/x-ndjson'}));a.download='verdicts.jsonl';a.click()}"""
@@ -69,10 +72,11 @@ def render_html(rows: list[dict[str, Any]]) -> str:
         auto = r["auto"]
         auto_txt = f"automatic verifier: {auto['verdict']}" + (f" ({html.escape(str(auto['reason']))}: {html.escape(auto['detail'])})" if auto["reason"] else "")
         parts.append(
-            f"<div class='item' id='{rid}'><div class='meta'>{rid} &middot; {html.escape(r['granularity'])} &middot; {auto_txt}</div>"
+            f"<div class='item' data-id='{rid}'><div class='meta'>{rid} &middot; {html.escape(r['granularity'])} &middot; {auto_txt}</div>"
             f"<div>{imgs}</div><p><b>Instruction:</b> {html.escape(r['instruction'])}</p>"
             f"<p><b>Reasoning:</b> {html.escape(r['reasoning'])}</p><pre>{html.escape(r['answer'])}</pre>"
-            f"<button onclick=\"mark('{rid}','accept')\">accept</button><button onclick=\"mark('{rid}','reject')\">reject</button></div>"
+            "<button data-verdict='accept' onclick='mark(this)'>accept</button>"
+            "<button data-verdict='reject' onclick='mark(this)'>reject</button></div>"
         )
     parts.append("</body></html>\n")
     return "\n".join(parts)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..schema import STAGES, CoTRecord, read_records
+from ..schema import STAGE_NEEDS_ACTION, STAGE_NEEDS_OUTPUT, STAGES, CoTRecord, iter_records
 from ..types import BehaviorVocab
 
 
@@ -28,8 +28,10 @@ def load_stage_records(
 ) -> list[StageRecord]:
     """Every train record of ``stage``'s granularities from the JSONL files, in file order.
 
-    Invalid lines raise ``ValueError`` naming ``file:line`` (``schema.read_records``); a stage
-    with no usable record is an error that says which granularities it needs.
+    Invalid lines raise ``ValueError`` naming ``file:line`` (``schema.iter_records``), and so
+    does a record the stage uses that lacks what the stage needs (``output`` for the SFT
+    stages, ``action`` for action_sft and grpo: the authors' stage rules); a stage with no
+    usable record is an error that says which granularities it needs.
     """
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
@@ -42,10 +44,12 @@ def load_stage_records(
         if not p.exists():
             raise FileNotFoundError(f"dataset not found: {p}")
         base = Path(root) if root is not None else p.parent
-        for rec in read_records(p, vocab=vocab):
+        for n, rec in iter_records(p, vocab=vocab):
             if rec.split == "train" and rec.granularity in grans:
-                if stage == "grpo" and rec.action is None:
-                    continue
+                if stage in STAGE_NEEDS_OUTPUT and rec.output is None:
+                    raise ValueError(f"{p}:{n}: output: missing (stage {stage} trains on the output)")
+                if stage in STAGE_NEEDS_ACTION and rec.action is None:
+                    raise ValueError(f"{p}:{n}: action: missing (stage {stage} needs an explicit action target)")
                 out.append(StageRecord(rec, base))
     if not out:
         raise ValueError(f"no train records for stage {stage} (needs granularity {list(grans)}) in {[str(p) for p in paths]}")

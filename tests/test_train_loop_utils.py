@@ -97,3 +97,20 @@ def test_run_logger_writes_jsonl_and_tensorboard(tmp_path):
     rows = read_log(tmp_path / "log.jsonl")
     assert [r["step"] for r in rows] == [1, 2] and rows[0]["loss"] == 2.5
     assert any((tmp_path / "tb").iterdir())
+
+
+def test_run_logger_from_a_resumed_step_drops_the_redone_rows(tmp_path):
+    log = RunLogger(tmp_path, tensorboard=False)
+    for step in range(1, 6):
+        log.log(step, {"loss": float(step)})
+    log.close()
+    with open(tmp_path / "log.jsonl", "a") as fh:
+        fh.write('{"step": 6, "lo')  # a torn last line
+    resumed = RunLogger(tmp_path, tensorboard=False, start_step=3)
+    for step in (4, 5, 6):
+        resumed.log(step, {"loss": step + 0.5})
+    resumed.close()
+    rows = read_log(tmp_path / "log.jsonl")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6] and [r["loss"] for r in rows[3:]] == [4.5, 5.5, 6.5]
+    RunLogger(tmp_path, tensorboard=False, start_step=0).close()  # a fresh run in the same folder starts over
+    assert read_log(tmp_path / "log.jsonl") == []

@@ -79,8 +79,15 @@ def test_sft_resume_continues_exactly(toy, init_ckpt, tmp_path):
     straight = train_sft(cfg, [toy["step"]], tmp_path / "a", stage="action", init=init_ckpt)
     first = train_sft(cfg, [toy["step"]], tmp_path / "b", stage="action", init=init_ckpt, stop_at_step=3)
     assert first.steps == 3 and first.final is None
+    # a crash after steps 4 and 5 were logged but before they were checkpointed
+    with open(tmp_path / "b" / "log.jsonl", "a") as fh:
+        fh.write('{"step": 4, "loss": 0.0}\n{"step": 5, "loss": 0.0}\n{"step": 6, "lo')
     resumed = train_sft(cfg, [toy["step"]], tmp_path / "b", stage="action", resume="auto")
     assert resumed.steps == 6
+    # the redone steps are logged once: the log reads like the uninterrupted run's
+    steps_a = [r["step"] for r in read_log(tmp_path / "a" / "log.jsonl")]
+    assert [r["step"] for r in read_log(tmp_path / "b" / "log.jsonl")] == steps_a == [1, 2, 3, 4, 5, 6]
+    assert 0.0 not in [r["loss"] for r in read_log(tmp_path / "b" / "log.jsonl")]
     pa, pb = _params(straight.policy), _params(resumed.policy)
     assert pa.keys() == pb.keys()
     for k in pa:

@@ -201,7 +201,7 @@ def train_grpo(
     N = 1 if g.objective == "reward_sft" else g.num_generations
     sample = g.objective != "reward_sft"
 
-    logger = RunLogger(out_dir, tensorboard=g.tensorboard, enabled=main)
+    logger = RunLogger(out_dir, tensorboard=g.tensorboard, enabled=main, start_step=step)
     if main:
         save_config(cfg, out_dir / f"config.{g.objective}.yaml")
     history: list[dict[str, Any]] = []

@@ -125,20 +125,25 @@ class EpochBatches:
 
 
 class RunLogger:
-    """One JSON object per logged step in ``log.jsonl`` (appended, so resumed runs continue it)
-    and the same scalars in TensorBoard under ``tb/``."""
+    """One JSON object per logged step in ``log.jsonl`` and the same scalars in TensorBoard
+    under ``tb/``. A run that starts at ``start_step`` (a resumed run: the checkpoint's step;
+    a fresh one: 0) first drops the rows after it, so the steps it redoes are not logged twice."""
 
-    def __init__(self, out_dir: str | os.PathLike, tensorboard: bool = True, enabled: bool = True):
+    def __init__(self, out_dir: str | os.PathLike, tensorboard: bool = True, enabled: bool = True,
+                 start_step: int | None = None):
         self.out_dir = Path(out_dir)
         self.enabled = enabled
         self.path = self.out_dir / "log.jsonl"
         self._tb = None
         if enabled:
             self.out_dir.mkdir(parents=True, exist_ok=True)
+            if start_step is not None:
+                truncate_log(self.path, start_step)
             if tensorboard:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self._tb = SummaryWriter(str(self.out_dir / "tb"))
+                purge = {"purge_step": start_step + 1} if start_step else {}
+                self._tb = SummaryWriter(str(self.out_dir / "tb"), **purge)
 
     def log(self, step: int, values: dict[str, Any], prefix: str = "train") -> None:
         if not self.enabled:
@@ -156,6 +161,32 @@ class RunLogger:
             self._tb.flush()
             self._tb.close()
             self._tb = None
+
+
+def truncate_log(path: str | os.PathLike, last_step: int) -> int:
+    """Keep the rows of ``log.jsonl`` up to ``last_step`` (atomically); returns how many were dropped."""
+    path = Path(path)
+    if not path.exists():
+        return 0
+    kept, dropped = [], 0
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            if not line.strip():
+                continue
+            try:
+                step = int(json.loads(line).get("step", 0))
+            except (ValueError, TypeError, AttributeError):
+                dropped += 1  # a torn last line of a crashed run
+                continue
+            if step <= last_step:
+                kept.append(line if line.endswith("\n") else line + "\n")
+            else:
+                dropped += 1
+    if dropped:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("".join(kept), encoding="utf-8")
+        os.replace(tmp, path)
+    return dropped
 
 
 def read_log(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -370,6 +401,7 @@ __all__ = [
     "lr_lambda",
     "EpochBatches",
     "RunLogger",
+    "truncate_log",
     "read_log",
     "flatten_optimizer_state",
     "unflatten_optimizer_state",

@@ -158,7 +158,7 @@ def train_sft(
         raise ValueError(f"sft.behavior_weighting must be none or balanced, got {sc.behavior_weighting!r}")
     with_actions = pstage == "action_sft"
 
-    logger = RunLogger(out_dir, tensorboard=sc.tensorboard, enabled=main)
+    logger = RunLogger(out_dir, tensorboard=sc.tensorboard, enabled=main, start_step=step)
     if main:
         out_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, out_dir / f"config.sft-{stage}.yaml")

@@ -92,6 +92,10 @@ def test_frames_that_closed_the_connection_now_get_error_replies(server):
         frame = msgpack.packb({**_infer(good), "episode_id": ext}, default=P._encode_default, use_bin_type=True)
         kind, reply = c.send(frame)
         assert kind == "map" and reply["code"] == P.ERR_BAD_FRAME and "extension" in reply["message"], (name, reply)
+    # long lists and maps are refused while decoding (they would be slow to walk on the event loop)
+    for big in ({**_infer(good), "history": list(range(100_000))}, {**_infer(good), "x": {str(i): i for i in range(5000)}}):
+        kind, reply = c.send(P.packb(big))
+        assert kind == "map" and reply["code"] == P.ERR_BAD_FRAME, reply
     # the connection was kept through all of them
     kind, reply = c.send(P.packb(_infer(good)))
     assert kind == "map" and reply["type"] == "action"

@@ -46,6 +46,8 @@ CLOSE_VERSION = 4426
 
 _ALLOWED_KINDS = frozenset("biuf")  # bool, signed int, unsigned int, float
 MAX_NDIM = 8
+MAX_LIST_LEN = 1 << 16  # elements of one msgpack array (lists in a frame are short: pose, history)
+MAX_MAP_LEN = 1 << 12  # entries of one msgpack map
 
 
 class ProtocolError(ValueError):
@@ -184,6 +186,8 @@ def unpackb(data: bytes | bytearray | memoryview, max_bytes: int | None = None) 
             raw=False,
             strict_map_key=True,
             use_list=True,
+            max_array_len=MAX_LIST_LEN,  # bounds the decode (and the walk below) of a hostile frame;
+            max_map_len=MAX_MAP_LEN,  # array payloads are bin, not lists
         )
     except ProtocolError:
         raise

@@ -100,16 +100,38 @@ def test_ablation_table_paper_beside_ours():
     assert "| Gemini | 68.3 | 65.2 | n/r | n/r |" in t
 
 
-def test_claim_margin_vs_spread():
-    c = R.claim(RUNS)
-    assert c["measured"] and c["folds"] == 2
-    assert c["random"]["margin"] == pytest.approx(0.375 - 0.0625)
-    assert c["random"]["spread"] == pytest.approx(R.mean_std([0.5, 0.25])[1])
-    assert c["random"]["beats"] is True  # 0.3125 > 0.177
-    assert c["forward"]["beats"] is True
-    tight = dict(RUNS, **{"model-decoder-r2r-f0": _vln(0.5), "model-decoder-r2r-f1": _vln(0.0)})
-    assert R.claim(tight)["forward"]["beats"] is False
-    assert R.claim({"random-r2r-f0": _vln(0.0)})["measured"] is False
+def _log(run_dir, successes, far=6.0):
+    """A per-episode log whose episode k succeeds (stop at 1 m) or not (stop ``far`` m away)."""
+    run_dir.mkdir(parents=True)
+    with open(run_dir / "episodes.jsonl", "w") as f:
+        for k, ok in enumerate(successes):
+            d = 1.0 if ok else far
+            f.write(json.dumps({"episode_id": f"r2r-{k + 1}", "positions": [[0, 0, 0], [1, 0, 0]], "geodesic_distances": [7.0, d],
+                                "stopped": True, "success": bool(ok)}) + "\n")
+
+
+def test_claim_is_the_paired_test_on_the_same_episodes(tmp_path):
+    n = 200
+    model = [k % 3 == 0 for k in range(n)]  # 67 successes
+    forward = [k % 10 == 0 for k in range(n)]  # 20, 14 of them shared with the model
+    close = [k % 3 == 0 or k % 7 == 1 for k in range(n)]  # only a few more than the model
+    ev = tmp_path / "eval"
+    for name, s in (("model-decoder-r2r-f0", model), ("forward-r2r-f0", forward), ("random-r2r-f0", close)):
+        _log(ev / name, s)
+    runs = {name: {"SR": sum(s) / n} for name, s in (("model-decoder-r2r-f0", model), ("forward-r2r-f0", forward), ("random-r2r-f0", close))}
+    c = R.claim(ev, runs)
+    assert c["measured"] and c["episodes"] == n
+    f = c["forward"]
+    assert (f["only_a"], f["only_b"]) == (67 - 7, 20 - 7)
+    assert f["p_mcnemar"] < 1e-6 and f["verdict"] == "beats"
+    r = c["random"]
+    assert r["only_a"] == 0 and r["only_b"] > 0 and r["verdict"] in ("worse than", "no difference detected")
+    assert "exact McNemar" in R._claim_text(c)
+    assert R.claim(ev, {"random-r2r-f0": {"SR": 0.0}})["measured"] is False
+
+
+def test_ci_cell():
+    assert R.ci_cell(0.25, [0.2, 0.31], 100.0) == "25.0 [20.0, 31.0]"
 
 
 def test_bev_figure_and_episode_page(tmp_path):

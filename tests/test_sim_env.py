@@ -264,3 +264,39 @@ def test_envs_in_several_processes():
     with mp.get_context("spawn").Pool(2) as pool:
         a, b = pool.map(_worker, [ep, ep])
     assert a == b and a > 0
+
+
+def test_several_envs_in_one_process_render_their_own_scene_after_a_reset():
+    """Closing one env's camera (a reset into a new scene) must not free another env's
+    framebuffer: lockstep evaluation keeps many envs in one process and reuses them."""
+    eps = sample_episodes("train", 4, "go2", n_scenes=4, scene_options={"max_rooms": 2})
+    turn = TaskAction(0.3, 0.0, 0.3)
+
+    def play(env, ep, n=2):
+        obs, _ = env.reset(options={"episode": ep})
+        frames = [obs.rgb.copy()]
+        for _ in range(n):
+            obs, *_ = env.step(turn)
+            frames.append(obs.rgb.copy())
+        return frames
+
+    envs = [_env(image_size=32, render=True) for _ in range(2)]
+    fresh_env = _env(image_size=32, render=True)
+    try:
+        for env, ep in zip(envs, eps[:2]):  # first episodes, then a reset into other scenes
+            play(env, ep)
+        reused = [[], []]
+        for k, (env, ep) in enumerate(zip(envs, eps[2:])):
+            obs, _ = env.reset(options={"episode": ep})
+            reused[k].append(obs.rgb.copy())
+        for _ in range(2):  # lockstep: the envs take turns
+            for k, env in enumerate(envs):
+                obs, *_ = env.step(turn)
+                reused[k].append(obs.rgb.copy())
+        for k, ep in enumerate(eps[2:]):
+            fresh = play(fresh_env, ep)
+            for a, b in zip(fresh, reused[k]):
+                np.testing.assert_array_equal(a, b)
+    finally:
+        for env in [*envs, fresh_env]:
+            env.close()

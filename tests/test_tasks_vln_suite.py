@@ -64,3 +64,13 @@ def test_generate_cli_writes_loadable_files(tmp_path, capsys):
     assert ep_file.name == "val_unseen_guide.json.gz" and gt_file.name == "val_unseen_guide_gt.json.gz"
     eps = load_vlnce_episodes(ep_file, language="en")
     assert len(eps) == 2 and set(load_vlnce_gt(gt_file)) == {"1", "2"}
+
+
+def test_episode_identity_does_not_depend_on_count_or_offset():
+    few, _ = generate_vln_suite("r2r", "test", 3)
+    many, _ = generate_vln_suite("r2r", "test", 9)
+    later, _ = generate_vln_suite("r2r", "test", 4, offset=5)
+    assert few == many[:3]
+    assert later == many[5:9]
+    assert [e.episode_id for e in later] == ["6", "7", "8", "9"]
+    assert many[0].scene_id == many[1].scene_id != many[2].scene_id  # two consecutive episodes per scene

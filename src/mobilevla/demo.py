@@ -82,6 +82,14 @@ class DemoPreset:
     # learns far faster at 1e-3 (measured: L_CoT 1.65 -> 0.56 after 400 SFT-2 steps, and only
     # then does greedy reasoning stop looping)
     sft_lr: float = 1e-3
+    # DAgger (eval.rollouts): after SFT stage 2, ``dagger_rounds`` rounds of rolling the current
+    # policy out on the first ``dagger_episodes`` training episodes, labelling every visited state
+    # with the expert (round r executes the expert's command with probability dagger_beta ** r,
+    # VLN-CE's schedule), and ``dagger_steps`` more SFT stage 2 steps on the aggregated data
+    dagger_rounds: int = 0
+    dagger_episodes: int = 200
+    dagger_beta: float = 0.5
+    dagger_steps: int = 1000
     grpo_steps: int = 2
     grpo_generations: int = 4
     grpo_inputs: int = 2
@@ -89,8 +97,10 @@ class DemoPreset:
     max_new_tokens: int = 160
     bf16: bool = False  # bf16 autocast measured 3-4x slower than fp32 on the shared 2-core CPU
     model_overrides: list[str] = field(default_factory=list)
-    # evaluation
-    folds: int = 1  # disjoint val_unseen episode sets, seeds 0..folds-1
+    # evaluation: headline numbers come from the test split (its scenes are disjoint from train
+    # and from val_unseen, on which choices are made); ``folds`` disjoint episode sets
+    eval_split: str = "test"
+    folds: int = 1  # disjoint episode sets, policy seeds 0..folds-1
     eval_episodes: int = 2  # per fold, R2R-style
     rxr_episodes: int = 0
     quard_per_task: int = 0  # QUARD episodes per task (baselines; the model too with quard_model)
@@ -118,6 +128,7 @@ PRESETS: dict[str, DemoPreset] = {
         name="smoke", vln_train={"r2r": 3}, sft_long_steps=2, sft_action_steps=4, batch_size=4, grpo_steps=1,
         grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(DEMO_MODEL), folds=1, eval_episodes=2,
         model_max_steps=4, html_pages=2, vision_pretrain_steps=4, vision_pretrain_batch=8,
+        dagger_rounds=1, dagger_episodes=2, dagger_steps=2,
     ),
     "quick": DemoPreset(
         name="quick",
@@ -139,8 +150,11 @@ PRESETS: dict[str, DemoPreset] = {
         grpo_inputs=2,
         max_new_tokens=160,
         model_overrides=list(DEMO_MODEL),
-        folds=3,
-        eval_episodes=16,
+        # one set of 200 test episodes: enough to see about 10 SR points with a paired test
+        # (the parsing interface is an ablation row, `mobilevla eval ablation action_interface`)
+        folds=1,
+        eval_episodes=200,
+        interfaces=("decoder",),
         rxr_episodes=0,
         quard_per_task=2,
         g1_per_task=1,
@@ -242,22 +256,13 @@ def vln_options(p: DemoPreset):
 
 
 def tiny_vln_episodes(suite: str, split: str, n: int, p: DemoPreset, offset: int = 0) -> list:
-    """The tiny VLN suite: ``EvalEpisode`` objects like ``tasks.suites`` builds them, on small
-    scenes with short goals. Episodes ``offset .. offset+n-1`` of the split (disjoint folds)."""
-    from .tasks.suites import EvalEpisode, _skills, vln_to_spec
-    from .tasks.vln import sim_to_r2r
-    from .tasks.vln_suite import generate_vln_suite
+    """The preset's VLN suite (``tasks.vln_suite.TINY`` for every preset here): ``EvalEpisode``
+    objects with ids ``<suite>-<k+1>``, episodes ``offset .. offset+n-1`` of the split; episode
+    ``k`` is the same whatever ``n`` and ``offset`` are."""
+    from .tasks.suites import generated_vln_episodes
 
-    eps, gt = generate_vln_suite(suite, split, offset + n, vln_options(p))
-    out = []
-    for e in eps[offset:]:
-        spec = vln_to_spec(e, split, max_steps=p.vln_max_steps)
-        ref = gt.get(e.episode_id, {}).get("locations") or [sim_to_r2r(q) for q in e.reference_path]
-        plan = [{"kind": "goto", "xy": spec.goal_xy, "tol": 0.4}, {"kind": "stop"}]
-        out.append(EvalEpisode(f"{suite}-{e.episode_id}", suite, split, replace(spec, episode_id=f"{suite}-{e.episode_id}"),
-                               p.vln_max_steps, spec.robot, _skills(spec.robot), reference=ref,
-                               meta={"geodesic_distance": e.geodesic_distance, "tiny": True}, plan=plan))
-    return out
+    return generated_vln_episodes(suite, split, n, vln_options(p), max_steps=p.vln_max_steps, offset=offset,
+                                  id_prefix=f"{suite}-")
 
 
 def record_trajectories(p: DemoPreset, folder: Path, progress: bool) -> dict[str, Any]:
@@ -491,6 +496,53 @@ class Pipeline:
         self._sft_key = k2
         return d2 / "final"
 
+    def dagger(self, dataset: Path, init: Path) -> Path:
+        """``dagger_rounds`` rounds of policy rollouts + expert labels + SFT stage 2 on the
+        aggregated data (the stage-2 data and every round's rollouts); returns the checkpoint."""
+        p = self.p
+        if p.dagger_rounds <= 0:
+            return init
+        from .data.config import DataConfig
+        from .train.sft import train_sft
+
+        ckpt, extra = init, []
+        for r in range(1, p.dagger_rounds + 1):
+            beta = p.dagger_beta ** r
+            key = key_of([self._sft_key, r, p.dagger_episodes, p.dagger_beta, p.dagger_steps])
+            rdir = self.shared / f"dagger-{key}"
+
+            def roll(d: Path, ckpt=ckpt, beta=beta) -> dict[str, Any]:
+                from .data.engine import generate, load_sources
+                from .eval.rollouts import record_policy_rollouts
+
+                eps = tiny_vln_episodes("r2r", "train", p.dagger_episodes, p)
+                folders = record_policy_rollouts(ckpt, eps, d / "trajectories", beta=beta, seed=p.seed, batch=p.eval_batch,
+                                                 image_size=p.image_size, visible_stop_m=p.expert_visible_stop_m,
+                                                 face_turn_frac=p.expert_face_turn_frac, max_steps=p.model_max_steps,
+                                                 progress=self.progress)
+                res = generate(load_sources(folders), d / "data", DataConfig(mix={"step": 1.0}, seed=p.seed + r, step_facts=p.step_facts),
+                               progress=self.progress)
+                from .trajectory import Trajectory
+
+                ok = sum(bool(Trajectory.load(f).success) for f in folders)
+                return {"dataset": str(res.dataset), "rollouts": len(folders), "rollout_success": ok, "stats": res.stats.get("final", {})}
+
+            self.stages.total += 2
+            info = self.stages.run(f"DAgger round {r}: policy rollouts (beta {beta:g}) + expert labels", rdir / "rollouts", roll,
+                                   {"checkpoint": str(ckpt), "beta": beta, "episodes": p.dagger_episodes})
+            extra.append(Path(info["dataset"]))
+            cfg, ov = build_config(p, self.v, [f"sft.max_steps={p.dagger_steps}", f"sft.progress={str(self.progress).lower()}"])
+
+            def retrain(d: Path, cfg=cfg, ckpt=ckpt, data=[dataset, *extra]) -> dict[str, Any]:
+                res = train_sft(cfg, data, d, stage="action", init=ckpt, resume="auto")
+                return {"final": str(res.final), "steps": res.steps, "last": res.history[-1] if res.history else {}}
+
+            self.stages.run(f"DAgger round {r}: SFT stage 2 on the aggregated data", rdir / "sft-action", retrain,
+                            [str(ckpt), _sft_only(ov), [str(x) for x in extra]], relevant=lambda x: [x[0], x[2]])
+            ckpt = rdir / "sft-action" / "final"
+            self._sft_key = key_of([self._sft_key, "dagger", r])
+        return ckpt
+
     def rl(self, dataset: Path, init: Path) -> Path:
         if self.v.objective is None:
             self.stages.k += 1
@@ -524,7 +576,7 @@ class Pipeline:
             def fn(d: Path, eps=eps, iface=iface, fold=fold) -> dict[str, Any]:
                 from .eval.model_policy import run_checkpoint
 
-                m = run_checkpoint(ckpt, suite=suite, split="val_unseen", out=d, episodes=eps, action_interface=iface,
+                m = run_checkpoint(ckpt, suite=suite, split=p.eval_split, out=d, episodes=eps, action_interface=iface,
                                    workers=p.workers, seed=fold, max_steps=max_steps, image_size=p.image_size,
                                    save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities,
                                    batch=p.eval_batch)
@@ -535,13 +587,13 @@ class Pipeline:
             def fn(d: Path, eps=eps, policy=policy, fold=fold) -> dict[str, Any]:
                 from .eval.runner import RunConfig, run_suite
 
-                cfg = RunConfig(policy=policy, suite=eps[0].suite, split="val_unseen", out=str(d), workers=1, seed=fold,
+                cfg = RunConfig(policy=policy, suite=eps[0].suite, split=p.eval_split, out=str(d), workers=1, seed=fold,
                                 image_size=p.image_size)
                 return {"metrics": run_suite(cfg, episodes=eps)}
             plan.append((policy, tag, fold, fn))
 
         for fold in range(p.folds):
-            eps = tiny_vln_episodes("r2r", "val_unseen", p.eval_episodes, p, offset=fold * p.eval_episodes)
+            eps = tiny_vln_episodes("r2r", p.eval_split, p.eval_episodes, p, offset=fold * p.eval_episodes)
             for iface in interfaces:
                 if iface == "decoder" or fold < p.parsing_folds:
                     add_model(iface, "r2r", eps, fold, iface, p.model_max_steps)
@@ -549,7 +601,7 @@ class Pipeline:
                 for b in ("random", "forward", "oracle"):
                     add_base(b, "r2r", eps, fold)
         if p.rxr_episodes:
-            eps = tiny_vln_episodes("rxr", "val_unseen", p.rxr_episodes, p)
+            eps = tiny_vln_episodes("rxr", p.eval_split, p.rxr_episodes, p)
             for iface in interfaces:
                 add_model(iface, "rxr", eps, 0, iface, p.model_max_steps)
             if baselines:
@@ -558,7 +610,7 @@ class Pipeline:
         if p.quard_per_task:
             from .tasks.suites import build_episodes
 
-            eps = build_episodes("quard", "val_unseen", p.quard_per_task)
+            eps = build_episodes("quard", p.eval_split, p.quard_per_task)
             if p.quard_model:
                 add_model("decoder", "quard", eps, 0, "decoder", p.model_max_steps)
             if baselines:
@@ -567,7 +619,7 @@ class Pipeline:
         if p.g1_per_task:
             from .tasks.suites import build_episodes
 
-            eps = build_episodes("g1", "val_unseen", p.g1_per_task)
+            eps = build_episodes("g1", p.eval_split, p.g1_per_task)
             if p.g1_model:
                 add_model("decoder", "g1", eps, 0, "decoder", p.model_max_steps)
             if baselines:
@@ -601,6 +653,7 @@ class Pipeline:
         ds = self.data(traj)
         enc = self.vision(traj)
         ck = self.sft(ds, enc)
+        ck = self.dagger(ds, ck)
         ck = self.rl(ds, ck)
         return ds, ck
 

@@ -21,6 +21,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
+from ..history import trajectory_history
 from ..trajectory import Trajectory, frame_paths
 from ..types import NavCommand
 from .config import GRANULARITY_ORDER, DataConfig
@@ -242,14 +243,7 @@ def _label_facts(t: Trajectory, s, mode: str = "observable") -> dict[str, Any]:
 
 
 def _history(t: Trajectory, i: int, n: int) -> list[dict[str, Any]]:
-    out = []
-    for s in t.steps[max(0, i - n) : i]:
-        h: dict[str, Any] = {"step": s.step_index, "pose": [_r(v) for v in s.pose.to_list()], "action": s.action.to_dict()}
-        h["action"]["velocity"] = [_r(v) for v in h["action"]["velocity"]]
-        if s.nav_action:
-            h["nav_action"] = s.nav_action
-        out.append(h)
-    return out
+    return trajectory_history(t.steps, i, n)
 
 
 def _existing(folder: Path, paths: list[str]) -> list[str]:

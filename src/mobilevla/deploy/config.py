@@ -49,7 +49,7 @@ class RuntimeConfig:
     stop_on_stop_behavior: bool = False  # end the episode when the policy says "stop"
     num_points: int = 0  # 0: what the server's metadata asks for
     # state-action pairs sent with each request, written like the training data's histories
-    # (eval.model_policy.history_entry; the data engine's default data.history_steps is 4)
+    # (mobilevla.history.history_entry; the data engine's default data.history_steps is 4)
     history_steps: int = 4
     seed: int = 0
 

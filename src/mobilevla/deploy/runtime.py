@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..eval.model_policy import history_entry, known_pose, nav_text, pose_list
+from ..history import history_entry, known_pose, nav_text, pose_list
 from ..types import TaskAction, executed_nav_command
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
@@ -141,7 +141,7 @@ class RobotRuntime:
         t_start = time.monotonic()
         deadline = t_start + cfg.max_duration_s if cfg.max_duration_s > 0 else float("inf")
         period = 1.0 / cfg.control_rate_hz if cfg.control_rate_hz > 0 else 0.0
-        history: list[dict] = []  # eval.model_policy.history_entry dicts, as in the training data
+        history: list[dict] = []  # mobilevla.history.history_entry dicts, as in the training data
         last_pose = None
         self.controller.connect()
         self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()

@@ -7,6 +7,8 @@ Subcommands:
 * ``mobilevla eval run --policy oracle|random|forward --suite r2r|rxr|quard|g1 --split S
   --episodes N --out DIR``: plays a baseline on a suite, writes ``DIR/episodes.jsonl`` and
   ``DIR/metrics.json``.
+* ``mobilevla eval compare RUN_A RUN_B``: exact McNemar on success and paired bootstrap on
+  SPL / NE of two runs on the same episodes; prints JSON, and the verdict on stderr.
 * ``mobilevla eval generate --suite r2r|rxr --split S --episodes N --out DIR``: writes the
   R2R-CE-format episode files of a generated suite.
 
@@ -20,7 +22,7 @@ import json
 import sys
 
 SUITES = ("r2r", "rxr", "quard", "g1")
-SPLITS = ("train", "val_seen", "val_unseen")
+SPLITS = ("train", "val_seen", "val_unseen", "test")
 POLICIES = ("oracle", "random", "forward")
 
 
@@ -43,8 +45,13 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
                    help="with --checkpoint: the learned action decoder or deterministic parsing of the answer")
     r.add_argument("--batch", type=int, default=16, help="with --checkpoint: episodes played in lockstep per batched model call")
     r.add_argument("--suite", choices=SUITES, required=True)
-    r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen (QUARD/G1: any)")
+    r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen | test (choose on val_unseen, "
+                   "report test)")
     r.add_argument("--episodes", type=int, default=None, help="episodes (QUARD: per task; G1: trials per task)")
+    r.add_argument("--shape", choices=("standard", "tiny"), default=None,
+                   help="r2r/rxr: the generated suite's shape (tiny: the demo's 2-3 rooms, goals 5-9 m, 100 steps; "
+                   "episode ids <suite>-<k>)")
+    r.add_argument("--offset", type=int, default=0, help="with --shape: start at episode offset+1 of the split")
     r.add_argument("--out", required=True, help="output folder (resumable: logged episodes are skipped)")
     r.add_argument("--workers", type=int, default=1, help="worker processes (spawn)")
     r.add_argument("--seed", type=int, default=0, help="policy seed")
@@ -61,6 +68,12 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     a.add_argument("--out", default="runs/ablations")
     a.add_argument("--list", action="store_true", help="list the ablations and their rows")
     a.set_defaults(func=_cmd_ablation)
+
+    c = sub.add_parser("compare", help="paired comparison of two runs on the same episodes (exact McNemar, paired bootstrap)")
+    c.add_argument("a", help="run folder (or its episodes.jsonl) of row A")
+    c.add_argument("b", help="run folder (or its episodes.jsonl) of row B")
+    c.add_argument("--alpha", type=float, default=0.01, help="significance level of the verdict (default 0.01)")
+    c.set_defaults(func=_cmd_compare)
 
     g = sub.add_parser("generate", help="write generated R2R-CE/RxR-CE-format episode files")
     g.add_argument("--suite", choices=("r2r", "rxr"), required=True)
@@ -103,7 +116,29 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shaped_episodes(args: argparse.Namespace):
+    """The episodes of ``--shape`` (None without it)."""
+    if args.shape is None:
+        if args.offset:
+            raise ValueError("--offset needs --shape")
+        return None
+    if args.suite not in ("r2r", "rxr"):
+        raise ValueError("--shape applies to the r2r and rxr suites")
+    from ..tasks.suites import VLN_MAX_STEPS, generated_vln_episodes
+    from ..tasks.vln_suite import SHAPES, TINY_MAX_STEPS
+
+    steps = TINY_MAX_STEPS if args.shape == "tiny" else VLN_MAX_STEPS
+    n = args.episodes or 20
+    return generated_vln_episodes(args.suite, args.split, n, SHAPES[args.shape], max_steps=steps, offset=args.offset,
+                                  id_prefix=f"{args.suite}-" if args.shape == "tiny" else "")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
+    try:
+        args.episode_list = _shaped_episodes(args)
+    except ValueError as e:
+        print(f"mobilevla eval run: error: {e}", file=sys.stderr)
+        return 2
     if args.checkpoint:
         return _cmd_run_checkpoint(args)
     from .runner import RunConfig, run_suite
@@ -123,7 +158,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         image_size=args.image_size,
     )
     try:
-        metrics = run_suite(cfg, progress=True)
+        metrics = run_suite(cfg, progress=True, episodes=args.episode_list)
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)
         return 2
@@ -145,7 +180,7 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             suite=args.suite,
             split=args.split,
             out=args.out,
-            episodes=args.episodes,
+            episodes=args.episode_list if args.episode_list is not None else args.episodes,
             action_interface=args.action_interface,
             workers=args.workers,
             seed=args.seed,
@@ -160,6 +195,34 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(metrics))
+    return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .episode_log import read_jsonl
+    from .metrics import vln_per_episode
+    from .stats import compare_rows, metric_intervals
+
+    try:
+        rows = []
+        for arg in (args.a, args.b):
+            p = Path(arg)
+            log = p / "episodes.jsonl" if p.is_dir() else p
+            if not log.exists():
+                raise ValueError(f"{log}: no such log")
+            recs = read_jsonl(log)
+            rows.append(vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]))
+        cmp = compare_rows(rows[0], rows[1], alpha=args.alpha)
+    except ValueError as e:
+        print(f"mobilevla eval compare: error: {e}", file=sys.stderr)
+        return 2
+    out = {"a": {k: [v.value, v.lo, v.hi] for k, v in metric_intervals(rows[0]).items()},
+           "b": {k: [v.value, v.lo, v.hi] for k, v in metric_intervals(rows[1]).items()}, **cmp.to_dict()}
+    print(json.dumps(out))
+    print(f"A {cmp.verdict} B: SR {cmp.sr_a:.1f} vs {cmp.sr_b:.1f} on {cmp.n} episodes, only A {cmp.only_a}, only B {cmp.only_b}, "
+          f"exact McNemar p = {cmp.p_mcnemar:.3g}", file=sys.stderr)
     return 0
 
 

@@ -211,6 +211,18 @@ def vln_metrics_from_logs(
     ``gt`` maps episode ids (strings) to ``{"locations": [...]}``; every logged episode must be
     in it when given. Without ``gt``, nDTW and SDTW are left out.
     """
+    return mean_metrics(vln_per_episode(records, gt, dtw, success_distance, where))
+
+
+def vln_per_episode(
+    records: Sequence[Mapping[str, Any]],
+    gt: Mapping[str, Any] | None,
+    dtw: str = "fast",
+    success_distance: float = SUCCESS_DISTANCE_M,
+    where: Sequence[str] | None = None,
+) -> list[dict[str, Any]]:
+    """``vln_episode_metrics`` of every log record, with its ``episode_id`` (the rows that
+    confidence intervals and paired tests are computed from, ``eval.stats``)."""
     rows = []
     for k, rec in enumerate(records):
         w = where[k] if where else f"record {k}"
@@ -224,12 +236,10 @@ def vln_metrics_from_logs(
             if not isinstance(entry, dict) or "locations" not in entry:
                 raise ValueError(f"gt[{eid!r}]: locations: missing")
             ref = entry["locations"]
-        rows.append(
-            vln_episode_metrics(
-                rec["positions"], rec["geodesic_distances"], rec["stopped"], ref, success_distance, dtw
-            )
-        )
-    return mean_metrics(rows)
+        row: dict[str, Any] = {"episode_id": str(rec["episode_id"])}
+        row.update(vln_episode_metrics(rec["positions"], rec["geodesic_distances"], rec["stopped"], ref, success_distance, dtw))
+        rows.append(row)
+    return rows
 
 
 # --------------------------------------------------------------------------------------
@@ -336,7 +346,15 @@ def suite_metrics_from_logs(
     ``manip_success``, ``failure``) adds a ``G1`` object.
     """
     where = list(where) if where else [f"record {k}" for k in range(len(records))]
-    out = vln_metrics_from_logs(records, gt, dtw=dtw, where=where)
+    rows = vln_per_episode(records, gt, dtw=dtw, where=where)
+    out = mean_metrics(rows)
+    if rows:
+        from .stats import metric_intervals
+
+        # 95% intervals (Wilson for SR / OS, bootstrap over episodes for the means), as 0-1
+        # rates and metres like the means
+        out["ci95"] = {k: [iv.lo / (1.0 if k == "NE" else 100.0), iv.hi / (1.0 if k == "NE" else 100.0)]
+                       for k, iv in metric_intervals(rows).items()}
     suites = {str(r.get("suite", "")) for r in records}
     if len(suites) > 1:
         raise ValueError(f"the log mixes suites {sorted(suites)}; evaluate one suite per log")

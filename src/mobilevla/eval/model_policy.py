@@ -42,7 +42,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..types import PolicyOutput, Pose2D, TaskAction, executed_nav_command
+from ..history import history_entry, known_pose, nav_text, pose_list
+from ..types import PolicyOutput, TaskAction, executed_nav_command
 from .baselines import register_policy
 
 INTERFACES = ("decoder", "parsing")
@@ -73,32 +74,6 @@ def load_checkpoint_policy(path: str | os.PathLike, action_interface: str = "dec
 
 def _r(x: float, n: int = 2) -> float:
     return round(float(x), n) + 0.0
-
-
-def nav_text(action: TaskAction, control_period_s: float = 0.25, turn_step_deg: float = 15.0) -> str | None:
-    """The discrete VLN-CE command nearest to an executed action, in the strict nav grammar
-    (the expert labels its steps with the command it would issue; a policy's own steps get
-    the command its action amounts to): stop, a turn in place, or a forward step."""
-    if action.behavior == "stop":
-        return "stop"
-    if action.behavior != "locomotion":
-        return None
-    vx, _, w = action.velocity
-    if abs(w) * control_period_s > math.radians(turn_step_deg) / 2 and vx < 0.3:
-        return f"turn {'left' if w > 0 else 'right'} {turn_step_deg:g} degrees"
-    if vx > 0.05:
-        return "move forward 25 cm"
-    return None
-
-
-def history_entry(step: int, pose: Sequence[float], action: TaskAction, nav_action: str | None = None) -> dict[str, Any]:
-    """One state-action pair as the data engine writes it into a step sample's ``history``."""
-    d = action.to_dict()
-    d["velocity"] = [_r(v) for v in d["velocity"]]
-    h: dict[str, Any] = {"step": int(step), "pose": [_r(v) for v in pose], "action": d}
-    if nav_action:
-        h["nav_action"] = nav_action
-    return h
 
 
 class CheckpointPolicy:
@@ -273,24 +248,6 @@ def episode_instruction(episode: Any) -> str:
         if isinstance(text, dict) and text.get("instruction_text"):
             return str(text["instruction_text"])
     return ""
-
-
-def known_pose(observation: Any, info: dict[str, Any] | None = None) -> Pose2D | None:
-    """The robot's pose from the runner's ``info["pose"]`` or the observation, if either has one."""
-    p = info.get("pose") if isinstance(info, dict) else None
-    p = p if p is not None else getattr(observation, "pose", None)
-    if p is None:
-        return None
-    if isinstance(p, Pose2D):
-        return p
-    v = [float(x) for x in (p.to_list() if hasattr(p, "to_list") else p)][:3]
-    return Pose2D(*v) if len(v) == 3 and all(math.isfinite(x) for x in v) else None
-
-
-def pose_list(observation: Any, info: dict[str, Any] | None = None) -> list[float]:
-    """``known_pose`` as ``[x, y, yaw]``; zeros when there is none."""
-    p = known_pose(observation, info)
-    return [0.0, 0.0, 0.0] if p is None else p.to_list()
 
 
 def _finite_action(a: TaskAction) -> TaskAction:

@@ -87,6 +87,13 @@ def cell(values: Sequence[float] | float | None, scale: float = 1.0, digits: int
     return f"{m:.{digits}f}" if len(vals) == 1 else f"{m:.{digits}f} ± {sd:.{digits}f}"
 
 
+def ci_cell(value: float | None, ci: Sequence[float], scale: float = 1.0, digits: int = 1) -> str:
+    """``value [lo, hi]``: one evaluation set with its 95% interval."""
+    if value is None:
+        return "n/r"
+    return f"{value * scale:.{digits}f} [{ci[0] * scale:.{digits}f}, {ci[1] * scale:.{digits}f}]"
+
+
 def _paper(v: float | None, digits: int = 1) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -153,6 +160,8 @@ def vln_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] |
             continue
 
         def col(ms, key, scale=100.0, digits=1):
+            if ms and len(ms) == 1 and key in ms[0].get("ci95", {}):
+                return ci_cell(ms[0].get(key), ms[0]["ci95"][key], scale, digits)
             return cell([m.get(key) for m in ms], scale, digits) if ms else "n/r"
 
         rows.append([_label(p, labels), col(r2r, "NE", 1.0, 2), col(r2r, "OS"), col(r2r, "SR"), col(r2r, "SPL"),
@@ -392,22 +401,39 @@ def _refs(run_dir: Path) -> dict[str, Any]:
     return {k: v["locations"] for k, v in read_json_any(f).items()} if f.exists() else {}
 
 
-def claim(runs: Mapping[str, Mapping[str, Any]], model: str = "model-decoder", suite: str = "r2r") -> dict[str, Any]:
-    """Does the model beat random and forward-only on SR by more than the spread over folds?
-    margin = mean SR(model) - mean SR(baseline); spread = the larger of the two fold stds."""
-    g = group_runs(runs)
-    out: dict[str, Any] = {"model": model, "suite": suite}
-    if model not in g or suite not in g[model]:
+CLAIM_ALPHA = 0.01  # the significance level of the report's verdicts (exact McNemar on success)
+
+
+def claim(ev: Path, runs: Mapping[str, Mapping[str, Any]], model: str = "model-decoder", suite: str = "r2r") -> dict[str, Any]:
+    """Does the model beat random and forward-only on SR? Paired on the same episodes (all
+    folds pooled): exact McNemar on success, paired bootstrap on SPL and NE
+    (``eval.stats.compare_rows``); the verdict is the test's at ``CLAIM_ALPHA``."""
+    from .metrics import vln_per_episode
+    from .stats import compare_rows
+
+    out: dict[str, Any] = {"model": model, "suite": suite, "alpha": CLAIM_ALPHA}
+    folds = sorted(f for n in runs for p, s, f in [split_run_name(n)] if p == model and s == suite)
+    if not folds:
         out["measured"] = False
         return out
-    ms, msd = mean_std([m["SR"] for m in g[model][suite]])
-    out.update(measured=True, folds=len(g[model][suite]), model_SR=ms, model_SR_std=msd)
+
+    def rows(policy: str) -> list[dict[str, Any]] | None:
+        got: list[dict[str, Any]] = []
+        for f in folds:
+            recs = _read_log(ev / f"{policy}-{suite}-f{f}")
+            if not recs:
+                return None
+            got += vln_per_episode(recs, None)
+        return got
+
+    mine = rows(model)
+    out.update(measured=True, folds=len(folds), episodes=len(mine or []), model_SR=runs[f"{model}-{suite}-f{folds[0]}"]["SR"]
+               if len(folds) == 1 else sum(r["SR"] for r in mine or []) / max(1, len(mine or [])))
     for b in ("random", "forward"):
-        if b in g and suite in g[b]:
-            bs, bsd = mean_std([m["SR"] for m in g[b][suite]])
-            margin = ms - bs
-            spread = max(msd, bsd)
-            out[b] = {"SR": bs, "SR_std": bsd, "margin": margin, "spread": spread, "beats": bool(margin > spread and margin > 0)}
+        theirs = rows(b)
+        if mine and theirs:
+            c = compare_rows(mine, theirs, alpha=CLAIM_ALPHA)
+            out[b] = c.to_dict()
     return out
 
 
@@ -451,7 +477,7 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
                 br = _read_log(ev / f"{b}-{suite}-f{fold}")
                 if br:
                     others[_label(b)] = {r["episode_id"]: r for r in br}
-        f = bev_figure(figs / f"bev-{name}.png", recs[:6], _refs(ev / name), title=f"{_label(pol)}: {suite} val_unseen (fold {fold})", others=others)
+        f = bev_figure(figs / f"bev-{name}.png", recs[:6], _refs(ev / name), title=f"{_label(pol)}: {suite} {preset.get('eval_split', 'val_unseen')} (fold {fold})", others=others)
         figures.append(str(f.relative_to(out)))
     page_links = []
     for name in sorted(runs):
@@ -476,17 +502,19 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
         idx += [f"<li><a href='{html.escape(os.path.relpath(out / p, pages))}'>{html.escape(n)}</a> {'success' if ok else 'fail'}</li>" for n, p, ok in page_links]
         idx.append("</ul>")
         (pages / "index.html").write_text("\n".join(idx), encoding="utf-8")
-    verdict = claim(runs)
+    verdict = claim(ev, runs)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cmd = command or f"mobilevla demo --preset {preset.get('name')}" + (f" --out {out}" if str(out) != f"runs/demo-{preset.get('name')}" else "")
     md = [f"# MobileVLA-R1 2.0 demo report (`{preset.get('name')}` preset)", "",
           f"Command: `{cmd}`; finished {date}; checkpoint `{checkpoint}`.", "",
           f"Tiny scale: a {_params(checkpoint)} Llama trained from scratch on simulator expert data for minutes on a CPU, evaluated "
-          f"closed-loop on *generated* val_unseen episodes (unseen scenes; {preset.get('min_rooms')}-{preset.get('max_rooms')} rooms, goals "
+          f"closed-loop on *generated* {preset.get('eval_split', 'val_unseen')}-split episodes (scenes never trained on; {preset.get('min_rooms')}-{preset.get('max_rooms')} rooms, goals "
           f"{preset.get('min_geodesic_m')}-{preset.get('max_geodesic_m')} m geodesic, {preset.get('vln_max_steps')} steps; "
           "success = STOP within 3 m, unchanged). "
           "The paper's rows are its 8B model on the real benchmarks: they are the layout's reference, not comparable numbers. "
-          "SR/OS/SPL/nDTW in percent; `mean ± std` over the evaluation folds (disjoint episode sets, seeds 0..k-1); `n/r`: not run.", "",
+          "SR/OS/SPL/nDTW in percent; one evaluation set: `value [95% interval]` (Wilson for OS/SR, bootstrap over episodes "
+          "for NE/SPL/nDTW); several folds: `mean ± std` over them; `n/r`: not run. Verdicts: exact McNemar test on the same "
+          "episodes.", "",
           "## VLN-CE (tab. vlnce layout)", "", tables["vln"], ""]
     if verdict.get("measured"):
         md.append("**Does the trained policy beat the baselines on SR?** " + _claim_text(verdict))
@@ -557,12 +585,14 @@ def _short_row(row: Any) -> str:
 
 
 def _claim_text(v: Mapping[str, Any]) -> str:
-    parts = [f"model SR {100 * v['model_SR']:.1f} ± {100 * v['model_SR_std']:.1f} over {v['folds']} folds"]
+    parts = [f"model SR {100 * v['model_SR']:.1f} on {v['episodes']} episodes"]
     for b in ("random", "forward"):
-        if b in v:
-            d = v[b]
-            parts.append(f"{_label(b)} {100 * d['SR']:.1f} ± {100 * d['SR_std']:.1f}: margin {100 * d['margin']:+.1f} vs spread "
-                         f"{100 * d['spread']:.1f} -> {'beats it' if d['beats'] else 'does NOT beat it by more than the spread'}")
+        d = v.get(b)
+        if d:
+            parts.append(f"{_label(b)} SR {d['sr_b']:.1f}: solved by the model only {d['only_a']}, by {_label(b)} only "
+                         f"{d['only_b']}, exact McNemar p = {d['p_mcnemar']:.3g} -> {d['verdict']} {_label(b)} "
+                         f"(at p < {v['alpha']}; SPL difference {d['spl_diff']['diff']:+.1f} "
+                         f"[{d['spl_diff']['lo']:+.1f}, {d['spl_diff']['hi']:+.1f}])")
     return "; ".join(parts) + "."
 
 

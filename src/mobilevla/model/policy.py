@@ -9,7 +9,6 @@ Shapes (tiny preset: d = 256, T = 2 frames, budgets 16/8/8 -> N_obs = 48):
 
 from __future__ import annotations
 
-import copy
 import json
 import time
 from pathlib import Path
@@ -37,13 +36,37 @@ _BATCH_KEY = {"rgb": "rgb", "depth": "depth", "point": "points"}
 _FEAT_KEY = {"rgb": "rgb_features", "depth": "depth_features", "point": "point_features"}
 
 
-def pack(h: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+# Batch-invariant acting (``MobileVLAPolicy.act_batch``): every model call has exactly
+# INVARIANT_ROWS rows (short calls are filled with copies of a real row) and a prompt length
+# that depends only on each row's own length (rounded up past the next multiple of
+# PROMPT_BUCKET, so every row has some left padding and the masked attention path is always
+# taken). A CPU GEMM's row results do not depend on the other rows once the shape is fixed (a
+# one-row GEMV is summed in another order), so a row's greedy decision is the same whichever
+# rows share its call: lockstep evaluation gives the same actions at any batch size.
+INVARIANT_ROWS = 16
+PROMPT_BUCKET = 32
+
+
+def invariant_chunks(lengths: Sequence[int], rows: int = INVARIANT_ROWS, bucket: int = PROMPT_BUCKET) -> list[tuple[int, list[int]]]:
+    """``[(padded prompt length, row indices)]``: rows grouped by their bucket, at most ``rows``
+    per chunk, in input order within a bucket."""
+    groups: dict[int, list[int]] = {}
+    for i, n in enumerate(lengths):
+        groups.setdefault((int(n) // bucket + 1) * bucket, []).append(i)
+    return [(L, idx[c:c + rows]) for L, idx in sorted(groups.items()) for c in range(0, len(idx), rows)]
+
+
+def pack(h: torch.Tensor, mask: torch.Tensor, length: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Gather the masked positions of each row to the front. (B, L, d), (B, L) ->
-    (B, L', d), (B, L') with L' = the largest count (at least 1)."""
+    (B, L', d), (B, L') with L' = the largest count (at least 1), or ``length`` when given
+    (a fixed width, so that a row's result does not depend on the other rows)."""
     B, L, d = h.shape
     mask = mask.bool()
     n = mask.sum(1)  # (B,)
-    Lp = max(int(n.max()) if B else 0, 1)
+    Lp = max(int(n.max()) if B else 0, 1) if length is None else max(int(length), 1)
+    if length is not None and L < Lp:
+        h = F.pad(h, (0, 0, 0, Lp - L))
+        mask = F.pad(mask, (0, Lp - L))
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :Lp]  # masked first
     order = order if order.shape[1] == Lp else F.pad(order, (0, Lp - order.shape[1]))
     out = h.gather(1, order[..., None].expand(-1, -1, d))
@@ -78,6 +101,9 @@ class MobileVLAPolicy(nn.Module):
         self.processor = MobileVLAProcessor(tokenizer, m, vocab)
         self.stop = StopSpec(tokenizer)
         self.action_interface = m.action_interface
+        # rows per batch-invariant model call in act_batch (INVARIANT_ROWS); 0: one call over the
+        # rows as given (faster for a single row, but its result then depends on the batch)
+        self.invariant_rows = INVARIANT_ROWS
         self.stage = "action_sft"
         self.set_stage("action_sft")
 
@@ -286,9 +312,10 @@ class MobileVLAPolicy(nn.Module):
         g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
         return g
 
-    def decode_actions(self, g: GenerationOutput) -> DecoderOutput:
-        """The decoder on H_obs (prefill) and H_rea (states of generated reasoning tokens)."""
-        h_rea, rmask = pack(g.hidden, g.reasoning_mask)
+    def decode_actions(self, g: GenerationOutput, reasoning_width: int | None = None) -> DecoderOutput:
+        """The decoder on H_obs (prefill) and H_rea (states of generated reasoning tokens);
+        ``reasoning_width``: pad H_rea to this many slots (batch-invariant acting)."""
+        h_rea, rmask = pack(g.hidden, g.reasoning_mask, reasoning_width)
         return self.decoder(g.obs_hidden, g.obs_mask, h_rea, rmask)
 
     # ------------------------------------------------------------------ acting
@@ -304,22 +331,44 @@ class MobileVLAPolicy(nn.Module):
         t0 = time.perf_counter()
         was_training = self.training
         self.eval()
-        exs = [self.processor.encode(o, i, h, granularity=granularity) for o, i, h in zip(observations, instructions, histories)]
-        batch = self.processor.collate(exs, padding_side="left")
-        t1 = time.perf_counter()
-        g = self.generate(batch, sample=sample, **gen_kwargs)
-        t2 = time.perf_counter()
-        use_decoder = self.action_interface == "decoder"
         if self.action_interface not in ("decoder", "parsing"):
             raise ValueError(f"action_interface must be 'decoder' or 'parsing', got {self.action_interface!r}")
-        if use_decoder:
-            dec = self.decode_actions(g)
-            probs = dec.behavior_probs().cpu()
-            vel = dec.velocity.float().cpu()
+        use_decoder = self.action_interface == "decoder"
+        exs = [self.processor.encode(o, i, h, granularity=granularity) for o, i, h in zip(observations, instructions, histories)]
+        t1 = time.perf_counter()
+        n = len(exs)
+        texts: list[str] = [""] * n
+        probs = torch.zeros(n, len(self.vocab.names))
+        vel = torch.zeros(n, 3)
+        timing_parts: dict[str, float] = {}
+        t_dec = 0.0
+        width = int(gen_kwargs.get("max_new_tokens") or self.cfg.model.max_new_tokens)
+        rows_per_call = int(self.invariant_rows)
+        if sample or rows_per_call <= 0:  # sampling shares one generator over the rows: one call
+            chunks = [(None, list(range(n)))]
+        else:
+            chunks = invariant_chunks([len(e["input_ids"]) for e in exs], rows_per_call)
+        for L, idx in chunks:
+            rows = [exs[i] for i in idx]
+            if L is not None:
+                rows += [rows[-1]] * (rows_per_call - len(rows))
+            batch = self.processor.collate(rows, padding_side="left", pad_to=L)
+            g = self.generate(batch, sample=sample, **gen_kwargs)
+            for k, v in g.timing_ms.items():
+                timing_parts[k] = timing_parts.get(k, 0.0) + v
+            td = time.perf_counter()
+            if use_decoder:
+                dec = self.decode_actions(g, width if L is not None else None)
+                p_rows, v_rows = dec.behavior_probs().cpu(), dec.velocity.float().cpu()
+            t_dec += time.perf_counter() - td
+            for j, i in enumerate(idx):
+                texts[i] = g.texts[j]
+                if use_decoder:
+                    probs[i], vel[i] = p_rows[j], v_rows[j]
         t3 = time.perf_counter()
-        timing = {"preprocess": (t1 - t0) * 1e3, **g.timing_ms, "decode": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3}
+        timing = {"preprocess": (t1 - t0) * 1e3, **timing_parts, "decode": t_dec * 1e3, "total": (t3 - t0) * 1e3}
         outs = []
-        for b, raw in enumerate(g.texts):
+        for b, raw in enumerate(texts):
             reasoning, answer, ok = split_output(raw)
             if use_decoder:
                 k = int(probs[b].argmax())

@@ -244,11 +244,16 @@ class MobileVLAProcessor:
         return ex
 
     # ------------------------------------------------------------------ batching
-    def collate(self, examples: Sequence[dict[str, Any]], padding_side: str = "right") -> dict[str, torch.Tensor]:
-        """Pad to the longest example. ``right`` for training, ``left`` for generation."""
+    def collate(self, examples: Sequence[dict[str, Any]], padding_side: str = "right", pad_to: int | None = None) -> dict[str, torch.Tensor]:
+        """Pad to the longest example, or to ``pad_to`` tokens. ``right`` for training, ``left``
+        for generation."""
         if not examples:
             raise ValueError("collate needs at least one example")
         L = max(len(e["input_ids"]) for e in examples)
+        if pad_to is not None:
+            if pad_to < L:
+                raise ValueError(f"collate: pad_to={pad_to} is shorter than the longest example ({L} tokens)")
+            L = int(pad_to)
         fill = {"input_ids": self.pad_id, "labels": IGNORE, "token_type": 0, "reasoning_mask": False}
         out: dict[str, torch.Tensor] = {}
         for k, v in fill.items():

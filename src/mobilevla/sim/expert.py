@@ -214,7 +214,6 @@ class ExpertPolicy:
         env = self.env
         info = info or {}
         p = env.pose
-        robot = env.robot
         action = self._decide(info)
         seg, off, s_here = self._closest(p.x, p.y)
         geo = self._geo(p)
@@ -708,6 +707,36 @@ def decoy_view_frames(k: int) -> dict[str, str]:
             "point": f"{DECOY_VIEWS_DIR}/points/{k:04d}.npy"}
 
 
+def save_step_frames(out: Path, step_index: int, obs) -> None:
+    """Write a step's ego RGB, depth and points into a trajectory folder (``frame_paths``)."""
+    from PIL import Image
+
+    paths = frame_paths(step_index)
+    Image.fromarray(obs.rgb[-1]).save(out / paths["rgb"], compress_level=1)
+    np.save(out / paths["depth"], obs.depth[-1])
+    np.save(out / paths["point"], obs.points)
+
+
+def goal_description(env, episode: EpisodeSpec) -> str:
+    """"the <colour> <category> in the <room>" of the episode's goal object or landmark ("" if none)."""
+    goal_id = episode.goal_object_id or episode.params.get("goal_landmark")
+    if not goal_id:
+        return ""
+    o = env.scene.object(goal_id)
+    return f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
+
+
+def trajectory_extras(env, episode: EpisodeSpec, positions, reference_path, final_geodesic_m: float) -> dict[str, Any]:
+    """The ``Trajectory.extras`` every recorded simulator trajectory carries."""
+    return {
+        "episode": episode.to_dict(), "positions": [[round(v, 4) for v in p] for p in positions],
+        "reference_path": [[round(x, 4), round(y, 4)] for x, y in reference_path],
+        "geodesic_start_m": round(float(env.geodesic_start_m), 4), "final_geodesic_m": round(float(final_geodesic_m), 4),
+        "semantic_map": "semantic_map.json", "frames": bool(env.config.render), "control_period_s": env.config.control_period_s,
+        "intrinsics": env.robot.intrinsics(env.config.image_size).to_dict(), "path_length_m": round(path_length(positions), 4),
+    }
+
+
 def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "custom", perturb: Perturbation | None = None,
                              visible_stop_m: float | None = None, face_turn_frac: float = 1.0,
                              stop_views: StopViews | None = None, decoy_views: DecoyViews | None = None) -> Trajectory:
@@ -718,28 +747,18 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
     listed in ``extras["stop_views"]`` (labels) with their files under ``stop_views/``;
     ``decoy_views``: hard negatives for that stop (``DecoyViews``), in ``extras["decoy_views"]``
     and ``decoy_views/``."""
-    from PIL import Image
-
     out = Path(out_dir)
     for sub in ("rgb", "depth", "points"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     render = env.config.render
 
     def save(obs, action, label):
-        if not render:
-            return
-        paths = frame_paths(label.step_index)
-        Image.fromarray(obs.rgb[-1]).save(out / paths["rgb"], compress_level=1)
-        np.save(out / paths["depth"], obs.depth[-1])
-        np.save(out / paths["point"], obs.points)
+        if render:
+            save_step_frames(out, label.step_index, obs)
 
     res = run_expert(env, episode, on_step=save, perturb=perturb, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
-    goal = ""
-    goal_id = episode.goal_object_id or episode.params.get("goal_landmark")
-    if goal_id:
-        o = env.scene.object(goal_id)
-        goal = f"the {o.color} {o.category} in the {o.room.replace('_', ' ')}"
+    goal = goal_description(env, episode)
     views: list[StepLabel] = []
     decoys: list[StepLabel] = []
     stopped_ok = render and res["success"] and res["labels"] and res["labels"][-1].action.behavior == "stop"
@@ -753,11 +772,7 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
         scene_id=env.scene.scene_id, suite=suite, steps=res["labels"], success=bool(res["success"]), goal_description=goal,
         source="sim-expert",
         extras={
-            "episode": episode.to_dict(), "positions": [[round(v, 4) for v in p] for p in res["positions"]],
-            "reference_path": [[round(x, 4), round(y, 4)] for x, y in res["reference_path"]],
-            "geodesic_start_m": round(float(env.geodesic_start_m), 4), "final_geodesic_m": round(float(res["geodesic_distance_m"]), 4),
-            "semantic_map": "semantic_map.json", "frames": bool(render), "control_period_s": env.config.control_period_s,
-            "intrinsics": env.robot.intrinsics(env.config.image_size).to_dict(), "path_length_m": round(path_length(res["positions"]), 4),
+            **trajectory_extras(env, episode, res["positions"], res["reference_path"], res["geodesic_distance_m"]),
             **({"perturbation": asdict(perturb)} if perturb is not None else {}),
             **({"visible_stop_m": visible_stop_m} if visible_stop_m is not None else {}),
             **({"face_turn_frac": face_turn_frac} if face_turn_frac != 1.0 else {}),
@@ -770,4 +785,5 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
 
 
 __all__ = ["ExpertPolicy", "Perturbation", "StopViews", "record_stop_views", "stop_view_frames", "DecoyViews",
-           "record_decoy_views", "decoy_view_frames", "run_expert", "record_expert_trajectory", "executed_nav_command", "QUARD_APPROACH_M"]
+           "record_decoy_views", "decoy_view_frames", "run_expert", "record_expert_trajectory", "save_step_frames",
+           "goal_description", "trajectory_extras", "executed_nav_command", "QUARD_APPROACH_M"]

@@ -123,7 +123,12 @@ class RGBDCamera:
         return np.flipud(self._rgb).copy()
 
     def close(self) -> None:
+        # GL objects are freed in whichever context is current: make this camera's own context
+        # current first, or closing one env's camera deletes another env's framebuffer (several
+        # envs in one process, e.g. lockstep evaluation, then render garbage after a reset)
         if getattr(self, "ctx", None) is not None:
+            if getattr(self, "_gl", None) is not None:
+                self._gl.make_current()
             self.ctx.free()
             self.ctx = None
         if getattr(self, "_gl", None) is not None:

@@ -13,7 +13,7 @@ g1       G1      Tabletop, Shelf/Cabinet, Cluttered x 4 tasks            10 tria
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -158,6 +158,26 @@ def vln_to_spec(ep: VLNEpisode, split: str, max_steps: int = VLN_MAX_STEPS):
         # the object the instruction says the goal is next to: the expert turns to face it before it stops
         params={"goal_landmark": ep.info["goal_landmark"]} if ep.info.get("goal_landmark") else {},
     )
+
+
+def generated_vln_episodes(suite: str, split: str, n: int, opt: Any = None, max_steps: int = VLN_MAX_STEPS,
+                           offset: int = 0, id_prefix: str = "") -> list[EvalEpisode]:
+    """Episodes ``offset .. offset + n - 1`` of a generated VLN suite (``vln_suite``) with the
+    suite shape ``opt`` (``VLNSuiteOptions``; e.g. ``vln_suite.TINY``), as ``EvalEpisode``.
+    Episode ``k`` is the same whatever ``n`` and ``offset`` are."""
+    from .vln_suite import generate_vln_suite
+
+    eps, gt = generate_vln_suite(suite, split, n, opt, offset=offset)
+    out = []
+    for e in eps:
+        eid = f"{id_prefix}{e.episode_id}"
+        spec = vln_to_spec(e, split, max_steps=max_steps)
+        spec = replace(spec, episode_id=eid) if id_prefix else spec
+        ref = gt.get(e.episode_id, {}).get("locations") or [sim_to_r2r(q) for q in e.reference_path]
+        plan = [{"kind": "goto", "xy": spec.goal_xy, "tol": 0.4}, {"kind": "stop"}]
+        out.append(EvalEpisode(eid, suite, split, spec, max_steps, spec.robot, _skills(spec.robot), reference=ref,
+                               meta={"geodesic_distance": e.geodesic_distance}, plan=plan))
+    return out
 
 
 def _vln_episodes(suite: str, split: str, n: int, data: str | None) -> list[EvalEpisode]:

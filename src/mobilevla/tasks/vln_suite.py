@@ -1,7 +1,10 @@
 """Generated R2R-CE- and RxR-CE-style navigation suites on the simulator's procedural scenes.
 
-Deterministic from (suite, split, index): scene seeds come from ``scene_seeds(split, n)``
-(val_unseen scenes are disjoint from train; val_seen reuses train scenes with new episodes),
+Deterministic from (suite, split, index), and stable: episode ``k`` (0-based) of a split is
+the same episode whatever count or offset is asked for. It lies in scene
+``scene_seeds(split, ...)[k // episodes_per_scene]`` (val_unseen and test scenes are disjoint
+from train; val_seen reuses train scenes with new episodes), its id is ``k + 1``, and its
+random draws are seeded from (scene seed, k, split, suite) only,
 start and goal are drawn on the Go2's navigation grid with a geodesic distance in
 ``[min_geodesic_m, max_geodesic_m]``, the reference path is the grid's shortest path, the dense
 ``_gt`` locations come from tracing it with VLN-CE's discrete actions (0.25 m; 15 degree turns
@@ -37,6 +40,14 @@ class VLNSuiteOptions:
     robot: str = "go2"
 
 
+# The demo's small suite: 2-3 rooms and goals 5-9 m away, so the goal is usually in another
+# room and the 3 m success radius is not reached by chance, with a 100-step budget (25 s at
+# 4 Hz; the expert needs 25-45 steps). ``mobilevla eval run --shape tiny`` plays it.
+TINY = VLNSuiteOptions(episodes_per_scene=2, min_rooms=2, max_rooms=3, min_geodesic_m=5.0, max_geodesic_m=9.0)
+TINY_MAX_STEPS = 100
+SHAPES = {"standard": VLNSuiteOptions(), "tiny": TINY}
+
+
 def scene_options(opt: VLNSuiteOptions) -> dict[str, Any]:
     return {"min_rooms": opt.min_rooms, "max_rooms": opt.max_rooms}
 
@@ -55,24 +66,32 @@ def scene_and_grid(seed: int, split: str, min_rooms: int, max_rooms: int, robot:
 
 
 def generate_vln_suite(
-    suite: str, split: str, n: int, opt: VLNSuiteOptions | None = None
+    suite: str, split: str, n: int, opt: VLNSuiteOptions | None = None, offset: int = 0
 ) -> tuple[list[VLNEpisode], dict[str, dict[str, Any]]]:
-    """``n`` episodes of ``suite`` (r2r | rxr) on ``split``, and their ``_gt`` entries."""
-    from ..sim.scenes import scene_seeds
-
+    """Episodes ``offset .. offset + n - 1`` of ``suite`` (r2r | rxr) on ``split``, and their
+    ``_gt`` entries. Episode ``k`` does not depend on ``n`` or ``offset`` (``episode_scene_seed``)."""
     if suite not in SUITE_STYLE:
         raise ValueError(f"VLN suite must be r2r or rxr, got {suite!r}")
+    if n < 0 or offset < 0:
+        raise ValueError(f"n and offset must be >= 0, got n={n}, offset={offset}")
     opt = opt or VLNSuiteOptions()
-    n_scenes = max(1, math.ceil(n / opt.episodes_per_scene))
-    seeds = scene_seeds(split, n_scenes)
     episodes: list[VLNEpisode] = []
     gt: dict[str, dict[str, Any]] = {}
-    for k in range(n):
-        seed = seeds[k % n_scenes]
+    for k in range(offset, offset + n):
+        seed = episode_scene_seed(split, k, opt)
         ep, entry = _one_episode(suite, split, k, seed, opt)
         episodes.append(ep)
         gt[ep.episode_id] = entry
     return episodes, gt
+
+
+def episode_scene_seed(split: str, k: int, opt: VLNSuiteOptions) -> int:
+    """The scene of episode ``k`` (0-based) of ``split``: ``episodes_per_scene`` consecutive
+    episodes share one scene."""
+    from ..sim.scenes import scene_seeds
+
+    i = k // max(1, opt.episodes_per_scene)
+    return scene_seeds(split, i + 1)[i]
 
 
 def _one_episode(suite: str, split: str, k: int, seed: int, opt: VLNSuiteOptions):

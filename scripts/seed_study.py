@@ -1,0 +1,109 @@
+"""Score trained demo runs (one per training seed) on fixed episode sets, with CIs and paired tests.
+
+    python scripts/seed_study.py --runs runs/exp/quick-s0 runs/exp/quick-s1 runs/exp/quick-s2 \
+        --split test --episodes 200 --fit 200 --out runs/exp/quick-study
+
+For every run folder (a demo ``--out`` whose training stages are finished; its checkpoint is the
+last stage's ``final/``), the learned-decoder policy plays:
+
+* ``--episodes`` episodes of ``--split`` (the demo's tiny R2R-style suite, episodes 1..N);
+* ``--fit`` of its own *training* episodes (train split, episodes 1..N: closed-loop fit).
+
+Forward-only, random and the oracle play the same episodes once. Every evaluation folder is
+resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
+95% intervals, exact McNemar against forward-only, and over seeds the mean with a Student-t
+interval. Nothing is chosen here: the episode sets are fixed before anything is run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def checkpoint_of(run: Path) -> Path:
+    f = run / "CKPT"
+    if f.exists():
+        return Path(f.read_text().strip())
+    cands = sorted(run.glob("grpo-*/final")) or sorted(run.glob("sft-action-*/final"))
+    if not cands:
+        raise SystemExit(f"{run}: no finished checkpoint (grpo-*/final or sft-action-*/final)")
+    return cands[-1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", nargs="+", required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--episodes", type=int, default=200)
+    ap.add_argument("--fit", type=int, default=200, help="training episodes replayed closed-loop (0: none)")
+    ap.add_argument("--preset", default="quick", help="the demo preset whose episode shape is used")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.eval.metrics import vln_per_episode
+    from mobilevla.eval.model_policy import run_checkpoint
+    from mobilevla.eval.runner import RunConfig, run_suite
+    from mobilevla.eval.stats import compare_rows, metric_intervals, seed_ci
+
+    p = PRESETS[args.preset]
+    out = Path(args.out)
+    sets = {args.split: tiny_vln_episodes("r2r", args.split, args.episodes, p)}
+    if args.fit:
+        sets["train"] = tiny_vln_episodes("r2r", "train", args.fit, p)
+
+    def log_rows(d: Path) -> list[dict]:
+        return vln_per_episode([json.loads(x) for x in (d / "episodes.jsonl").read_text().splitlines() if x.strip()], None)
+
+    summary: dict = {"split": args.split, "episodes": args.episodes, "fit": args.fit, "preset": args.preset, "runs": {}}
+    for split, eps in sets.items():
+        for b in ("forward", "random", "oracle"):
+            d = out / f"{b}-{split}"
+            print(f"[study] {b} on {len(eps)} {split} episodes", file=sys.stderr, flush=True)
+            run_suite(RunConfig(policy=b, suite="r2r", split=split, out=str(d), image_size=p.image_size), episodes=eps)
+    for run in args.runs:
+        run = Path(run)
+        ck = checkpoint_of(run)
+        for split, eps in sets.items():
+            d = out / f"{run.name}-{split}"
+            print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
+            run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
+                           trace=False, progress=False)
+    md = [f"# Seed study: preset `{args.preset}`, {args.episodes} {args.split} episodes, fit on {args.fit} training episodes", ""]
+    for split in sets:
+        fwd = log_rows(out / f"forward-{split}")
+        md += [f"## {split}", "", "| row | SR [95% CI] | OS | NE (m) | SPL | vs forward-only: only row / only forward, exact McNemar p |",
+               "| --- | --- | --- | --- | --- | --- |"]
+        srs = []
+        for name in [f"{Path(r).name}" for r in args.runs] + ["forward", "random", "oracle"]:
+            rows = log_rows(out / f"{name}-{split}")
+            iv = metric_intervals(rows)
+            cmp = compare_rows(rows, fwd) if name != "forward" else None
+            summary["runs"].setdefault(name, {})[split] = {
+                "metrics": {k: [v.value, v.lo, v.hi] for k, v in iv.items()},
+                "vs_forward": cmp.to_dict() if cmp else None}
+            if name not in ("forward", "random", "oracle"):
+                srs.append(iv["SR"].value)
+            c = f"{cmp.only_a} / {cmp.only_b}, p = {cmp.p_mcnemar:.3g} ({cmp.verdict})" if cmp else ""
+            md.append(f"| {name} | {iv['SR'].fmt()} | {iv['OS'].fmt()} | {iv['NE'].fmt(2)} | {iv['SPL'].fmt()} | {c} |")
+        if len(srs) > 1:
+            lo, hi = seed_ci(srs)
+            mean = sum(srs) / len(srs)
+            summary.setdefault("seed_mean", {})[split] = {"SR": [mean, lo, hi], "seeds": srs}
+            md.append(f"| **mean over {len(srs)} seeds** | {mean:.1f} [{lo:.1f}, {hi:.1f}] (Student t) | | | | |")
+        md.append("")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+    (out / "summary.md").write_text("\n".join(md), encoding="utf-8")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,142 @@
+"""Policy rollouts labelled by the simulator's expert: the data engine's second trajectory source
+(DAgger, Ross et al. 2011, as VLN-CE's baselines use it).
+
+A trained checkpoint drives the robot on training episodes; at every visited state the
+privileged expert (``sim.expert.ExpertPolicy``) writes the label it would act on there. With
+probability ``beta`` the expert's command is executed instead of the policy's (VLN-CE's
+``p``; ``beta = 1`` is plain expert data). Each rollout is written as a trajectory folder
+(``mobilevla.trajectory``, ``source = "policy-rollout"``) whose step ``action`` is the expert's
+label and whose ``nav_action`` is the motion actually executed, so the data engine's step
+records pair the states and executed-command history the policy will really see with the
+expert's decision there. Episodes are played in lockstep (one batched model call per step,
+batch-invariant), and a folder with ``trajectory.json`` is skipped when run again.
+
+    from mobilevla.eval.rollouts import record_policy_rollouts
+    folders = record_policy_rollouts("runs/x/sft-action-*/final", episodes, "runs/x/dagger-1", beta=0.5)
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from ..trajectory import Trajectory
+from ..types import TaskAction, executed_nav_command
+
+SOURCE = "policy-rollout"
+
+
+def record_policy_rollouts(checkpoint: str | Path, episodes: Sequence[Any], out: str | Path, *, beta: float = 0.5,
+                           seed: int = 0, batch: int = 16, image_size: int = 64, visible_stop_m: float | None = None,
+                           face_turn_frac: float = 1.0, max_steps: int | None = None, progress: bool = False) -> list[str]:
+    """Roll ``checkpoint`` out on ``episodes`` (``EvalEpisode``), label every state with the
+    expert, write ``out/<episode_id>/``; returns the trajectory folders in episode order.
+    ``max_steps``: cap each rollout (None: the episode's own budget)."""
+    if not 0.0 <= beta <= 1.0:
+        raise ValueError(f"beta must be in [0, 1], got {beta}")
+    from .model_policy import CheckpointPolicy, load_checkpoint_policy, make_render_env
+
+    out = Path(out)
+    model = load_checkpoint_policy(checkpoint, "decoder")
+    folders = [out / _safe(e.episode_id) for e in episodes]
+    todo = [(e, f) for e, f in zip(episodes, folders) if not (f / "trajectory.json").exists()]
+    envs: list[Any] = []
+    try:
+        for k in range(0, len(todo), batch):
+            chunk = todo[k:k + batch]
+            while len(envs) < len(chunk):
+                envs.append(make_render_env("go2", image_size))
+            lanes = [CheckpointPolicy(seed=seed, model=model, action_interface="decoder") for _ in chunk]
+            _play(envs[:len(chunk)], lanes, chunk, beta, seed, visible_stop_m, face_turn_frac, str(checkpoint), max_steps)
+            if progress:
+                print(f"  policy rollouts {min(k + batch, len(todo))}/{len(todo)}", file=sys.stderr, flush=True)
+    finally:
+        for e in envs:
+            e.close()
+    return [str(f) for f in folders]
+
+
+class _Lane:
+    """One episode being rolled out: env, expert, the policy's lane, its labels."""
+
+    def __init__(self, env, policy, ep, folder: Path, beta: float, seed: int, visible_stop_m, face_turn_frac, max_steps=None):
+        from ..sim.expert import ExpertPolicy
+        from ..tasks.suites import after_reset
+
+        self.env, self.policy, self.ep, self.folder = env, policy, ep, folder
+        for sub in ("rgb", "depth", "points"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        self.obs, self.info = env.reset(options={"episode": ep.spec})
+        after_reset(env)
+        policy.reset(ep)
+        self.expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
+        self.expert.reset()
+        self.rng = random.Random(f"{seed}:{ep.episode_id}")
+        self.beta = beta
+        self.limit = ep.max_steps if max_steps is None else min(ep.max_steps, max_steps)
+        self.labels: list[Any] = []
+        self.expert_steps = 0
+        self.done = False
+
+    def step(self, policy_action: TaskAction) -> None:
+        from ..sim.expert import save_step_frames
+
+        env, cfg = self.env, self.env.config
+        expert_action, label = self.expert.act(self.info)
+        label.step_index = self.info["step"]
+        save_step_frames(self.folder, label.step_index, self.obs)
+        use_expert = self.rng.random() < self.beta
+        self.expert_steps += use_expert
+        action = expert_action if use_expert else policy_action
+        before = env.pose
+        self.obs, _, term, trunc, self.info = env.step(action)
+        label.nav_action = executed_nav_command(before, env.pose, self.info["action"]["behavior"], cfg.forward_step_m,
+                                                cfg.turn_step_deg).text()
+        if expert_action.behavior != "locomotion" and action is expert_action:
+            label.skill = dict(self.info["skill"])
+        self.labels.append(label)
+        self.done = term or trunc or len(self.labels) >= self.limit
+
+    def save(self, checkpoint: str) -> None:
+        from ..sim.expert import goal_description, trajectory_extras
+        from ..tasks.suites import SUCCESS_DISTANCE_M
+
+        env, ep, info = self.env, self.ep, self.info
+        success = bool(info["stopped"] and info["geodesic_distance_m"] < SUCCESS_DISTANCE_M)
+        (self.folder / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
+        ref = [tuple(p) for p in ep.spec.reference_path] if ep.spec.reference_path else list(self.expert.reference_path)
+        traj = Trajectory(
+            episode_id=ep.spec.episode_id, split=ep.spec.split, embodiment=ep.spec.robot, instruction=ep.spec.instruction,
+            scene_id=env.scene.scene_id, suite=ep.suite, steps=self.labels, success=success,
+            goal_description=goal_description(env, ep.spec), source=SOURCE,
+            extras={**trajectory_extras(env, ep.spec, env.positions, ref, info["geodesic_distance_m"]),
+                    "rollout": {"checkpoint": checkpoint, "beta": self.beta, "expert_steps": self.expert_steps}},
+        )
+        traj.save(self.folder)
+
+
+def _play(envs, policies, chunk, beta, seed, visible_stop_m, face_turn_frac, checkpoint: str, max_steps) -> None:
+    lanes = [_Lane(env, pol, ep, folder, beta, seed, visible_stop_m, face_turn_frac, max_steps)
+             for env, pol, (ep, folder) in zip(envs, policies, chunk)]
+    model = policies[0].model
+    while True:
+        live = [ln for ln in lanes if not ln.done]
+        if not live:
+            break
+        prep = [ln.policy.prepare(ln.obs, ln.info) for ln in live]
+        outs = model.act_batch([p[0] for p in prep], [p[1] for p in prep], [p[2] for p in prep])
+        for ln, o in zip(live, outs):
+            o = ln.policy.finish(o, ln.obs, ln.info)
+            ln.step(o.action)
+    for ln in lanes:
+        ln.save(checkpoint)
+
+
+def _safe(s: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(s)) or "episode"
+
+
+__all__ = ["record_policy_rollouts", "SOURCE"]

@@ -14,7 +14,9 @@ calling ``reset(episode)`` for each first and ``act_batch`` once per step over t
 still running, in a fixed order.
 
 Register a new policy (e.g. a trained checkpoint) with ``register_policy(name, factory)``;
-``factory(seed: int, **options) -> policy``.
+``factory(seed: int, **options) -> policy``, or ``register_policy(name, "module:attr")`` for a
+factory imported on first use (how ``checkpoint``, ``eval.model_policy.CheckpointPolicy``, is
+registered: this module imports nothing of the model).
 
 Baselines (VLN-CE's units: forward 0.25 m and turns of 15 degrees per 0.25 s step):
 
@@ -35,19 +37,35 @@ from typing import Any, Callable
 
 from ..types import PolicyOutput, TaskAction
 
-POLICIES: dict[str, Callable[..., Any]] = {}
+class _Registry(dict):
+    """``{name: factory}``; a ``"module:attr"`` entry is imported when it is first looked up
+    (in every process that does, spawned and Ray workers included)."""
+
+    def __getitem__(self, name: str) -> Callable[..., Any]:
+        f = super().__getitem__(name)
+        if isinstance(f, str):
+            import importlib
+
+            mod, attr = f.split(":")
+            f = getattr(importlib.import_module(mod), attr)
+            super().__setitem__(name, f)
+        return f
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return self[name] if name in self else default
+
+
+POLICIES: dict[str, Callable[..., Any]] = _Registry()
 
 FORWARD_MPS = 1.0  # 0.25 m per 0.25 s control period
 TURN_RADPS = math.radians(15.0) / 0.25
 
 
-def register_policy(name: str, factory: Callable[..., Any]) -> None:
+def register_policy(name: str, factory: "Callable[..., Any] | str") -> None:
     POLICIES[name] = factory
 
 
 def make_policy(name: str, seed: int = 0, **options: Any) -> Any:
-    if name == "checkpoint" and name not in POLICIES:
-        from . import model_policy  # noqa: F401  registers "checkpoint" (also in spawned workers)
     if name not in POLICIES:
         import difflib
 
@@ -121,3 +139,4 @@ def _oracle(seed: int = 0, **options: Any) -> Any:
 register_policy("oracle", _oracle)
 register_policy("random", RandomPolicy)
 register_policy("forward", ForwardPolicy)
+register_policy("checkpoint", "mobilevla.eval.model_policy:CheckpointPolicy")

@@ -22,15 +22,15 @@ With ``trace_dir`` set, every step is also written to ``trace_dir/<episode_id>.j
 pages of ``eval.report`` are built from these. A trace is rewritten when its episode restarts,
 so resumed runs stay consistent.
 
-Use it with ``run_checkpoint`` (the runner's ``play_episode``, logs, resume and metrics, on a
-rendering env, with spawned workers that know this policy)::
+Use it with ``run_checkpoint`` (the runner, ``eval.runner.run``: lockstep ``play_batch``, logs,
+resume and metrics, on rendering envs, in this process, spawned workers or on Ray)::
 
     from mobilevla.eval.model_policy import run_checkpoint
     metrics = run_checkpoint("runs/x/grpo/final", suite="r2r", out="runs/x/eval", workers=2)
 
-Importing this module also registers ``"checkpoint"`` in the runner's registry, so
-``run_suite(RunConfig(policy="checkpoint", policy_options={"checkpoint": DIR}))`` works in one
-process; note that ``run_suite``'s envs do not render (see ``make_render_env``).
+``"checkpoint"`` is in the runner's registry (imported on first use), so
+``run_suite(RunConfig(policy="checkpoint", policy_options={"checkpoint": DIR}))`` works too;
+the runner renders for this policy (``needs_render``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,6 @@ from typing import Any, Sequence
 
 from ..history import history_entry, known_pose, nav_text, pose_list
 from ..types import PolicyOutput, TaskAction, executed_nav_command
-from .baselines import register_policy
 
 INTERFACES = ("decoder", "parsing")
 _CACHE: dict[tuple[str, str], Any] = {}  # one loaded model per (checkpoint, interface) and process
@@ -81,6 +80,7 @@ class CheckpointPolicy:
 
     name = "checkpoint"
     needs_env = False
+    needs_render = True  # the runner renders RGB-D observations for it
 
     def __init__(
         self,
@@ -256,11 +256,6 @@ def _finite_action(a: TaskAction) -> TaskAction:
     return TaskAction(*(v if math.isfinite(v) else 0.0 for v in a.velocity), a.behavior)
 
 
-def _finite(v: Any) -> float:
-    v = float(v)
-    return v if math.isfinite(v) else 1e6  # unreachable -> a large finite distance (as the runner logs it)
-
-
 def _safe(s: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in s) or "episode"
 
@@ -271,111 +266,9 @@ def _stable_seed(text: str) -> int:
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little") & ((1 << 63) - 1)
 
 
-register_policy("checkpoint", CheckpointPolicy)
-
-
 # --------------------------------------------------------------------------------------
-# Running a checkpoint through the runner (workers included)
+# Running a checkpoint through the runner
 # --------------------------------------------------------------------------------------
-
-
-def play_batch(envs: Sequence[Any], policies: Sequence["CheckpointPolicy"], episodes: Sequence[Any], max_steps: int | None = None) -> list[dict[str, Any]]:
-    """Episodes in lockstep, one env each, with one batched ``act_batch`` call per step (the
-    generation loop costs about the same for 1 or 16 rows on a CPU). Each record is what
-    ``eval.runner.play_episode`` writes for the episode (``step_ms`` is the batch's decision
-    time, shared by its rows), plus ``batch`` (the rows decided together)."""
-    import time
-
-    from ..tasks.suites import score_episode
-    from ..tasks.vln import sim_to_r2r
-    model = policies[0].model
-    n = len(episodes)
-    obs, infos, done = [None] * n, [[] for _ in range(n)], [False] * n
-    actions: list[list[dict[str, Any]]] = [[] for _ in range(n)]
-    step_ms: list[list[float]] = [[] for _ in range(n)]
-    reasoning: list[list[str]] = [[] for _ in range(n)]
-    limits = [ep.max_steps if max_steps is None else max_steps for ep in episodes]
-    for i, (env, pol, ep) in enumerate(zip(envs, policies, episodes)):
-        o, info = env.reset(options={"episode": ep.spec})
-        _after_reset(env)
-        pol.reset(ep)
-        obs[i] = o
-        infos[i].append(info)
-    while not all(done):
-        live = [i for i in range(n) if not done[i]]
-        t0 = time.perf_counter()
-        prep = [policies[i].prepare(obs[i], infos[i][-1]) for i in live]
-        outs = model.act_batch([p[0] for p in prep], [p[1] for p in prep], [p[2] for p in prep],
-                               sample=policies[live[0]].sample, **policies[live[0]].gen_kwargs())
-        outs = [policies[i].finish(o, obs[i], infos[i][-1]) for i, o in zip(live, outs)]
-        ms = round((time.perf_counter() - t0) * 1000.0, 3)
-        for i, out in zip(live, outs):
-            step_ms[i].append(ms)
-            actions[i].append(out.action.to_dict())
-            reasoning[i].append(out.reasoning)
-            o, _, term, trunc, info = envs[i].step(out.action)
-            obs[i] = o
-            infos[i].append(info)
-            if term or trunc or len(actions[i]) >= limits[i]:
-                done[i] = True
-    recs = []
-    for i, ep in enumerate(episodes):
-        inf = infos[i]
-        rec: dict[str, Any] = {
-            "episode_id": ep.episode_id,
-            "positions": [sim_to_r2r((float(x["position"][0]), float(x["position"][1]), 0.0)) for x in inf],
-            "geodesic_distances": [_finite(x["geodesic_distance_m"]) for x in inf],
-            "stopped": bool(inf[-1].get("stopped", False)),
-            "suite": ep.suite, "split": ep.split, "steps": len(actions[i]), "actions": actions[i], "step_ms": step_ms[i],
-            "reasoning": reasoning[i], "batch": n,
-        }
-        rec.update(score_episode(ep, inf, envs[i]))
-        recs.append(rec)
-    return recs
-
-
-def _after_reset(env: Any) -> None:
-    """The suites' simulator work-arounds after a reset (as the runner applies them), if any."""
-    try:
-        from ..tasks.suites import after_reset
-    except ImportError:
-        return
-    after_reset(env)
-
-
-def _play_chunks(cfg_dict: dict[str, Any], todo: Sequence[Any], batch: int, emit) -> None:
-    envs: list[Any] = []
-    opts = cfg_dict["policy_options"]
-    try:
-        for k in range(0, len(todo), batch):
-            chunk = list(todo[k:k + batch])
-            while len(envs) < len(chunk):
-                envs.append(make_render_env("go2", cfg_dict["image_size"]))
-            by_robot: dict[str, list[Any]] = {}
-            for ep in chunk:
-                by_robot.setdefault(ep.robot, []).append(ep)
-            for robot, eps in by_robot.items():
-                es = envs[:len(eps)] if robot == "go2" else [make_render_env(robot, cfg_dict["image_size"]) for _ in eps]
-                pols = [CheckpointPolicy(seed=cfg_dict["seed"], **opts) for _ in eps]
-                for rec in play_batch(es, pols, eps, cfg_dict["max_steps"]):
-                    emit(rec)
-                if robot != "go2":
-                    for e in es:
-                        e.close()
-    finally:
-        for e in envs:
-            e.close()
-
-
-def _worker(cfg_dict: dict[str, Any], episodes: list, batch: int, queue: Any) -> None:
-    """A spawned evaluation worker (importing this module registers ``checkpoint``)."""
-    try:
-        _play_chunks(cfg_dict, episodes, batch, lambda rec: queue.put(("ok", rec)))
-    except BaseException as e:  # report, then let the parent fail loudly
-        import traceback
-
-        queue.put(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
-    queue.put(("done", None))
 
 
 def make_render_env(robot: str, image_size: int):
@@ -404,22 +297,17 @@ def run_checkpoint(
     dtw: str = "fast",
     batch: int = 16,
     data: str | None = None,
+    executor: Any = None,
     **options: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint closed-loop; ``episodes`` is a count or a list of ``EvalEpisode``.
 
-    Writes what ``eval.runner.run_suite`` writes (``config.json``, ``episodes.jsonl``,
-    ``gt.json.gz``, ``metrics.json``; resumable, seeded, ``workers`` spawned processes) plus
-    ``traces/``. Episodes are played ``batch`` at a time in lockstep (``play_batch``), scored by
-    the suites' ``score_episode`` unchanged, on rendering envs (see ``make_render_env``)."""
-    import multiprocessing as mp
-    import sys
-    from dataclasses import asdict
-
-    from ..tasks.suites import build_episodes
-    from .episode_log import append_jsonl, iter_logged_ids, read_jsonl, write_json_any
-    from .metrics import suite_metrics_from_logs
-    from .runner import LOG_NAME, RunConfig, _drop_torn_tail
+    ``eval.runner.run`` with the ``checkpoint`` policy on rendering envs: it writes what
+    ``run_suite`` writes (``config.json``, ``episodes.jsonl``, ``gt.json.gz``,
+    ``metrics.json``; resumable, seeded, ``workers`` processes or a Ray cluster with
+    ``executor``) plus ``traces/``. Episodes are played ``batch`` at a time in lockstep
+    (``runner.play_batch``), scored by the suites' ``score_episode`` unchanged."""
+    from .runner import RunConfig, run
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -432,65 +320,10 @@ def run_checkpoint(
     cfg = RunConfig(
         policy="checkpoint", suite=suite, split=split, episodes=episodes if isinstance(episodes, int) else None,
         out=str(out), workers=workers, seed=seed, dtw=dtw, max_steps=max_steps, policy_options=opts, image_size=image_size,
-        data=data,
+        data=data, render=True, batch_envs=max(1, int(batch)),
     )
-    eps = build_episodes(suite, split, cfg.episodes, data=data) if episodes is None or isinstance(episodes, int) else list(episodes)
-    ids = [e.episode_id for e in eps]
-    if len(set(ids)) != len(ids):
-        raise ValueError("episode ids must be unique within a run")
-    load_checkpoint_policy(checkpoint, action_interface)  # fail early on a bad checkpoint
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n", encoding="utf-8")
-    gt = {e.episode_id: {"locations": e.reference} for e in eps if e.reference is not None}
-    if gt:
-        write_json_any(out / "gt.json.gz", gt)
-    log = out / LOG_NAME
-    logged = set(iter_logged_ids(log))
-    _drop_torn_tail(log)
-    todo = [e for e in eps if e.episode_id not in logged]
-    say = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
-    if logged:
-        say(f"resuming: {len(logged)} episodes already logged, {len(todo)} to run")
-
-    def short(k: int, rec: dict[str, Any]) -> str:
-        return f"[{k}/{len(todo)}] {rec['episode_id']}: steps={rec['steps']} stopped={rec['stopped']} success={rec.get('success')}"
-
-    k = [0]
-
-    def emit(rec: dict[str, Any]) -> None:
-        k[0] += 1
-        append_jsonl(log, rec)
-        say(short(k[0], rec))
-
-    if todo and workers == 1:
-        _play_chunks(asdict(cfg), todo, batch, emit)
-    elif todo:
-        ctx = mp.get_context("spawn")
-        queue = ctx.Queue()
-        n = min(workers, len(todo))
-        procs = [ctx.Process(target=_worker, args=(asdict(cfg), list(todo[i::n]), batch, queue), daemon=True) for i in range(n)]
-        for p in procs:
-            p.start()
-        done, error = 0, None
-        while done < n:
-            kind, payload = queue.get()
-            if kind == "done":
-                done += 1
-            elif kind == "error":
-                error = error or payload
-            else:
-                emit(payload)
-        for p in procs:
-            p.join()
-        if error:
-            raise RuntimeError(f"an evaluation worker failed:\n{error}")
-    rows = [(w, r) for w, r in read_jsonl(log) if str(r.get("episode_id")) in set(ids)]
-    metrics = suite_metrics_from_logs([r for _, r in rows], gt or None, dtw=dtw, where=[w for w, _ in rows])
-    metrics["policy"] = "checkpoint"
-    metrics["split"] = split
-    metrics["action_interface"] = action_interface
-    write_json_any(out / "metrics.json", metrics)
-    return metrics
+    eps = None if episodes is None or isinstance(episodes, int) else list(episodes)
+    return run(cfg, eps, progress=progress, executor=executor, extra_metrics={"action_interface": action_interface})
 
 
 def read_traces(trace_dir: str | os.PathLike) -> dict[str, list[dict[str, Any]]]:

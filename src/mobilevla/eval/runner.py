@@ -9,17 +9,26 @@
   ``mobilevla eval metrics --logs out/episodes.jsonl --gt out/gt.json.gz`` recomputes them;
 * ``metrics.json``: ``suite_metrics_from_logs`` of the whole log.
 
+Any registered policy (``eval.baselines``) is played the same way: the episodes still to run
+are cut into chunks, and each chunk is one task of an executor (``mobilevla.executor``: this
+process, a pool of ``spawn``ed workers, or a Ray cluster) that returns the chunk's log records.
+A policy with ``act_batch`` plays its chunk in lockstep (``play_batch``: one batched decision
+per step over the chunk's episodes, ``batch_envs`` at a time), any other plays one episode at a
+time with a fresh policy (``play_episode``).
+
 Runs are resumable (episodes already in ``episodes.jsonl`` are skipped), seeded (a policy's
 randomness is derived from ``seed`` and the episode id, so results do not depend on the number
-of workers) and may use several worker processes (``spawn`` context: MuJoCo renderers must not
-be forked). Only the parent writes the log.
+of workers, the chunking or the executor). Only the caller writes the log, a chunk's records
+as the chunk finishes: a worker that dies mid-chunk leaves nothing behind, and its chunk is run
+again (Ray retries it; a local run resumes on the next call). ``run_checkpoint``
+(``eval.model_policy``) is this runner with the ``checkpoint`` policy on rendering envs.
 """
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
-import multiprocessing as mp
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,6 +43,7 @@ from .metrics import suite_metrics_from_logs
 
 LOG_NAME = "episodes.jsonl"
 RESUME_KEYS = ("policy", "suite", "split", "seed", "data", "max_steps", "policy_options")  # must match to resume
+RUNTIME_OPTIONS = ("threads", "trace_dir", "save_frames")  # policy options that may change between a run and its resume
 
 
 @dataclass
@@ -51,7 +61,7 @@ class RunConfig:
     policy_options: dict[str, Any] = field(default_factory=dict)
     image_size: int = 64
     render: bool = False  # baselines read no pixels; a model policy needs rendering on
-    batch_envs: int = 1  # > 1: play this many episodes in lockstep when the policy has act_batch
+    batch_envs: int = 1  # episodes played in lockstep (one env each) when the policy has act_batch
 
     @classmethod
     def from_eval_config(cls, cfg: Any, out: str, **overrides: Any) -> "RunConfig":
@@ -74,6 +84,7 @@ class _Rollout:
         self.actions: list[dict[str, Any]] = []
         self.step_ms: list[float] = []
         self.reasoning: list[str] = []  # one entry per step ("" for policies that write none)
+        self.talks = False  # the policy returned PolicyOutput (its reasoning is logged, even if empty)
         self.policy_ms: list[dict[str, float]] = []
         self.limit = ep.max_steps if max_steps is None else max_steps
         self.done = self.limit <= 0
@@ -83,6 +94,7 @@ class _Rollout:
         self.step_ms.append(round(ms, 3))
         self.actions.append(action.to_dict())
         self.reasoning.append(po.reasoning if po is not None else "")
+        self.talks = self.talks or po is not None
         self.policy_ms.append(dict(po.timing_ms) if po is not None else {})
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
@@ -101,7 +113,7 @@ class _Rollout:
             "actions": self.actions,
             "step_ms": self.step_ms,
         }
-        if any(self.reasoning):
+        if self.talks or any(self.reasoning):
             rec["reasoning"] = self.reasoning  # aligned with actions, step by step
         if any(self.policy_ms):
             rec["policy_ms"] = self.policy_ms
@@ -124,9 +136,11 @@ def play_episode(env: Any, policy: Any, ep: EvalEpisode, max_steps: int | None =
 
 def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max_steps: int | None = None) -> list[dict[str, Any]]:
     """Several episodes in lockstep, one env each, with one ``policy.act_batch(observations,
-    infos)`` call per step over the episodes still running (batched model inference).
-    ``policy.reset(ep)`` is called for every episode first; ``step_ms`` is the batch time
-    divided by the batch size."""
+    infos)`` call per step over the episodes still running (batched model inference; the
+    generation loop costs about the same for 1 or 16 rows on a CPU). ``policy.reset(ep)`` is
+    called for every episode first. Each record is ``play_episode``'s, with ``step_ms`` the
+    batch's decision time (what each of its rows waited for), plus ``batch`` (the episodes
+    played together)."""
     if len(envs) < len(eps):
         raise ValueError(f"play_batch needs one env per episode: {len(envs)} envs for {len(eps)} episodes")
     rollouts = [_Rollout(env, ep, max_steps) for env, ep in zip(envs, eps)]
@@ -140,10 +154,10 @@ def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max
         outs = list(policy.act_batch([r.obs for r in live], [r.info for r in live]))
         if len(outs) != len(live):
             raise ValueError(f"act_batch returned {len(outs)} actions for {len(live)} observations")
-        ms = (time.perf_counter() - t0) * 1000.0 / len(live)
+        ms = (time.perf_counter() - t0) * 1000.0
         for r, out in zip(live, outs):
             r.apply(out, ms)
-    return [r.record() for r in rollouts]
+    return [dict(r.record(), batch=len(rollouts)) for r in rollouts]
 
 
 def _finite_geodesic(env: Any, info: dict[str, Any]) -> float:
@@ -170,87 +184,77 @@ def _finite_geodesic(env: Any, info: dict[str, Any]) -> float:
 
 
 # --------------------------------------------------------------------------------------
-# Workers
+# Chunks: what one task of the executor plays
 # --------------------------------------------------------------------------------------
 
 
-def _worker(cfg_dict: dict[str, Any], episodes: list[EvalEpisode], queue: Any) -> None:
-    cfg = RunConfig(**cfg_dict)
-    try:
-        envs: dict[str, Any] = {}
-        for ep in episodes:
-            env = envs.get(ep.robot)
-            if env is None:
-                env = envs[ep.robot] = make_env(ep.robot, cfg.image_size, cfg.render)
-            policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
-            queue.put(("ok", play_episode(env, policy, ep, cfg.max_steps)))
-        for env in envs.values():
-            env.close()
-    except BaseException as e:  # report, then let the parent fail loudly
-        import traceback
+class _EnvPool:
+    """The envs of one process, reused across chunks (one list per robot, render, image size)."""
 
-        queue.put(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
-    queue.put(("done", None))
+    def __init__(self) -> None:
+        self.envs: dict[tuple[str, int, bool], list[Any]] = {}
 
-
-def _run_serial(cfg: RunConfig, todo: Sequence[EvalEpisode], log: Path, progress: bool) -> None:
-    envs: dict[str, list[Any]] = {}
-    done = 0
-
-    def get_envs(robot: str, n: int) -> list[Any]:
-        have = envs.setdefault(robot, [])
+    def get(self, robot: str, n: int, image_size: int, render: bool) -> list[Any]:
+        have = self.envs.setdefault((robot, int(image_size), bool(render)), [])
         while len(have) < n:
-            have.append(make_env(robot, cfg.image_size, cfg.render))
+            have.append(make_env(robot, image_size, render))
         return have[:n]
 
-    try:
-        policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
-        batched = cfg.batch_envs > 1 and hasattr(policy, "act_batch")
-        step = cfg.batch_envs if batched else 1
-        for k in range(0, len(todo), step):
-            chunk = list(todo[k:k + step])
-            if batched and len({e.robot for e in chunk}) == 1:
-                recs = play_batch(get_envs(chunk[0].robot, len(chunk)), policy, chunk, cfg.max_steps)
-            else:
-                recs = []
-                for e in chunk:
-                    policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
-                    recs.append(play_episode(get_envs(e.robot, 1)[0], policy, e, cfg.max_steps))
-            for rec in recs:
-                append_jsonl(log, rec)
-                done += 1
-                if progress:
-                    print(f"[{done}/{len(todo)}] {rec['episode_id']}: {_short(rec)}", file=sys.stderr)
-    finally:
+    def close(self) -> None:
+        envs, self.envs = self.envs, {}
         for group in envs.values():
             for env in group:
                 env.close()
 
 
-def _run_parallel(cfg: RunConfig, todo: Sequence[EvalEpisode], log: Path, progress: bool) -> None:
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    n = min(cfg.workers, len(todo))
-    chunks = [list(todo[i::n]) for i in range(n)]
-    procs = [ctx.Process(target=_worker, args=(asdict(cfg), c, queue), daemon=True) for c in chunks]
-    for p in procs:
-        p.start()
-    done, k, error = 0, 0, None
-    while done < n:
-        kind, payload = queue.get()
-        if kind == "done":
-            done += 1
-        elif kind == "error":
-            error = error or payload
-        else:
-            k += 1
-            append_jsonl(log, payload)
-            if progress:
-                print(f"[{k}/{len(todo)}] {payload['episode_id']}: {_short(payload)}", file=sys.stderr)
-    for p in procs:
-        p.join()
-    if error:
-        raise RuntimeError(f"an evaluation worker failed:\n{error}")
+_POOL = _EnvPool()
+atexit.register(_POOL.close)
+
+
+def play_chunk(episodes: Sequence[EvalEpisode], cfg_dict: dict[str, Any], server: Any = None) -> list[dict[str, Any]]:
+    """One task: play ``episodes`` with the run's policy; returns their log records (the
+    lockstep groups' order: one group per robot). ``server``: a Ray policy actor
+    (``eval.policy_server``) that decides for this chunk instead of a local policy copy."""
+    cfg = RunConfig(**cfg_dict)
+    if server is not None:
+        from .policy_server import RemotePolicy
+
+        policy = RemotePolicy(server)
+    else:
+        policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
+    render = cfg.render or bool(getattr(policy, "needs_render", False))
+    if not hasattr(policy, "act_batch"):
+        recs = []
+        for ep in episodes:
+            policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
+            recs.append(play_episode(_POOL.get(ep.robot, 1, cfg.image_size, render)[0], policy, ep, cfg.max_steps))
+        return recs
+    groups: dict[str, list[EvalEpisode]] = {}
+    for ep in episodes:
+        groups.setdefault(ep.robot, []).append(ep)
+    recs = []
+    for robot, eps in groups.items():
+        recs += play_batch(_POOL.get(robot, len(eps), cfg.image_size, render), policy, eps, cfg.max_steps)
+        release = getattr(policy, "release", None)
+        if release is not None:
+            release([e.episode_id for e in eps])
+    return recs
+
+
+def _chunk_size(cfg: RunConfig, policy: Any) -> int:
+    return max(1, cfg.batch_envs) if hasattr(policy, "act_batch") else 1
+
+
+def _task_config(cfg: RunConfig) -> dict[str, Any]:
+    """The configuration a task receives: paths made absolute (a worker's working directory,
+    on another node above all, is not the caller's)."""
+    d = asdict(cfg)
+    opts = dict(d["policy_options"])
+    for k in ("checkpoint", "trace_dir"):
+        if isinstance(opts.get(k), str) and opts[k]:
+            opts[k] = str(Path(opts[k]).resolve())
+    d["policy_options"] = opts
+    return d
 
 
 def _short(rec: dict[str, Any]) -> str:
@@ -262,28 +266,36 @@ def _short(rec: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------
 
 
-def run_suite(cfg: RunConfig, progress: bool = False, episodes: Sequence[EvalEpisode] | None = None) -> dict[str, Any]:
-    """Play ``cfg.policy`` on the suite, write the logs and ``metrics.json``; return the metrics."""
+def run(cfg: RunConfig, episodes: Sequence[EvalEpisode] | None = None, *, progress: bool = False, executor: Any = None,
+        extra_metrics: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Play ``cfg.policy`` on ``episodes`` (default: the suite's), write the run's files into
+    ``cfg.out`` and return the metrics. ``executor``: ``mobilevla.executor.ExecutorConfig``
+    (or ``"local"`` / ``"ray"``; default local, ``cfg.workers`` processes)."""
+    from ..executor import as_executor, iter_chunks, map_unordered
+
+    ex = as_executor(executor)
     if cfg.workers < 1:
         raise ValueError(f"workers must be >= 1, got {cfg.workers}")
-    make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)  # fail early on a bad name
+    # fail early on a bad name or checkpoint (threads: the workers', not this process's)
+    probe = make_policy(cfg.policy, seed=cfg.seed, **{k: v for k, v in cfg.policy_options.items() if k != "threads"})
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     if episodes is None:
         episodes = build_episodes(cfg.suite, cfg.split, cfg.episodes, data=cfg.data)
+    episodes = list(episodes)
     ids = [e.episode_id for e in episodes]
     if len(set(ids)) != len(ids):
         raise ValueError("episode ids must be unique within a run")
     prev = out / "config.json"
     if prev.exists() and (out / LOG_NAME).exists():
         old = json.loads(prev.read_text(encoding="utf-8"))
-        diff = [k for k in RESUME_KEYS if old.get(k) != asdict(cfg).get(k)]
+        diff = [k for k in RESUME_KEYS if _resume_key(old.get(k), k) != _resume_key(asdict(cfg).get(k), k)]
         if diff:
             raise ValueError(
                 f"{out} holds a run with different {', '.join(f'{k}={old.get(k)!r}' for k in diff)}; "
                 "use another --out (resuming would mix two runs in one log)"
             )
-    prev.write_text(json.dumps(asdict(cfg), indent=2) + "\n", encoding="utf-8")
+    prev.write_text(json.dumps({**asdict(cfg), "executor": ex.to_dict()}, indent=2) + "\n", encoding="utf-8")
     gt = {e.episode_id: {"locations": e.reference} for e in episodes if e.reference is not None}
     if gt:
         write_json_any(out / "gt.json.gz", gt)
@@ -291,19 +303,57 @@ def run_suite(cfg: RunConfig, progress: bool = False, episodes: Sequence[EvalEpi
     logged = set(iter_logged_ids(log))
     _drop_torn_tail(log)
     todo = [e for e in episodes if e.episode_id not in logged]
-    if progress and logged:
-        print(f"resuming: {len(logged)} episodes already logged, {len(todo)} to run", file=sys.stderr)
+    say = (lambda m: print(m, file=sys.stderr, flush=True)) if progress else (lambda m: None)
+    if logged:
+        say(f"resuming: {len(logged)} episodes already logged, {len(todo)} to run")
     if todo:
-        if cfg.workers == 1:
-            _run_serial(cfg, todo, log, progress)
-        else:
-            _run_parallel(cfg, todo, log, progress)
-    rows = [(w, r) for w, r in read_jsonl(log) if str(r.get("episode_id")) in set(ids)]
+        chunks = iter_chunks(todo, _chunk_size(cfg, probe))
+        task_cfg = _task_config(cfg)
+        server = None
+        if ex.policy_actor and hasattr(probe, "act_batch"):
+            from .policy_server import start_policy_server
+
+            server = start_policy_server(task_cfg, ex)
+        del probe
+        in_process = cfg.workers == 1 and ex.kind == "local"
+        k = 0
+        try:
+            for recs in map_unordered(play_chunk, chunks, workers=cfg.workers, executor=ex, extra=(task_cfg, server)):
+                for rec in recs:
+                    k += 1
+                    append_jsonl(log, rec)
+                    say(f"[{k}/{len(todo)}] {rec['episode_id']}: {_short(rec)}")
+        except Exception as e:
+            if in_process:
+                raise
+            raise RuntimeError(f"an evaluation worker failed: {type(e).__name__}: {e}") from e
+        finally:
+            if in_process:
+                _POOL.close()  # this process's envs (a worker's live as long as the worker)
+            if server is not None:
+                from .policy_server import stop_policy_server
+
+                stop_policy_server(server)
+    want = set(ids)
+    rows = [(w, r) for w, r in read_jsonl(log) if str(r.get("episode_id")) in want]
     metrics = suite_metrics_from_logs([r for _, r in rows], gt or None, dtw=cfg.dtw, where=[w for w, _ in rows])
     metrics["policy"] = cfg.policy
     metrics["split"] = cfg.split
+    metrics.update(extra_metrics or {})
     write_json_any(out / "metrics.json", metrics)
     return metrics
+
+
+def run_suite(cfg: RunConfig, progress: bool = False, episodes: Sequence[EvalEpisode] | None = None, *,
+              executor: Any = None) -> dict[str, Any]:
+    """Play ``cfg.policy`` on the suite, write the logs and ``metrics.json``; return the metrics."""
+    return run(cfg, episodes, progress=progress, executor=executor)
+
+
+def _resume_key(v: Any, k: str) -> Any:
+    if k == "policy_options" and isinstance(v, dict):
+        return {kk: vv for kk, vv in v.items() if kk not in RUNTIME_OPTIONS}
+    return v
 
 
 def _drop_torn_tail(log: Path) -> None:

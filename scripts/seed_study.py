@@ -3,8 +3,8 @@
     python scripts/seed_study.py --runs runs/exp/quick-s0 runs/exp/quick-s1 runs/exp/quick-s2 \
         --split test --episodes 200 --fit 200 --out runs/exp/quick-study
 
-For every run folder (a demo ``--out`` whose training stages are finished; its checkpoint is the
-last stage's ``final/``), the learned-decoder policy plays:
+For every run folder (``mobilevla demo --train-only --seed S --out DIR``; its ``CHECKPOINT``
+file names the trained checkpoint), the learned-decoder policy plays:
 
 * ``--episodes`` episodes of ``--split`` (the demo's tiny R2R-style suite, episodes 1..N);
 * ``--fit`` of its own *training* episodes (train split, episodes 1..N: closed-loop fit).
@@ -25,7 +25,7 @@ from pathlib import Path
 
 
 def checkpoint_of(run: Path) -> Path:
-    f = run / "CKPT"
+    f = run / "CHECKPOINT"  # written by mobilevla demo --train-only
     if f.exists():
         return Path(f.read_text().strip())
     cands = sorted(run.glob("grpo-*/final")) or sorted(run.glob("sft-action-*/final"))

@@ -30,7 +30,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -165,17 +165,49 @@ PRESETS: dict[str, DemoPreset] = {
 }
 
 
+# The longer recipe (at most 2 hours on 2 cores, stage times summed): the quick preset plus one
+# round of DAgger on its training episodes (eval.rollouts; docs/training.md)
+PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagger_episodes=200, dagger_beta=0.5,
+                           dagger_steps=1000)
+
+
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
     p = subparsers.add_parser(name, help="the whole pipeline on the embedded tiny default (resumable)",
                               description="Simulator episodes -> CoT data engine -> SFT stage 1 and 2 -> GRPO -> "
                               "closed-loop evaluation -> report. Re-running skips finished stages.")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="smoke (< 3 min) | quick (default, <= 20 min)")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="smoke (< 3 min) | quick (default, <= 20 min) | study (quick + DAgger, <= 2 h)")
     p.add_argument("--out", default=None, help="run folder (default runs/demo-<preset>)")
     p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="evaluation worker processes")
     p.add_argument("--quiet", action="store_true", help="no per-step progress bars")
+    p.add_argument("--override", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change a preset field, e.g. --override dagger_rounds=1 (JSON values; repeatable)")
+    p.add_argument("--shared", default=None, help="folder for the stage folders (default --out): runs that share stages share them")
+    p.add_argument("--train-only", action="store_true", help="stop after training; print the checkpoint")
     p.set_defaults(func=_cmd_demo)
     return p
+
+
+def override_preset(preset: DemoPreset, items: list[str]) -> DemoPreset:
+    """``FIELD=VALUE`` items applied to a preset (VALUE parsed as JSON, else a string)."""
+    names = {f.name for f in fields(DemoPreset)}
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or key not in names or key == "name":
+            import difflib
+
+            near = difflib.get_close_matches(key, sorted(names), n=1)
+            raise SystemExit(f"mobilevla demo: --override {item!r}: unknown preset field {key!r}"
+                             + (f"; did you mean {near[0]!r}?" if near else ""))
+        try:
+            val = json.loads(raw)
+        except json.JSONDecodeError:
+            val = raw
+        if isinstance(getattr(preset, key), tuple) and isinstance(val, list):
+            val = tuple(val)
+        changes[key] = val
+    return replace(preset, **changes)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -184,8 +216,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         preset = replace(preset, seed=args.seed)
     if args.workers is not None:
         preset = replace(preset, workers=args.workers)
+    preset = override_preset(preset, args.override)
     out = Path(args.out or f"runs/demo-{preset.name}")
-    res = run_demo(preset, out, progress=not args.quiet)
+    if args.train_only:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "demo_config.json").write_text(json.dumps({"preset": asdict(preset)}, indent=1), encoding="utf-8")
+        _, ckpt = Pipeline(preset, out, progress=not args.quiet, shared=args.shared).train()
+        (out / "CHECKPOINT").write_text(str(ckpt) + "\n", encoding="utf-8")
+        print(ckpt)
+        return 0
+    res = run_demo(preset, out, progress=not args.quiet, shared=args.shared)
     print(res["tables_md"])
     print(f"\nreport: {out / 'report.md'}\nmetrics: {out / 'metrics.json'}", file=sys.stderr)
     return 0
@@ -658,13 +699,13 @@ class Pipeline:
         return ds, ck
 
 
-def run_demo(preset: DemoPreset, out: Path, progress: bool = True) -> dict[str, Any]:
+def run_demo(preset: DemoPreset, out: Path, progress: bool = True, shared: Path | None = None) -> dict[str, Any]:
     os.environ.setdefault("MUJOCO_GL", "egl")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     (out / "demo_config.json").write_text(json.dumps({"preset": asdict(preset)}, indent=1), encoding="utf-8")
-    pipe = Pipeline(preset, out, progress=progress)
+    pipe = Pipeline(preset, out, progress=progress, shared=shared)
     ds, ckpt = pipe.train()
     from .configuration import save_config
 
@@ -678,7 +719,7 @@ def run_demo(preset: DemoPreset, out: Path, progress: bool = True) -> dict[str, 
     data_stats = json.loads((ds.parent / "stats.json").read_text(encoding="utf-8")) if (ds.parent / "stats.json").exists() else {}
     res = build_demo_report(
         out, ev["runs"], preset=asdict(preset), checkpoint=str(ckpt), data_stats=data_stats,
-        training=_training_summary(out), timings={**pipe.stages.timings, "total": round(time.perf_counter() - t0, 2)},
+        training=_training_summary(pipe.shared), timings={**pipe.stages.timings, "total": round(time.perf_counter() - t0, 2)},
         html_pages=preset.html_pages,
     )
     return res

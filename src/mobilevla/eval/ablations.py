@@ -165,19 +165,19 @@ def measured_columns(runs: dict[str, Any], interface: str, rl_info: dict[str, An
 
 
 def ablation_presets() -> dict[str, Any]:
-    """The demo's presets (``quick`` with the parsing interface on every fold) plus ``medium``:
-    the quick preset's model and settings at about 40% of its training (48 train episodes, SFT-2
-    800 steps) and 2 folds of 16 val_unseen episodes, so that a row that retrains SFT takes about
-    5 minutes on 2 cores and one that only reruns the RL stage about 2."""
+    """The demo's presets plus ``medium`` (the quick preset's model and settings at about 40% of
+    its training: 48 train episodes, SFT-2 800 steps), all evaluated on **val_unseen**: ablations
+    are choices, and choices are made on val_unseen, never on the test split that the demo's
+    headline numbers come from. Every row plays 200 episodes (about 10 SR points visible with a
+    paired test), except ``smoke``'s."""
     from ..demo import PRESETS
 
     q = PRESETS["quick"]
-    medium = replace(q, name="medium", vln_train={"r2r": 48}, sft_long_steps=120, sft_action_steps=800, folds=2,
-                     eval_episodes=16, parsing_folds=2, quard_per_task=0, g1_per_task=0, html_pages=0)
-    # a row is evaluated with one interface, so the quick preset's parsing rows get all 3 folds
-    # (the demo evaluates parsing on fold 0 only, for time)
-    quick = replace(q, parsing_folds=q.folds)
-    return {**PRESETS, "quick": quick, "medium": medium}
+    medium = replace(q, name="medium", vln_train={"r2r": 48}, sft_long_steps=120, sft_action_steps=800,
+                     quard_per_task=0, g1_per_task=0, html_pages=0)
+    out = {k: replace(v, eval_split="val_unseen", interfaces=("decoder", "parsing"), parsing_folds=v.folds)
+           for k, v in {**PRESETS, "medium": medium}.items()}
+    return out
 
 
 def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablations", progress: bool = False) -> dict[str, Any]:
@@ -223,7 +223,7 @@ def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablat
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mobilevla.eval.ablations", description=__doc__.split("\n\n")[0])
     ap.add_argument("name", nargs="?", help=f"one of {sorted(ABLATIONS)} or 'all'")
-    ap.add_argument("--preset", choices=("smoke", "medium", "quick"), default="smoke")
+    ap.add_argument("--preset", choices=("smoke", "medium", "quick", "study"), default="smoke")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--list", action="store_true", help="list the ablations and their rows")
     ap.add_argument("--progress", action="store_true")

@@ -53,18 +53,21 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
                    "episode ids <suite>-<k>)")
     r.add_argument("--offset", type=int, default=0, help="with --shape: start at episode offset+1 of the split")
     r.add_argument("--out", required=True, help="output folder (resumable: logged episodes are skipped)")
-    r.add_argument("--workers", type=int, default=1, help="worker processes (spawn)")
+    r.add_argument("--workers", type=int, default=1, help="worker processes (spawn), or Ray tasks in flight")
     r.add_argument("--seed", type=int, default=0, help="policy seed")
     r.add_argument("--dtw", choices=("exact", "fast"), default="fast")
     r.add_argument("--data", default=None, help="R2R-CE/RxR-CE episode file to run instead of generated episodes")
     r.add_argument("--max-steps", type=int, default=None, help="override the suite's step limit")
     r.add_argument("--render", action="store_true", help="render RGB-D observations (model policies need them)")
     r.add_argument("--image-size", type=int, default=64, help="square image size when rendering")
+    from ..executor import add_cli_arguments
+
+    add_cli_arguments(r)
     r.set_defaults(func=_cmd_run)
 
     a = sub.add_parser("ablation", help="run one of the paper's ablation tables at tiny scale (or 'all', or --list)")
     a.add_argument("name", nargs="?", help="ablation name, or 'all'")
-    a.add_argument("--preset", choices=("smoke", "medium", "quick"), default="smoke")
+    a.add_argument("--preset", choices=("smoke", "medium", "quick", "study"), default="smoke")
     a.add_argument("--out", default="runs/ablations")
     a.add_argument("--list", action="store_true", help="list the ablations and their rows")
     a.set_defaults(func=_cmd_ablation)
@@ -158,12 +161,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         image_size=args.image_size,
     )
     try:
-        metrics = run_suite(cfg, progress=True, episodes=args.episode_list)
+        metrics = run_suite(cfg, progress=True, episodes=args.episode_list, executor=_executor(args))
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(metrics))
     return 0
+
+
+def _executor(args: argparse.Namespace):
+    from ..executor import from_cli
+
+    return from_cli(args)
 
 
 def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
@@ -190,6 +199,7 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             dtw=args.dtw,
             batch=args.batch,
             data=args.data,
+            executor=_executor(args),
         )
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)

@@ -14,8 +14,7 @@ from PIL import Image
 
 from mobilevla.data.config import DataConfig
 from mobilevla.data.convert import import_authors_jsonl, import_quard_log, import_r2r_ce
-from mobilevla.data.engine import generate, load_sources
-from mobilevla.data.review import import_verdicts
+from mobilevla.data.engine import generate, import_verdicts, load_sources
 from mobilevla.data.synthetic import write_corridor_trajectory
 from mobilevla.schema import validate_file
 from mobilevla.trajectory import Trajectory

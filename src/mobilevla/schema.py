@@ -38,6 +38,7 @@ from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from .io import iter_jsonl_lines
 from .types import DEFAULT_BEHAVIORS, BehaviorVocab, NavCommand, TaskAction
 
 SPLITS = ("train", "val", "test")
@@ -543,14 +544,6 @@ def check_observation_files(obs: dict[str, Any], jsonl_dir: Path, root: Path | N
     return out
 
 
-def iter_jsonl(path: str | os.PathLike) -> Iterator[tuple[int, str]]:
-    """Yield ``(line_number, raw_line)`` one at a time (constant memory). Blank lines skipped."""
-    with open(path, "r", encoding="utf-8") as fh:
-        for n, line in enumerate(fh, start=1):
-            if line.strip():
-                yield n, line
-
-
 def _line_problems(obj: Any, literals: list[str], vocab: BehaviorVocab, stage: str | None) -> Iterator[tuple[str, str, bool]]:
     """``(field, message, warning)`` for one parsed line."""
     for name in dict.fromkeys(literals):
@@ -583,7 +576,7 @@ def validate_file(
     seen: dict[bytes, int] = {}
     shown = str(path)
     try:
-        lines = iter_jsonl(path)
+        lines = iter_jsonl_lines(path)
         for n, raw in lines:
             try:
                 obj, literals = _loads(raw)
@@ -616,7 +609,7 @@ def iter_records(path: str | os.PathLike, vocab: BehaviorVocab | None = None, st
     without an id is named ``FILE:LINE``."""
     vocab = vocab or BehaviorVocab()
     name = Path(path).name
-    for n, raw in iter_jsonl(path):
+    for n, raw in iter_jsonl_lines(path):
         try:
             obj, _ = _loads(raw)
         except (ValueError, RecursionError) as e:
@@ -679,5 +672,4 @@ __all__ = [
     "check_observation_files",
     "read_records",
     "write_records",
-    "iter_jsonl",
 ]

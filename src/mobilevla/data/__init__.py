@@ -19,7 +19,7 @@ _EXPORTS = {
     "Teacher": "teachers", "TeacherReply": "teachers", "TemplateTeacher": "teachers", "OpenAICompatibleTeacher": "teachers",
     "TeacherCache": "teachers", "TeacherError": "teachers", "build_teacher": "teachers",
     "check": "quality", "QCResult": "quality", "statistics": "quality", "statistics_markdown": "quality",
-    "import_verdicts": "review", "write_review_queue": "review",
+    "import_verdicts": "engine", "write_review_queue": "review", "merge_verdicts": "review",
     "import_authors_jsonl": "convert", "import_r2r_ce": "convert", "import_quard_log": "convert",
     "load_template": "prompts", "write_corridor_trajectory": "synthetic", "record_preset": "simsource",
 }

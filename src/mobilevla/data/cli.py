@@ -229,7 +229,7 @@ def _stats(args: argparse.Namespace) -> int:
 
 def _review_import(args: argparse.Namespace) -> int:
     from .quality import statistics_markdown
-    from .review import import_verdicts
+    from .engine import import_verdicts
 
     try:
         stats = import_verdicts(args.out, args.verdicts)

@@ -26,6 +26,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from ..io import iter_jsonl, iter_jsonl_lines, parse_json_line
 from ..schema import MODALITIES, CoTRecord, resolve_path, validate_record, write_records
 from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
 from ..types import BehaviorVocab, Pose2D, TaskAction
@@ -53,47 +54,44 @@ def import_authors_jsonl(path: str | os.PathLike, out_dir: str | os.PathLike, *,
     path, out = Path(path), Path(out_dir)
     base = Path(root) if root else path.parent
     records, problems = [], []
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, start=1):
-            if not line.strip():
+    for n, line in iter_jsonl_lines(path):
+        try:
+            obj = parse_json_line(f"{path}:{n}: json", line)
+        except ValueError as e:
+            problems.append(str(e))
+            continue
+        errs = validate_record(obj, vocab=vocab)
+        if errs:
+            problems.extend(f"{path}:{n}: {f}: {m}" for f, m in errs)
+            continue
+        if train_only and obj["split"] != "train":
+            continue
+        obs, missing = {}, None
+        for mod in MODALITIES:
+            spec = obj["observation"].get(mod)
+            if spec is None:
                 continue
-            try:
-                obj = json.loads(line)
-            except ValueError as e:
-                problems.append(f"{path}:{n}: json: invalid JSON: {e}")
-                continue
-            errs = validate_record(obj, vocab=vocab)
-            if errs:
-                problems.extend(f"{path}:{n}: {f}: {m}" for f, m in errs)
-                continue
-            if train_only and obj["split"] != "train":
-                continue
-            obs, missing = {}, None
-            for mod in MODALITIES:
-                spec = obj["observation"].get(mod)
-                if spec is None:
-                    continue
-                rels = [spec["features"]] if "features" in spec else list(spec["paths"])
-                new = []
-                for rel in rels:
-                    src = resolve_path(rel, path.parent, base)
-                    if not src.exists():
-                        missing = f"{path}:{n}: observation.{mod}: file not found: {src}"
-                        break
-                    dst_rel = (f"obs/authors/{safe_relpath(rel)}" if not Path(rel).is_absolute()
-                               else f"obs/authors/abs/{safe_name(src.name)}")
-                    _copy(src, under(out, out / dst_rel))
-                    new.append(dst_rel)
-                if missing:
+            rels = [spec["features"]] if "features" in spec else list(spec["paths"])
+            new = []
+            for rel in rels:
+                src = resolve_path(rel, path.parent, base)
+                if not src.exists():
+                    missing = f"{path}:{n}: observation.{mod}: file not found: {src}"
                     break
-                obs[mod] = {"features": new[0]} if "features" in spec else {"paths": new}
+                dst_rel = (f"obs/authors/{safe_relpath(rel)}" if not Path(rel).is_absolute()
+                           else f"obs/authors/abs/{safe_name(src.name)}")
+                _copy(src, under(out, out / dst_rel))
+                new.append(dst_rel)
             if missing:
-                problems.append(missing)
-                continue
-            rec = CoTRecord.from_dict(obj, default_id=f"{path.name}:{n}")
-            rec.observation = obs
-            rec.provenance = dict(rec.provenance, source="authors-jsonl", imported_from=f"{path}:{n}")
-            records.append(rec)
+                break
+            obs[mod] = {"features": new[0]} if "features" in spec else {"paths": new}
+        if missing:
+            problems.append(missing)
+            continue
+        rec = CoTRecord.from_dict(obj, default_id=f"{path.name}:{n}")
+        rec.observation = obs
+        rec.provenance = dict(rec.provenance, source="authors-jsonl", imported_from=f"{path}:{n}")
+        records.append(rec)
     write_records(out / "mobilevla_cot.jsonl", records)
     return len(records), problems
 
@@ -181,31 +179,24 @@ def import_quard_log(path: str | os.PathLike, out_dir: str | os.PathLike, *, emb
     import numpy as np
 
     path, out = Path(path), Path(out_dir)
-    eps: dict[str, list[tuple[int, dict]]] = {}
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                d = json.loads(line)
-            except ValueError as e:
-                raise ValueError(f"{path}:{n}: json: invalid JSON: {e}") from None
-            for key in ("episode_id", "instruction", "step", "rgb", "velocity"):
-                if key not in d:
-                    raise ValueError(f"{path}:{n}: {key}: missing")
-            vel = d["velocity"]
-            if not (isinstance(vel, list) and len(vel) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vel)):
-                raise ValueError(f"{path}:{n}: velocity: must be 3 numbers [vx, vy, omega]")
-            eps.setdefault(str(d["episode_id"]), []).append((n, d))
+    eps: dict[str, list[tuple[str, dict]]] = {}
+    for where, d in iter_jsonl(path):
+        for key in ("episode_id", "instruction", "step", "rgb", "velocity"):
+            if key not in d:
+                raise ValueError(f"{where}: {key}: missing")
+        vel = d["velocity"]
+        if not (isinstance(vel, list) and len(vel) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vel)):
+            raise ValueError(f"{where}: velocity: must be 3 numbers [vx, vy, omega]")
+        eps.setdefault(str(d["episode_id"]), []).append((where, d))
     written = []
     for eid, rows in eps.items():
         rows.sort(key=lambda r: int(r[1]["step"]))
         folder = under(out, out / safe_name(f"quard-{eid}"))
         steps = []
-        for i, (n, d) in enumerate(rows):
+        for i, (where, d) in enumerate(rows):
             src = path.parent / d["rgb"]
             if not src.exists():
-                raise ValueError(f"{path}:{n}: rgb: file not found: {src}")
+                raise ValueError(f"{where}: rgb: file not found: {src}")
             dst = folder / frame_paths(i)["rgb"]
             dst.parent.mkdir(parents=True, exist_ok=True)
             if src.suffix.lower() == ".png":
@@ -216,7 +207,7 @@ def import_quard_log(path: str | os.PathLike, out_dir: str | os.PathLike, *, emb
             if d.get("depth"):
                 dsrc = path.parent / d["depth"]
                 if not dsrc.exists():
-                    raise ValueError(f"{path}:{n}: depth: file not found: {dsrc}")
+                    raise ValueError(f"{where}: depth: file not found: {dsrc}")
                 ddst = folder / frame_paths(i)["depth"]
                 ddst.parent.mkdir(parents=True, exist_ok=True)
                 np.save(ddst, np.load(dsrc, allow_pickle=False).astype(np.float32))

@@ -31,17 +31,18 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+from ..io import atomic_write_text, iter_jsonl_lines, parse_json_line, read_jsonl_values
 from ..schema import write_records
 from ..types import BehaviorVocab
 from .config import DataConfig
 from .quality import QCResult, check, statistics, statistics_markdown, to_record
 from .requests import AnnotationRequest, SourceTrajectory, plan_requests
+from .review import VERDICTS, merge_verdicts, read_verdicts, write_review_queue
 from .teachers import Teacher, TeacherReply, build_teacher
 
 DATASET_FILE = "mobilevla_cot.jsonl"
 JOURNAL = "work/generations.jsonl"
 RUN_FILE = "work/run.json"
-VERDICTS = "review/verdicts.jsonl"
 
 
 class ResumeMismatch(ValueError):
@@ -90,17 +91,16 @@ class Journal:
         out: dict[str, dict[str, Any]] = {}
         if not path.exists():
             return out
-        with open(path, encoding="utf-8") as fh:
-            for line in fh:
-                if not line.endswith("\n"):
-                    break  # torn tail
-                try:
-                    e = json.loads(line)
-                except ValueError:
-                    continue
-                old = out.get(e.get("id"))
-                if old is None or (old["meta"].get("error") and not e["meta"].get("error")):
-                    out[e["id"]] = e
+        for n, line in iter_jsonl_lines(path):
+            if not line.endswith("\n"):
+                break  # torn tail
+            try:
+                e = parse_json_line(f"{path}:{n}", line)
+            except ValueError:
+                continue
+            old = out.get(e.get("id"))
+            if old is None or (old["meta"].get("error") and not e["meta"].get("error")):
+                out[e["id"]] = e
         return out
 
 
@@ -132,34 +132,6 @@ def materialize_observation(req: AnnotationRequest, out_dir: Path) -> dict[str, 
             paths.append(dst_rel)
         obs[mod] = {"paths": paths}
     return obs
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
-def read_verdicts(path: Path) -> dict[str, dict[str, Any]]:
-    """id -> the last verdict given for it (``{"id", "verdict": accept|reject, "reason"}``)."""
-    out: dict[str, dict[str, Any]] = {}
-    if not path.exists():
-        return out
-    with open(path, encoding="utf-8") as fh:
-        for n, line in enumerate(fh, start=1):
-            if not line.strip():
-                continue
-            try:
-                v = json.loads(line)
-            except ValueError as e:
-                raise ValueError(f"{path}:{n}: json: invalid JSON: {e}") from None
-            if not isinstance(v, dict) or not isinstance(v.get("id"), str):
-                raise ValueError(f"{path}:{n}: id: missing or not a string")
-            if v.get("verdict") not in ("accept", "reject"):
-                raise ValueError(f"{path}:{n}: verdict: must be 'accept' or 'reject', got {v.get('verdict')!r}")
-            out[v["id"]] = v
-    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -246,7 +218,7 @@ def generate(
                 raise ResumeMismatch(f"{out}: its journal was made with different {diff} "
                                      f"({', '.join(f'{k}={old.get(k)!r}' for k in diff)}); use a new --out folder")
         else:
-            _atomic_text(run_file, json.dumps(sig, indent=1))
+            atomic_write_text(run_file, json.dumps(sig, indent=1))
         save_plan(out, plan, cfg)
         done = Journal.read(out / JOURNAL)
         todo = [r for r in plan if r.id not in done or (retry_errors and done[r.id]["meta"].get("error"))]
@@ -315,8 +287,6 @@ def _annotate_all(todo: list[AnnotationRequest], teacher: Teacher, journal: Jour
 
 def finalize(out_dir: str | os.PathLike, plan: list[AnnotationRequest], cfg: DataConfig, *, vocab: BehaviorVocab | None = None) -> dict[str, Any]:
     """QC every journaled reply, write the dataset, the rejects, the statistics and the review queue."""
-    from .review import write_review_queue
-
     vocab = vocab or BehaviorVocab()
     out = Path(out_dir)
     entries = Journal.read(out / JOURNAL)
@@ -346,8 +316,8 @@ def finalize(out_dir: str | os.PathLike, plan: list[AnnotationRequest], cfg: Dat
     stats = statistics(results)
     stats["planned"] = len(plan)
     stats["generated"] = len(results)
-    _atomic_text(out / "stats.json", json.dumps(stats, indent=1))
-    _atomic_text(out / "stats.md", statistics_markdown(stats))
+    atomic_write_text(out / "stats.json", json.dumps(stats, indent=1))
+    atomic_write_text(out / "stats.md", statistics_markdown(stats))
     write_review_queue(out, queue)
     return stats
 
@@ -356,8 +326,8 @@ def save_plan(out: Path, plan: list[AnnotationRequest], cfg: DataConfig) -> None
     """Keep the plan and config so review import and ``finalize_dir`` need no trajectories."""
     from ..configuration import to_dict
 
-    _atomic_text(out / "work" / "plan.jsonl", "".join(json.dumps(asdict(r), separators=(",", ":")) + "\n" for r in plan))
-    _atomic_text(out / "work" / "config.json", json.dumps(to_dict(cfg), indent=1))
+    atomic_write_text(out / "work" / "plan.jsonl", "".join(json.dumps(asdict(r), separators=(",", ":")) + "\n" for r in plan))
+    atomic_write_text(out / "work" / "config.json", json.dumps(to_dict(cfg), indent=1))
 
 
 def load_plan(out_dir: str | os.PathLike) -> tuple[list[AnnotationRequest], DataConfig]:
@@ -367,7 +337,7 @@ def load_plan(out_dir: str | os.PathLike) -> tuple[list[AnnotationRequest], Data
     p = out / "work" / "plan.jsonl"
     if not p.exists():
         raise FileNotFoundError(f"{out}: not a data-engine output folder (no work/plan.jsonl)")
-    plan = [AnnotationRequest(**json.loads(line)) for line in p.read_text(encoding="utf-8").splitlines() if line.strip()]
+    plan = [AnnotationRequest(**d) for d in read_jsonl_values(p)]
     cfg = from_dict(DataConfig, json.loads((out / "work" / "config.json").read_text(encoding="utf-8")))
     return plan, cfg
 
@@ -376,6 +346,12 @@ def finalize_dir(out_dir: str | os.PathLike, vocab: BehaviorVocab | None = None)
     """Redo QC and every output of a finished (or interrupted) run from its journal and verdicts."""
     plan, cfg = load_plan(out_dir)
     return finalize(out_dir, plan, cfg, vocab=vocab)
+
+
+def import_verdicts(out_dir: str | os.PathLike, verdicts_file: str | os.PathLike, vocab: BehaviorVocab | None = None) -> dict[str, Any]:
+    """Merge a reviewer's verdicts file into the folder (``review.merge_verdicts``) and redo QC. Returns the stats."""
+    merge_verdicts(out_dir, verdicts_file)
+    return finalize_dir(out_dir, vocab=vocab)
 
 
 def load_sources(folders: Iterable[str | os.PathLike]) -> list[SourceTrajectory]:
@@ -393,4 +369,5 @@ def load_sources(folders: Iterable[str | os.PathLike]) -> list[SourceTrajectory]
     return out
 
 
-__all__ = ["generate", "finalize", "load_sources", "GenerateResult", "Journal", "ResumeMismatch", "read_verdicts", "DATASET_FILE", "finalize_dir", "load_plan"]
+__all__ = ["generate", "finalize", "load_sources", "GenerateResult", "Journal", "ResumeMismatch", "DATASET_FILE", "finalize_dir",
+           "load_plan", "import_verdicts"]

@@ -3,8 +3,9 @@
 ``OUT/review/queue.jsonl`` holds one item per sample that reached stage 4 (its frames, the
 instruction, the reasoning and answer, the automatic verifier's verdict). ``index.html`` shows
 the frames and the text, with accept / reject buttons that build a ``verdicts.jsonl`` to
-download (no server needed). ``import_verdicts`` checks such a file, merges it into
-``OUT/review/verdicts.jsonl`` and re-runs QC, so the dataset and statistics reflect it.
+download (no server needed). ``merge_verdicts`` checks such a file and merges it into
+``OUT/review/verdicts.jsonl``; ``engine.import_verdicts`` does that and re-runs QC, so the
+dataset and statistics reflect it (``engine.finalize`` applies the verdicts).
 
 Verdict line: ``{"id": "...", "verdict": "accept" | "reject", "reason": "hallucination"}``.
 """
@@ -17,17 +18,16 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..schema import parse_output
+from ..io import atomic_write_text, iter_jsonl, read_jsonl_values
+from ..schema import parse_output, write_records
 
 QUEUE = "review/queue.jsonl"
 PAGE = "review/index.html"
+VERDICTS = "review/verdicts.jsonl"
 
 
 def write_review_queue(out_dir: str | os.PathLike, items: list[tuple[Any, Any]]) -> Path:
     """``items``: ``(CoTRecord, QCResult)`` pairs that reached the manual stage."""
-    from ..schema import write_records
-    from .engine import _atomic_text
-
     out = Path(out_dir)
     rows = []
     for rec, res in items:
@@ -39,7 +39,7 @@ def write_review_queue(out_dir: str | os.PathLike, items: list[tuple[Any, Any]])
                      "by": res.manual},
         })
     write_records(out / QUEUE, rows)
-    _atomic_text(out / PAGE, render_html(rows))
+    atomic_write_text(out / PAGE, render_html(rows))
     return out / QUEUE
 
 
@@ -82,22 +82,31 @@ def render_html(rows: list[dict[str, Any]]) -> str:
     return "\n".join(parts)
 
 
-def import_verdicts(out_dir: str | os.PathLike, verdicts_file: str | os.PathLike) -> dict[str, Any]:
-    """Validate a verdicts file, merge it into the folder's verdicts, and re-run QC. Returns the stats."""
-    from .engine import VERDICTS, finalize_dir, read_verdicts
+def read_verdicts(path: Path) -> dict[str, dict[str, Any]]:
+    """id -> the last verdict given for it (``{"id", "verdict": accept|reject, "reason"}``).
 
+    A missing file has none; a bad line raises ``ValueError`` naming ``FILE:LINE: field``."""
+    out: dict[str, dict[str, Any]] = {}
+    if not path.exists():
+        return out
+    for where, v in iter_jsonl(path):
+        if not isinstance(v, dict) or not isinstance(v.get("id"), str):
+            raise ValueError(f"{where}: id: missing or not a string")
+        if v.get("verdict") not in ("accept", "reject"):
+            raise ValueError(f"{where}: verdict: must be 'accept' or 'reject', got {v.get('verdict')!r}")
+        out[v["id"]] = v
+    return out
+
+
+def merge_verdicts(out_dir: str | os.PathLike, verdicts_file: str | os.PathLike) -> Path:
+    """Validate a verdicts file against the folder's queue and merge it into its verdicts file."""
     out = Path(out_dir)
     new = read_verdicts(Path(verdicts_file))  # raises ValueError naming file:line:field
-    queue_ids = set()
     qpath = out / QUEUE
-    if qpath.exists():
-        queue_ids = {json.loads(l)["id"] for l in qpath.read_text(encoding="utf-8").splitlines() if l.strip()}
+    queue_ids = {q["id"] for q in read_jsonl_values(qpath)} if qpath.exists() else set()
     unknown = sorted(set(new) - queue_ids)
     if unknown:
         raise ValueError(f"{verdicts_file}: {len(unknown)} id(s) are not in {qpath}: {unknown[:5]}")
     merged = read_verdicts(out / VERDICTS)
     merged.update(new)
-    from .engine import _atomic_text
-
-    _atomic_text(out / VERDICTS, "".join(json.dumps(v, ensure_ascii=False) + "\n" for v in merged.values()))
-    return finalize_dir(out)
+    return atomic_write_text(out / VERDICTS, "".join(json.dumps(v, ensure_ascii=False) + "\n" for v in merged.values()))

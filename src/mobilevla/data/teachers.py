@@ -1,9 +1,9 @@
 """Teachers: anything that turns an ``AnnotationRequest`` into ``<think>..</think><answer>..</answer>``.
 
-The interface is one method, ``annotate(request) -> TeacherReply``; a teacher never raises for
-a bad reply or a failed request: it returns the text it got (possibly empty) and says what went
-wrong in ``meta["error"]`` / ``meta["finish_reason"]`` / ``meta["refusal"]``, so the engine can
-count it and the quality-control stages filter it.
+The interface (``teacher_base``) is one method, ``annotate(request) -> TeacherReply``; a teacher
+never raises for a bad reply or a failed request: it returns the text it got (possibly empty)
+and says what went wrong in ``meta["error"]`` / ``meta["finish_reason"]`` / ``meta["refusal"]``,
+so the engine can count it and the quality-control stages filter it.
 
 * ``TemplateTeacher`` (``template_teacher.py``): offline, deterministic, the embedded default.
 * ``OpenAICompatibleTeacher``: any OpenAI-compatible chat endpoint (Gemini's
@@ -23,35 +23,13 @@ import random
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 from urllib.parse import urlparse
 
 from .prompts import load_template
+from .teacher_base import Teacher, TeacherError, TeacherReply
 from .template_teacher import TemplateTeacher
-
-
-@dataclass
-class TeacherReply:
-    text: str
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        return not self.meta.get("error") and not self.meta.get("refusal") and self.meta.get("finish_reason", "stop") == "stop"
-
-
-class Teacher(Protocol):
-    name: str
-    version: str
-    concurrency: int
-
-    def annotate(self, request) -> TeacherReply: ...
-
-
-class TeacherError(RuntimeError):
-    """A teacher that cannot be built (bad configuration, missing API key)."""
 
 
 # --------------------------------------------------------------------------------------

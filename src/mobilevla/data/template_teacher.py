@@ -7,13 +7,13 @@ them, ``data.step_facts=privileged``), with phrasing varied by a generator seede
 id: the same sample always gets the same text.
 
 Every decision the text states is made by one token shared by all of its phrasings, written
-before anything uncertain (template-v3). The goal's visibility is "The goal is" + "not" / "in",
-and the step's decision opens with "So" (a move) or "I" (the stop). In template-v2 the goal
-not in view was "The green stool is not in view yet": after "The", the tiny model's probability
-of "not in view" was split over the colour words (white 0.18, black 0.14, gray 0.10, ... green
-0.06 on a step-1 training record) while the goal in view was one token, "goal" (0.25), so greedy
-decoding claimed the goal in view, and stopped, at 28 of 64 training records of steps 1-4
-where the labels did so at 4 (docs/results.md, seventh session).
+before anything uncertain. The goal's visibility is "The goal is" + "not" / "in", and the
+step's decision opens with "So" (a move) or "I" (the stop). Why: where one outcome is phrased
+with the goal's name ("The green stool is not in view yet") and the other with one word ("The
+goal is in view"), a small model's probability of the first is split over the colour words
+(white 0.18, black 0.14, gray 0.10, ... green 0.06 after "The" on a step-1 training record)
+while the second is one token ("goal", 0.25), so greedy decoding claims the goal in view, and
+stops: at 28 of 64 training records of steps 1-4 where the labels did so at 4.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import random
 from typing import Any
 
 from ..schema import format_output
+from .teacher_base import TeacherReply
 
 TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view; v3: one decision token (module doc)
 
@@ -165,9 +166,7 @@ class TemplateTeacher:
     version = TEMPLATE_VERSION
     concurrency = 1
 
-    def annotate(self, request) -> "TeacherReply":
-        from .teachers import TeacherReply
-
+    def annotate(self, request) -> TeacherReply:
         rng = _rng(request.id)
         f = request.facts
         g = request.granularity

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..eval.episode_log import read_json_any, write_json_any
+from ..io import read_json_any, write_json_any
 
 SPLITS = ("train", "val_seen", "val_unseen")
 SUCCESS_RADIUS_M = 3.0

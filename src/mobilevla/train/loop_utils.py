@@ -27,6 +27,8 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 import torch
 
+from ..io import atomic_write_text, iter_jsonl_lines, parse_json_line, read_jsonl_values
+
 TRAIN_STATE_TENSORS = "train_state.safetensors"
 TRAIN_STATE_JSON = "train_state.json"
 MODEL_DIR = "model"
@@ -169,29 +171,24 @@ def truncate_log(path: str | os.PathLike, last_step: int) -> int:
     if not path.exists():
         return 0
     kept, dropped = [], 0
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            if not line.strip():
-                continue
-            try:
-                step = int(json.loads(line).get("step", 0))
-            except (ValueError, TypeError, AttributeError):
-                dropped += 1  # a torn last line of a crashed run
-                continue
-            if step <= last_step:
-                kept.append(line if line.endswith("\n") else line + "\n")
-            else:
-                dropped += 1
+    for n, line in iter_jsonl_lines(path):
+        try:
+            step = int(parse_json_line(f"{path}:{n}", line).get("step", 0))
+        except (ValueError, TypeError, AttributeError):
+            dropped += 1  # a torn last line of a crashed run
+            continue
+        if step <= last_step:
+            kept.append(line if line.endswith("\n") else line + "\n")
+        else:
+            dropped += 1
     if dropped:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(kept), encoding="utf-8")
-        os.replace(tmp, path)
+        atomic_write_text(path, "".join(kept))
     return dropped
 
 
 def read_log(path: str | os.PathLike) -> list[dict[str, Any]]:
-    with open(path, encoding="utf-8") as fh:
-        return [json.loads(line) for line in fh if line.strip()]
+    """The rows of a run's ``log.jsonl``; a line that is not JSON raises naming ``FILE:LINE``."""
+    return read_jsonl_values(path)
 
 
 # --------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ TaskAction, the equivalent discrete VLN-CE command, the objects in view with bea
 distance, progress along the path, the next turn, the free distance ahead and the room.
 
 QUARD episodes (``task`` = ``quard_<name>``, goal geometry in ``params["quard"]``, rules in
-``tasks.quard_rules``) are carried out the way the suites score them: ``quard_go_to`` /
+``sim.quard_rules``) are carried out the way the suites score them: ``quard_go_to`` /
 ``quard_go_avoid`` stop at the approach distance (``QUARD_APPROACH_M`` from the target, whose
 centre may be solid), ``quard_distinguish`` turns in place to face the named target,
 ``quard_unload`` drives until the carried ball is over the tray and runs ``unload``;
@@ -55,14 +55,12 @@ from ..trajectory import ObjectInView, StepLabel, Trajectory, frame_paths
 from ..types import NavCommand, Pose2D, TaskAction, executed_nav_command
 from .episode import EpisodeSpec
 from .navgrid import path_length
+from .pathfollow import LOOKAHEAD_M, closest_on_path, next_turn, point_at, wrap
+from .quard_rules import QuardGoal, QuardState, quard_success
 
 
 QUARD_APPROACH_M = 0.7  # go_to / go_avoid: stop this close to the target (success is < 1.0 m)
 UNLOAD_ALIGN_M = 0.04  # unload: the carried ball this close (planar) to the tray centre (success < 0.10 m)
-
-
-def _wrap(a: float) -> float:
-    return math.remainder(a, 2 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -95,7 +93,7 @@ class Perturbation:
 class ExpertPolicy:
     """Shortest-path follower + skill sequencer for one ``MobileVLAEnv`` episode."""
 
-    def __init__(self, env, stop_distance_m: float = 0.3, lookahead_m: float = 0.6, speed_frac: float = 0.6,
+    def __init__(self, env, stop_distance_m: float = 0.3, lookahead_m: float = LOOKAHEAD_M, speed_frac: float = 0.6,
                  visible_stop_m: float | None = None, visible_stop_deg: float = 20.0, face_turn_frac: float = 1.0):
         self.env = env
         self.face_turn_frac = face_turn_frac  # the final turn toward the goal object: fraction of the omega limit
@@ -173,41 +171,13 @@ class ExpertPolicy:
     # ------------------------------------------------------------------ path geometry
     def _closest(self, x: float, y: float) -> tuple[int, float, float]:
         """(segment index, distance to the path, arc length at the projection) from the current segment on."""
-        best = (self._seg, math.inf, 0.0)
-        acc = sum(math.dist(self.path[k], self.path[k + 1]) for k in range(self._seg))
-        for k in range(self._seg, min(len(self.path) - 1, self._seg + 4)):
-            a, b = np.array(self.path[k]), np.array(self.path[k + 1])
-            ab = b - a
-            L2 = float(ab @ ab)
-            t = 0.0 if L2 < 1e-12 else float(np.clip((np.array([x, y]) - a) @ ab / L2, 0.0, 1.0))
-            q = a + t * ab
-            dist = math.dist((x, y), q)
-            if dist < best[1] - 1e-9:
-                best = (k, dist, acc + t * math.sqrt(L2))
-            acc += math.sqrt(L2)
-        return best
+        return closest_on_path(self.path, x, y, self._seg)
 
     def _point_at(self, s: float) -> tuple[float, float]:
-        acc = 0.0
-        for k in range(len(self.path) - 1):
-            L = math.dist(self.path[k], self.path[k + 1])
-            if acc + L >= s and L > 0:
-                t = (s - acc) / L
-                a, b = self.path[k], self.path[k + 1]
-                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
-            acc += L
-        return self.path[-1]
+        return point_at(self.path, s)
 
     def _next_turn(self, seg: int, s_here: float) -> tuple[str | None, float | None]:
-        acc = sum(math.dist(self.path[k], self.path[k + 1]) for k in range(seg + 1))
-        for k in range(seg + 1, len(self.path) - 1):
-            a, b, c = np.array(self.path[k - 1]), np.array(self.path[k]), np.array(self.path[k + 1])
-            h1, h2 = math.atan2(*(b - a)[::-1]), math.atan2(*(c - b)[::-1])
-            turn = _wrap(h2 - h1)
-            if abs(turn) > math.radians(20):
-                return ("left" if turn > 0 else "right"), round(max(acc - s_here, 0.0), 3)
-            acc += math.dist(self.path[k], self.path[k + 1])
-        return None, None
+        return next_turn(self.path, seg, s_here)
 
     # ------------------------------------------------------------------ acting
     def act(self, info: dict[str, Any] | None = None) -> tuple[TaskAction, StepLabel]:
@@ -253,7 +223,7 @@ class ExpertPolicy:
         seg, off, s_here = self._closest(p.x, p.y)
         self._seg = seg
         tx, ty = self._point_at(s_here + max(self.lookahead_m, env.config.forward_step_m))
-        err = _wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
+        err = wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
         if abs(err) > math.radians(env.config.turn_step_deg) / 2 + 1e-3:
             return 2 if err > 0 else 3
         return 1
@@ -264,7 +234,7 @@ class ExpertPolicy:
         skill = info.get("skill") or {}
         if self._phase == "face_target":  # quard_distinguish: face the named target, then stop
             p = env.pose
-            err = _wrap(math.atan2(self._target[1] - p.y, self._target[0] - p.x) - p.yaw)
+            err = wrap(math.atan2(self._target[1] - p.y, self._target[0] - p.x) - p.yaw)
             if abs(err) > math.radians(2.5):
                 T = env.config.control_period_s
                 # face_turn_frac < 1 caps the turn as the path follower does (0.8): at the full
@@ -293,7 +263,7 @@ class ExpertPolicy:
         if self._phase in ("face", "face_place"):
             target = env.body.object_pos(ep.goal_object_id) if self._phase == "face" else self._place_target()
             p = env.pose
-            err = _wrap(math.atan2(target[1] - p.y, target[0] - p.x) - p.yaw)
+            err = wrap(math.atan2(target[1] - p.y, target[0] - p.x) - p.yaw)
             if abs(err) > math.radians(4):
                 w = float(np.clip(2.0 * err / 1.0, *env.robot.limits.omega))
                 return TaskAction(0.0, 0.0, w, "locomotion")
@@ -383,9 +353,9 @@ class ExpertPolicy:
             seg, off, s_here = self._closest(p.x, p.y)
         self._seg = seg
         tx, ty = self._point_at(s_here + self.lookahead_m)
-        err = _wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
+        err = wrap(math.atan2(ty - p.y, tx - p.x) - p.yaw)
         # stuck (blocked while turning or pushing): back up, then turn the other way round
-        moved = self._last is None or math.hypot(p.x - self._last[0], p.y - self._last[1]) > 0.01 or abs(_wrap(p.yaw - self._last[2])) > 0.02
+        moved = self._last is None or math.hypot(p.x - self._last[0], p.y - self._last[1]) > 0.01 or abs(wrap(p.yaw - self._last[2])) > 0.02
         self._last = (p.x, p.y, p.yaw)
         self._stuck = 0 if moved else self._stuck + 1
         if self._stuck >= 2 and not self._recover:
@@ -490,8 +460,6 @@ def _task_success(env, ep: EpisodeSpec, info: dict[str, Any], infos: list[dict[s
 
 def _quard_success(ep: EpisodeSpec, infos: list[dict[str, Any]]) -> bool:
     """The QUARD rule of the episode's task over the visited states (as ``tasks.suites`` scores it)."""
-    from ..tasks.quard_rules import QuardGoal, QuardState, quard_success
-
     d = dict(ep.params["quard"])
     d["target_xy"] = tuple(d["target_xy"])
     goal = QuardGoal(**d)
@@ -526,7 +494,7 @@ def _ring_point(rng: random.Random, target: tuple[float, float], r_obj: float, v
 
 def _facing_yaw(rng: random.Random, target: tuple[float, float], x: float, y: float, views) -> float:
     """A heading from (x, y) toward ``target``, to within 0.75 ``views.max_deg``."""
-    return _wrap(math.atan2(target[1] - y, target[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
+    return wrap(math.atan2(target[1] - y, target[0] - x) + math.radians(rng.uniform(-0.75, 0.75) * views.max_deg))
 
 
 def _save_view(out: Path, folder: str, k: int, obs) -> None:

@@ -2,9 +2,10 @@
 scene's navigation grid) and drives the robot with task-level commands ``(vx, vy, omega,
 behavior)`` only, through the same ``env.step`` every policy uses.
 
-It follows the grid's shortest path with pure pursuit (replanned every step, so it recovers
-from sliding along walls), finishes precise approaches holonomically, and runs the task's
-skills (crawl under a bar, unload, reach / grasp / lift / transport / place) in order. It is
+It follows the grid's shortest path with pure pursuit toward a point ``LOOKAHEAD_M`` ahead
+(``sim.pathfollow``, shared with the expert; replanned every step, so it recovers from sliding
+along walls), finishes precise approaches holonomically, and runs the task's skills (crawl
+under a bar, unload, reach / grasp / lift / transport / place) in order. It is
 the upper bound the benchmark tables compare against; it reads no observation pixels.
 """
 
@@ -15,9 +16,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..sim.pathfollow import LOOKAHEAD_M, lookahead_point
 from ..types import TaskAction
 
-LOOKAHEAD_M = 0.6
 TURN_SLIDE_MPS = 0.3
 STALL_STEPS = 8  # steps without moving (1 cm / 1 degree) before a goto near its goal gives up
 
@@ -132,7 +133,7 @@ class TaskOracle:
         path = grid.shortest_path((pose.x, pose.y), (tx, ty))
         if len(path) < 2:
             path = [(pose.x, pose.y), (tx, ty)]
-        aim = _lookahead(path, (pose.x, pose.y), LOOKAHEAD_M)
+        aim = lookahead_point(path, (pose.x, pose.y), LOOKAHEAD_M)
         e = _wrap(math.atan2(aim[1] - pose.y, aim[0] - pose.x) - pose.yaw)
         w = max(lim.omega[0], min(lim.omega[1], 0.9 * e / T))
         vmax = min(lim.vx[1], 1.0)
@@ -181,22 +182,3 @@ class TaskOracle:
 
     def _stop(self, st: Stage, pose, info) -> TaskAction | None:
         return TaskAction.stop()
-
-
-def _lookahead(path, xy, dist: float) -> tuple[float, float]:
-    """The point ``dist`` metres along ``path`` from its vertex nearest ``xy``."""
-    best, bk = math.inf, 0
-    for k, p in enumerate(path):
-        d = math.dist(p, xy)
-        if d < best:
-            best, bk = d, k
-    left = dist
-    cur = xy
-    for p in path[bk + 1:] if bk + 1 < len(path) else path[-1:]:
-        seg = math.dist(cur, p)
-        if seg >= left:
-            t = left / seg
-            return (cur[0] + t * (p[0] - cur[0]), cur[1] + t * (p[1] - cur[1]))
-        left -= seg
-        cur = p
-    return tuple(path[-1])

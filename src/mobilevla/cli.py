@@ -2,46 +2,41 @@
 
 Each top-level command lives in its part's own ``cli`` module, which exposes
 ``add_parser(subparsers, name)``; those modules import only ``argparse`` at the top so that
-``mobilevla --help`` stays fast (torch and mujoco load inside the handlers). A command whose
-part is not built yet says so and exits with status 2; nothing prints made-up output.
+``mobilevla --help`` stays fast (torch and mujoco load inside the handlers).
+
+This module sits above every part, so it is the one that hands the whole-system config loader
+(``mobilevla.config.load_config``) to the commands that need it, as ``args.load_config``: the
+parts' own modules never import the whole-system config.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import Sequence
 
 from . import __version__
 
-# command -> (module, the issue that builds it, one-line help)
-COMMANDS: dict[str, tuple[str, str, str]] = {
-    "config": ("mobilevla.config_cli", "#2", "show presets and resolved configs"),
-    "data": ("mobilevla.data.cli", "#2/#5", "validate, generate and convert MobileVLA-CoT datasets"),
-    "sim": ("mobilevla.sim.cli", "#3", "the MuJoCo simulator: render scenes and robots"),
-    "train": ("mobilevla.train.cli", "#7", "supervised fine-tuning (two stages) and offline GRPO"),
-    "eval": ("mobilevla.eval.cli", "#4/#8", "benchmark metrics and closed-loop evaluation"),
-    "serve": ("mobilevla.deploy.cli", "#9", "the remote policy server (WebSocket + msgpack)"),
-    "robot": ("mobilevla.deploy.cli", "#9", "the robot-side runtime (sim, Go2, G1)"),
-    "demo": ("mobilevla.demo", "#8", "the whole pipeline on the embedded tiny default"),
+# command -> the module whose add_parser(subparsers, name) builds it (and writes its help)
+COMMANDS: dict[str, str] = {
+    "config": "mobilevla.config_cli",
+    "data": "mobilevla.data.cli",
+    "sim": "mobilevla.sim.cli",
+    "train": "mobilevla.train.cli",
+    "eval": "mobilevla.eval.cli",
+    "serve": "mobilevla.deploy.cli",
+    "robot": "mobilevla.deploy.cli",
+    "demo": "mobilevla.demo",
 }
 
-NOT_BUILT_EXIT = 2
 
+def load_config(preset: str = "tiny", path: str | os.PathLike | None = None, overrides: Sequence[str] = ()):
+    """``mobilevla.config.load_config``, imported on first use (``--help`` stays light)."""
+    from .config import load_config as load
 
-def _placeholder(sub: argparse._SubParsersAction, name: str, issue: str, help_: str, err: str) -> None:
-    p = sub.add_parser(name, help=f"{help_} [not built yet]", add_help=True)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-
-    def run(args: argparse.Namespace) -> int:
-        print(
-            f"mobilevla {name}: this part is not built yet (issue {issue}); nothing was run.",
-            file=sys.stderr,
-        )
-        return NOT_BUILT_EXIT
-
-    p.set_defaults(func=run)
+    return load(preset=preset, path=path, overrides=overrides)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,20 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="MobileVLA-R1 2.0: reasoning-conditioned vision-language-action control for mobile robots.",
     )
     parser.add_argument("--version", action="version", version=f"mobilevla {__version__}")
+    parser.set_defaults(load_config=load_config)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, (module, issue, help_) in COMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-            add = getattr(mod, "add_parser")
-        except ModuleNotFoundError as e:
-            if e.name is not None and module.startswith(e.name):
-                _placeholder(sub, name, issue, help_, str(e))
-                continue
-            raise
-        except AttributeError:
-            _placeholder(sub, name, issue, help_, "no add_parser")
-            continue
-        add(sub, name)
+    for name, module in COMMANDS.items():
+        importlib.import_module(module).add_parser(sub, name)
     return parser
 
 
@@ -72,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
-        return 0 if args.command is None else NOT_BUILT_EXIT
+        return 0 if args.command is None else 2
     try:
         rc = args.func(args)
     except KeyboardInterrupt:

@@ -2,9 +2,10 @@
 
 ``MobileVLAConfig`` composes each part's own dataclass. Presets:
 
-* ``tiny`` (default): a small Llama backbone (hidden 128, 2 layers, vocab 1024) trained from
-  scratch with its own BPE tokenizer and small trainable encoders; the model ``mobilevla demo``
-  trains, evaluates and benchmarks on a 2-core CPU.
+* ``tiny`` (default): a small Llama backbone (hidden 128, 2 layers, vocab 1024:
+  ``model.config.TINY_MODEL``) trained from scratch with its own BPE tokenizer and small
+  trainable encoders; the model ``mobilevla demo`` trains, evaluates and benchmarks on a
+  2-core CPU.
 * ``small``: the same recipe at twice the width and depth (hidden 256, 4 layers, vocab 2048:
   ``ModelConfig``'s defaults), about 4x the parameters.
 * ``navila-8b``: a local NaVILA / LLaMA-3-8B checkpoint with SigLIP, Depth Anything V2 and a
@@ -32,7 +33,7 @@ from .configuration import (
 from .data.config import DataConfig
 from .deploy.config import RuntimeConfig, ServerConfig
 from .eval.config import EvalConfig
-from .model.config import DecoderConfig, LoRAConfig, ModelConfig
+from .model.config import DecoderConfig, LoRAConfig, ModelConfig, tiny_model_config
 from .sim.config import SimConfig
 from .train.config import GRPOConfig, SFTConfig
 from .types import DEFAULT_BEHAVIORS
@@ -58,16 +59,9 @@ class MobileVLAConfig:
 PRESETS: PresetRegistry[MobileVLAConfig] = PresetRegistry("config")
 
 
-# The tiny backbone: small enough that one token's weights (2.1 MB fp32) stay in a CPU's L3
-# cache, so batch-1 generation is not bound by DRAM bandwidth (benchmarks/bench_model.py)
-TINY_MODEL = {"hidden_size": 128, "num_layers": 2, "num_heads": 4, "intermediate_size": 344, "rgb_tokens": 8, "vocab_size": 1024}
-
-
 @PRESETS.register("tiny", "small Llama (hidden 128, 2 layers) from scratch + small trainable encoders; 2-core CPU in minutes")
 def _tiny() -> MobileVLAConfig:
-    from dataclasses import replace
-
-    return MobileVLAConfig(preset="tiny", model=replace(ModelConfig(), **TINY_MODEL))
+    return MobileVLAConfig(preset="tiny", model=tiny_model_config())
 
 
 @PRESETS.register("small", "the tiny recipe at hidden 256, 4 layers, vocab 2048 (about 4x the parameters)")

@@ -18,11 +18,15 @@ TINY_OVERRIDES = [
 
 
 def build_tiny_checkpoint(path: str | Path, overrides: list[str] | None = None, seed: int = 0) -> Path:
-    """A random-init tiny ``MobileVLAPolicy`` saved with its own ``save_pretrained``."""
-    from ..config import load_config
+    """A random-init tiny ``MobileVLAPolicy`` saved with its own ``save_pretrained``.
+
+    ``overrides``: dotted ``model.*`` / ``behaviors`` / ``seed`` settings over the ``tiny``
+    preset's model (a ``PolicyConfig``)."""
+    from ..configuration import apply_overrides
+    from ..model.config import PolicyConfig
     from ..model.policy import MobileVLAPolicy
 
-    cfg = load_config(preset="tiny", overrides=TINY_OVERRIDES + list(overrides or []) + [f"seed={seed}"])
+    cfg = apply_overrides(PolicyConfig(preset="tiny"), TINY_OVERRIDES + list(overrides or []) + [f"seed={seed}"])
     pol = MobileVLAPolicy.build(cfg, corpus=["walk forward to the door then turn left", "stop next to the table"] * 20)
     return Path(pol.save_pretrained(path))
 

@@ -5,7 +5,9 @@ Only dataclasses here (no torch import), so config parsing and ``--help`` stay f
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+
+from ..types import DEFAULT_BEHAVIORS
 
 
 @dataclass
@@ -68,10 +70,10 @@ class ModelConfig:
     # Order of the prompt after the observation tokens. instruction_last: mode, history,
     # instruction, so the instruction's goal ("Stop next to the pink chair.") always sits just
     # before the reasoning, whatever the history's length; history_last: mode, instruction,
-    # history (the layout up to the fifth session). Measured: a tiny backbone trained with
-    # history_last names the instruction's goal at step 0 in 1 of 32 training records (no
-    # history, so the goal is 3 tokens away instead of ~60) and in 31 of 32 at step 10
-    # (docs/results.md, sixth session).
+    # history (the layout of checkpoints whose config.yaml has no prompt_layout). Measured: a
+    # tiny backbone trained with history_last names the instruction's goal at step 0 in 1 of 32
+    # training records (no history, so the goal is 3 tokens away instead of ~60) and in 31 of
+    # 32 at step 10.
     prompt_layout: str = "instruction_last"
     torch_dtype: str = "float32"  # float32 | bfloat16
     # Inference
@@ -80,3 +82,26 @@ class ModelConfig:
     nav_period_s: float = 1.0  # parsing: 'move forward N cm' -> vx = N/100/nav_period_s m/s
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
+
+
+# The tiny backbone: small enough that one token's weights (2.1 MB fp32) stay in a CPU's L3
+# cache, so batch-1 generation is not bound by DRAM bandwidth (benchmarks/bench_model.py)
+TINY_MODEL = {"hidden_size": 128, "num_layers": 2, "num_heads": 4, "intermediate_size": 344, "rgb_tokens": 8, "vocab_size": 1024}
+
+
+def tiny_model_config() -> ModelConfig:
+    """The ``tiny`` preset's model: ``ModelConfig`` with ``TINY_MODEL``."""
+    return replace(ModelConfig(), **TINY_MODEL)
+
+
+@dataclass
+class PolicyConfig:
+    """What a ``MobileVLAPolicy`` is built from: the model, its behavior vocabulary, the seed of
+    its initial weights and the preset's name. The whole-system ``MobileVLAConfig`` has these
+    same fields (and more), so either builds a policy; a checkpoint saved from this one holds
+    only these sections in its config.yaml."""
+
+    preset: str = "tiny"
+    seed: int = 0
+    behaviors: list[str] = field(default_factory=lambda: list(DEFAULT_BEHAVIORS))
+    model: ModelConfig = field(default_factory=tiny_model_config)

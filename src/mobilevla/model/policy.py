@@ -77,8 +77,6 @@ def pack(h: torch.Tensor, mask: torch.Tensor, length: int | None = None) -> tupl
 class MobileVLAPolicy(nn.Module):
     def __init__(self, cfg, tokenizer, lm: nn.Module, encoders: nn.ModuleDict, vocab: BehaviorVocab):
         super().__init__()
-        from .. import config as _c  # noqa: F401  (MobileVLAConfig type)
-
         self.cfg = cfg
         m = cfg.model
         self.tokenizer = tokenizer

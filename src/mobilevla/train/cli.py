@@ -31,7 +31,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
-    p = subparsers.add_parser(name, help="supervised fine-tuning (two stages) and offline GRPO", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(name, help="vision pretraining, supervised fine-tuning (two stages) and offline GRPO", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="train_command", metavar="{vision,sft,grpo}")
     vis = sub.add_parser("vision", help="pretrain the tiny RGB / depth encoders on recorded trajectories' object labels")
     vis.add_argument("--trajectories", nargs="+", required=True, metavar="DIR",
@@ -57,9 +57,10 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
 
 
 def _cfg(args):
-    from ..config import load_config
-
-    return load_config(preset=args.preset, path=args.config, overrides=args.overrides)
+    """The whole-system config: preset, then ``--config``, then ``--set`` overrides. The loader
+    comes in as ``args.load_config`` from the top-level CLI (``mobilevla.cli``), which sits above
+    every part; the training code only reads the sections it needs."""
+    return args.load_config(preset=args.preset, path=args.config, overrides=args.overrides)
 
 
 def _trajectory_folders(paths) -> list[str]:

@@ -14,21 +14,13 @@ Behavior -> SDK call:
 
 from __future__ import annotations
 
-import logging
-import threading
-import time
 from dataclasses import dataclass, field
 from typing import Callable, Union
 
-import numpy as np
-
-from ...types import Observation, TaskAction, VelocityLimits
+from ...types import TaskAction, VelocityLimits
 from ..preprocess import camera_mount
-from ._dds import StateSubscriber, init_dds
-from .base import Camera, Controller
-from .go2 import SDKCallError
-
-log = logging.getLogger("mobilevla.deploy.g1")
+from .base import Camera
+from .unitree import UnitreeController
 
 G1_SAFE_LIMITS = VelocityLimits(vx=(-0.3, 0.6), vy=(-0.3, 0.3), omega=(-0.8, 0.8))
 G1_BEHAVIORS = frozenset({"locomotion", "stop", "stand", "sit", "reach", "grasp", "lift", "transport", "place"})
@@ -47,9 +39,11 @@ class ManipulationRoutines:
         return getattr(self, behavior, None)
 
 
-class G1Controller(Controller):
+class G1Controller(UnitreeController):
     name = "g1"
     behaviors = G1_BEHAVIORS
+    state_topic = "rt/odommodestate"
+    none_is_success = True  # some LocoClient helpers return nothing
 
     def __init__(
         self,
@@ -63,68 +57,40 @@ class G1Controller(Controller):
         routines: ManipulationRoutines | None = None,
         start_on_connect: bool = True,
     ):
-        self.network_interface = network_interface
-        self.domain_id = domain_id
-        self.camera = camera
-        self.twin_frames = twin_frames
-        self.limits = limits
-        self.rpc_timeout_s = rpc_timeout_s
+        # head camera, pitched down
+        super().__init__(network_interface, domain_id, camera, twin_frames, limits, rpc_timeout_s, camera_mount(1.25, 0.5, 0.05))
         self.move_duration_s = move_duration_s
         self.routines = routines or ManipulationRoutines()
         self.start_on_connect = start_on_connect
-        self.robot_T_camera = camera_mount(1.25, 0.5, 0.05)  # head camera, pitched down
         self.loco = None
         self.arm = None
-        self.state: StateSubscriber | None = None
-        self._lock = threading.RLock()
         self._last_manip: str | None = None
-        self.calls: list[tuple[str, int]] = []
 
     def _call(self, client, name: str, *args) -> int:
-        with self._lock:
-            code = getattr(client, name)(*args)
-        code = 0 if code is None else code  # some LocoClient helpers return nothing
-        self.calls.append((name, code))
-        if len(self.calls) > 1000:
-            del self.calls[:500]
-        return code
+        return self._invoke(client, name, *args)
 
     def _checked(self, client, name: str, *args) -> None:
-        code = self._call(client, name, *args)
-        if code != 0:
-            hint = " (no answer: is the robot on this DDS domain and interface?)" if code == 3104 else ""
-            raise SDKCallError(f"G1 {type(client).__name__}.{name} returned {code}{hint}")
+        self._invoke_checked(client, f"G1 {type(client).__name__}", name, *args)
 
-    def connect(self) -> None:
+    def _open_clients(self) -> None:
         from unitree_sdk2py.g1.arm.g1_arm_action_client import G1ArmActionClient
         from unitree_sdk2py.g1.loco.g1_loco_client import LocoClient
 
-        init_dds(self.domain_id, self.network_interface)
-        self.loco = LocoClient()
-        self.loco.SetTimeout(self.rpc_timeout_s)
-        self.loco.Init()
-        self.arm = G1ArmActionClient()
-        self.arm.SetTimeout(self.rpc_timeout_s)
-        self.arm.Init()
-        self.state = StateSubscriber("rt/odommodestate")
-        if self.camera is None:
-            from ..twin import default_frames_path
-            from .cameras import TwinCamera
+        self.loco = self._open_client(LocoClient)
+        self.arm = self._open_client(G1ArmActionClient)
 
-            self.camera = TwinCamera(self.twin_frames or default_frames_path("g1", self.domain_id))
-        if getattr(self.camera, "robot_T_camera", None) is not None:  # the camera knows its own mount
-            self.robot_T_camera = np.array(self.camera.robot_T_camera, np.float64)
+    def _on_connect(self) -> None:
         if self.start_on_connect:
             self._checked(self.loco, "SetFsmId", 200)  # Start: the locomotion controller
 
-    def get_observation(self) -> Observation:
-        assert self.camera is not None, "connect() first"
-        rgb, depth, K = self.camera.read()
-        T = getattr(self.camera, "robot_T_camera", None)
-        if T is not None:  # a camera that reports its mount per frame (the twin: posture moves it); in place,
-            self.robot_T_camera[...] = T  # so the runtime's preprocessor uses the current one
-        pose = self.state.pose() if self.state is not None else None
-        return Observation(rgb=rgb[None], depth=None if depth is None else depth[None], intrinsics=K, pose=pose, timestamp=time.time())
+    def _connected(self) -> bool:
+        return self.loco is not None
+
+    def _stop_move(self) -> None:
+        self._call(self.loco, "StopMove")
+
+    def _close_clients(self) -> None:
+        self.loco = self.arm = None
 
     def run_routine(self, behavior: str) -> None:
         routine = self.routines.get(behavior)
@@ -157,18 +123,5 @@ class G1Controller(Controller):
             else:  # stop, stand
                 self._call(self.loco, "StopMove")
 
-    def stop(self) -> None:
-        if self.loco is None:
-            return
-        try:
-            self._call(self.loco, "StopMove")
-        except Exception as e:
-            log.error("StopMove failed: %s", e)
 
-    def disconnect(self) -> None:
-        if self.state is not None:
-            self.state.close()
-            self.state = None
-        if self.camera is not None:
-            self.camera.close()
-        self.loco = self.arm = None
+__all__ = ["G1Controller", "ManipulationRoutines", "G1_SAFE_LIMITS", "G1_BEHAVIORS"]

@@ -31,6 +31,9 @@ from .loop_utils import (
     build_optimizer,
     build_scheduler,
     iterate_forever,
+    next_position,
+    progress_bar,
+    save_final,
     latest_checkpoint,
     load_train_state,
     save_checkpoint,
@@ -206,11 +209,7 @@ def train_grpo(
         save_config(cfg, out_dir / f"config.{g.objective}.yaml")
     history: list[dict[str, Any]] = []
     stream = iterate_forever(batches.epoch, epoch, index)
-    bar = None
-    if main and g.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=g.steps, initial=step, desc=g.objective, unit="step", dynamic_ncols=True)
+    bar = progress_bar(main and g.progress, g.steps, step, g.objective)
     try:
         while step < g.steps:
             t0 = time.perf_counter()
@@ -237,7 +236,7 @@ def train_grpo(
                 ustats = reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
             scheduler.step()
             step += 1
-            epoch, index = (ep, idx + 1) if idx + 1 < len(batches.epoch(ep)) else (ep + 1, 0)
+            epoch, index = next_position(batches, ep, idx)
             t2 = time.perf_counter()
             row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
             row.update(ustats)
@@ -267,10 +266,7 @@ def train_grpo(
     policy = acc.unwrap_model(model)
     final = None
     if write_final and step >= g.steps and main:
-        final = out_dir / "final"
-        if final.exists():
-            raise FileExistsError(f"{final} exists; refusing to overwrite it (choose a new --out)")
-        policy.save_pretrained(final, metadata={"trainer": g.objective, "step": step})
+        final = save_final(out_dir, policy, {"trainer": g.objective, "step": step})
     return GRPOResult(out_dir=out_dir, final=final, steps=step, history=history, policy=policy)
 
 

@@ -392,7 +392,38 @@ def iterate_forever(batches_fn, start_epoch: int, start_index: int) -> Iterator[
         epoch, idx = epoch + 1, 0
 
 
+# --------------------------------------------------------------------------------------
+# The tail every training loop shares
+# --------------------------------------------------------------------------------------
+
+
+def progress_bar(enabled: bool, total: int, initial: int, desc: str):
+    """A tqdm bar over optimizer steps, or None when not ``enabled``."""
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True)
+
+
+def next_position(batches: "EpochBatches", epoch: int, index: int) -> tuple[int, int]:
+    """(epoch, index) of the batch after ``index`` of ``epoch`` (the data position a checkpoint keeps)."""
+    return (epoch, index + 1) if index + 1 < len(batches.epoch(epoch)) else (epoch + 1, 0)
+
+
+def save_final(out_dir: Path, policy, metadata: dict[str, Any]) -> Path:
+    """``policy.save_pretrained(out_dir / "final")``; an existing ``final`` is never overwritten."""
+    final = out_dir / "final"
+    if final.exists():
+        raise FileExistsError(f"{final} exists; refusing to overwrite it (choose a new --out)")
+    policy.save_pretrained(final, metadata=metadata)
+    return final
+
+
 __all__ = [
+    "progress_bar",
+    "next_position",
+    "save_final",
     "build_optimizer",
     "build_scheduler",
     "lr_lambda",

@@ -34,6 +34,9 @@ from .loop_utils import (
     build_optimizer,
     build_scheduler,
     iterate_forever,
+    next_position,
+    progress_bar,
+    save_final,
     latest_checkpoint,
     load_train_state,
     model_dir,
@@ -164,11 +167,7 @@ def train_sft(
         save_config(cfg, out_dir / f"config.sft-{stage}.yaml")
     history: list[dict[str, Any]] = []
     stream = iterate_forever(batches.epoch, epoch, index)
-    bar = None
-    if main and sc.progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total_steps, initial=step, desc=f"sft-{stage}", unit="step", dynamic_ncols=True)
+    bar = progress_bar(main and sc.progress, total_steps, step, f"sft-{stage}")
     save_every = sc.save_every or per_epoch
     t_last, tok_since = time.perf_counter(), 0
     acc_parts: dict[str, float] = {}
@@ -194,7 +193,7 @@ def train_sft(
             optimizer.zero_grad(set_to_none=True)
             step += 1
             # position of the next micro-batch
-            epoch, index = (ep, idx + 1) if idx + 1 < len(batches.epoch(ep)) else (ep + 1, 0)
+            epoch, index = next_position(batches, ep, idx)
             for k, v in parts_sum.items():
                 acc_parts[k] = acc_parts.get(k, 0.0) + v
             acc_parts["_n"] = acc_parts.get("_n", 0.0) + 1
@@ -227,10 +226,7 @@ def train_sft(
     policy = acc.unwrap_model(model)
     final = None
     if write_final and step >= total_steps and main:
-        final = out_dir / "final"
-        if final.exists():
-            raise FileExistsError(f"{final} exists; refusing to overwrite it (choose a new --out)")
-        policy.save_pretrained(final, metadata={"trainer": f"sft-{stage}", "step": step})
+        final = save_final(out_dir, policy, {"trainer": f"sft-{stage}", "step": step})
     return SFTResult(out_dir=out_dir, final=final, steps=step, history=history, policy=policy)
 
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs everything mobilevla needs on a fresh Debian machine (root, Python 3.11, no GPU):
 # Debian packages for headless MuJoCo rendering (Mesa EGL) and for the Unitree SDK's DDS
-# (cyclonedds), then the Python package with its test extras. Idempotent and quiet on reruns.
+# (cyclonedds), then the Python package with its test extras (Ray included: the executor's
+# tests start a local Ray cluster). Idempotent and quiet on reruns.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -34,8 +35,8 @@ export CYCLONEDDS_HOME
 stamp=.bootstrap-stamp
 want="$(sha256sum pyproject.toml scripts/bootstrap.sh | sha256sum | cut -c1-16)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! $PY -c "import mobilevla, torch, mujoco" 2>/dev/null; then
-  echo "[bootstrap] pip install (torch CPU build pinned, then mobilevla[dev,robot])"
+  echo "[bootstrap] pip install (torch CPU build pinned, then mobilevla[dev,robot,distributed])"
   $PY -m pip install -q --disable-pip-version-check "torch==2.13.0"
-  $PY -m pip install -q --disable-pip-version-check -e ".[dev,robot]"
+  $PY -m pip install -q --disable-pip-version-check -e ".[dev,robot,distributed]"
   echo "$want" > "$stamp"
 fi

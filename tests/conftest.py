@@ -11,3 +11,19 @@ def deploy_backend(tmp_path_factory):
 
     ckpt = build_tiny_checkpoint(tmp_path_factory.mktemp("deploy") / "tiny")
     return MobileVLABackend.from_checkpoint(str(ckpt))
+
+
+@pytest.fixture(scope="session")
+def lockstep_ckpt(tmp_path_factory):
+    """A tiny random-init checkpoint (32 px, 8 new tokens) for closed-loop evaluation tests."""
+    import torch
+
+    from mobilevla.config import load_config
+    from mobilevla.demo import DEMO_MODEL
+    from mobilevla.model import MobileVLAPolicy
+
+    torch.manual_seed(0)
+    cfg = load_config("tiny", overrides=[*DEMO_MODEL, "model.max_new_tokens=8", "model.image_size=32"])
+    corpus = ["<think>the goal is not in view yet, so I walk on</think><answer>move forward 25 cm</answer>",
+              "<think>I have reached the goal, so I stop.</think><answer>stop</answer>"] * 20
+    return MobileVLAPolicy.build(cfg, corpus=corpus).save_pretrained(tmp_path_factory.mktemp("ck") / "final")

@@ -12,18 +12,8 @@ from mobilevla.types import Observation, Pose2D
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    import torch
-
-    from mobilevla.config import load_config
-    from mobilevla.demo import DEMO_MODEL
-    from mobilevla.model import MobileVLAPolicy
-
-    torch.manual_seed(0)
-    cfg = load_config("tiny", overrides=[*DEMO_MODEL, "model.max_new_tokens=8", "model.image_size=32"])
-    corpus = ["<think>the goal is not in view yet, so I walk on</think><answer>move forward 25 cm</answer>",
-              "<think>I have reached the goal, so I stop.</think><answer>stop</answer>"] * 20
-    return MobileVLAPolicy.build(cfg, corpus=corpus).save_pretrained(tmp_path_factory.mktemp("ck") / "final")
+def ckpt(lockstep_ckpt):
+    return lockstep_ckpt
 
 
 def test_a_row_decides_the_same_alone_and_among_others(ckpt):

@@ -37,6 +37,7 @@ class ExecutorConfig:
     num_cpus: float = 1.0  # ray: CPUs per simulator task
     num_gpus: float = 0.0  # ray: GPUs per simulator task, or of the policy actor with policy_actor
     policy_actor: bool = False  # ray: one model copy in an actor serving batched decisions to all tasks
+    actor_cpus: float = 1.0  # ray: CPUs reserved for the policy actor
     max_retries: int = 3  # ray: reruns of a task whose worker died
 
     def __post_init__(self) -> None:
@@ -102,10 +103,30 @@ def ray_init(address: str | None = None, **kw: Any):
     except ImportError:
         raise RuntimeError("the ray executor needs Ray: pip install 'mobilevla[distributed]'") from None
     if not ray.is_initialized():
+        _hide_broken_pyarrow()
         env = {k: os.environ[k] for k in _WORKER_ENV if k in os.environ}
         env.setdefault("MUJOCO_GL", "egl")
-        ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=False, **kw)
+        runtime_env = {"env_vars": env, "worker_process_setup_hook": "mobilevla.executor._hide_broken_pyarrow"}
+        if address is None:  # a cluster of this machine only: its servers listen on the loopback
+            kw.setdefault("_node_ip_address", "127.0.0.1")
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=False, **kw)
     return ray
+
+
+def _hide_broken_pyarrow() -> None:
+    """Ray registers Arrow serializers when ``pyarrow`` imports, and only skips them when it is
+    not installed at all: a ``pyarrow`` built for another NumPy (``ImportError`` on import)
+    would fail every task. Such a ``pyarrow`` is hidden from this process (Arrow is not used)."""
+    import sys
+
+    if "pyarrow" in sys.modules:
+        return
+    try:
+        import pyarrow  # noqa: F401
+    except ModuleNotFoundError:
+        pass
+    except ImportError:
+        sys.modules["pyarrow"] = None  # type: ignore[assignment]  # import pyarrow -> ModuleNotFoundError
 
 
 def _ray_map(fn: Callable[..., Any], items: Sequence[Any], workers: int, ex: ExecutorConfig, extra: tuple) -> Iterator[Any]:
@@ -142,12 +163,14 @@ def add_cli_arguments(p: Any) -> None:
     p.add_argument("--num-gpus", type=float, default=0.0, help="with --executor ray: GPUs per task (or of the policy actor)")
     p.add_argument("--policy-actor", action="store_true", help="with --executor ray: one model copy in an actor that "
                    "batches the decisions of all simulator tasks")
+    p.add_argument("--actor-cpus", type=float, default=1.0, help="with --policy-actor: CPUs reserved for the policy actor")
 
 
 def from_cli(args: Any) -> ExecutorConfig:
     return ExecutorConfig(kind=getattr(args, "executor", "local") or "local", address=getattr(args, "address", None),
                           num_cpus=getattr(args, "num_cpus", 1.0), num_gpus=getattr(args, "num_gpus", 0.0),
-                          policy_actor=bool(getattr(args, "policy_actor", False)))
+                          policy_actor=bool(getattr(args, "policy_actor", False)),
+                          actor_cpus=getattr(args, "actor_cpus", 1.0))
 
 
 def ray_worker_pids(name: str) -> list[int]:

@@ -95,6 +95,10 @@ def _add_engine_commands(ds) -> None:
     g.add_argument("--no-auto-verify", action="store_true", help="no automatic verifier in the manual stage")
     g.add_argument("--config", default=None, help="a YAML file with a `data:` section (or DataConfig fields)")
     g.add_argument("--no-progress", action="store_true")
+    g.add_argument("--workers", type=int, default=1, help="with --preset: expert recordings in parallel (processes or Ray tasks)")
+    from ..executor import add_cli_arguments
+
+    add_cli_arguments(g)
     g.set_defaults(func=_generate)
 
     f = ds.add_parser("finalize", help="redo QC, statistics and the review queue of an output folder from its journal")
@@ -179,7 +183,10 @@ def _generate(args: argparse.Namespace) -> int:
         if args.preset:
             from .simsource import record_preset
 
-            folders = record_preset(args.preset, out / "trajectories", episodes=args.episodes, seed=cfg.seed, progress=not args.no_progress)
+            from ..executor import from_cli
+
+            folders = record_preset(args.preset, out / "trajectories", episodes=args.episodes, seed=cfg.seed, progress=not args.no_progress,
+                                    executor=from_cli(args), workers=args.workers)
             sources = load_sources(folders)
         else:
             sources = load_sources(args.trajectories)

@@ -22,6 +22,7 @@ Unload is left out: the expert only walks to the tray (it has no unload sequenci
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import importlib
 import json
@@ -108,44 +109,85 @@ def _folder_name(suite: str, episode_id: str) -> str:
 
 
 def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = None, seed: int = 0, progress: bool = True,
-                  include_failed: bool = False) -> list[Path]:
+                  include_failed: bool = False, executor: Any = None, workers: int = 1, chunk: int = 4) -> list[Path]:
     """Record (or reuse) the preset's expert trajectories; returns the folders to annotate.
 
     ``seed`` is not used: the suites' episodes are deterministic from (suite, split, index).
+    ``executor`` (``mobilevla.executor``: ``"local"``, the default, or ``"ray"``) and
+    ``workers`` spread the recordings, ``chunk`` episodes per task; each task writes its
+    folders (on a cluster, ``out_dir`` must be a filesystem every node sees).
     """
+    from ..executor import as_executor, iter_chunks, map_unordered
+
     p = DATA_PRESETS.get(preset)
     todo = preset_episodes(preset, episodes)
-    env_cls = _need("mobilevla.sim.env", "MobileVLAEnv")
-    sim_config = _need("mobilevla.sim.config", "SimConfig")
-    record = _need("mobilevla.sim.expert", "record_expert_trajectory")
-    out = Path(out_dir)
-    folders: list[Path] = []
-    failed: list[str] = []
+    _need("mobilevla.sim.expert", "record_expert_trajectory")
+    out = Path(out_dir).resolve()
+    ok: dict[str, bool] = {}
+    to_record = []
+    for suite, ep in todo:
+        tj = out / _folder_name(suite, ep.episode_id) / "trajectory.json"
+        if tj.exists():
+            ok[tj.parent.name] = bool(json.loads(tj.read_text(encoding="utf-8")).get("success"))
+        else:
+            to_record.append((suite, ep))
     from tqdm import tqdm
 
-    env = None
+    ex = as_executor(executor)
+    in_process = ex.kind == "local" and workers <= 1
+    size = 1 if in_process else max(1, chunk)
+    bar = tqdm(total=len(to_record), desc="expert rollouts", disable=not progress, dynamic_ncols=True)
     try:
-        for suite, ep in tqdm(todo, desc="expert rollouts", disable=not progress, dynamic_ncols=True):
-            folder = out / _folder_name(suite, ep.episode_id)
-            tj = folder / "trajectory.json"
-            if tj.exists():
-                ok = bool(json.loads(tj.read_text(encoding="utf-8")).get("success"))
-            else:
-                if env is None:
-                    env = env_cls(sim_config(robot="go2", image_size=p["image_size"], max_steps=p["max_steps"]))
-                ok = bool(record(env, ep, folder, suite=suite).success)
-            if ok or include_failed:
-                folders.append(folder)
-            else:
-                failed.append(folder.name)
+        for res in map_unordered(_record_chunk, iter_chunks(to_record, size), workers=workers, executor=ex,
+                                 extra=(str(out), int(p["image_size"]), int(p["max_steps"]))):
+            for name, success in res:
+                ok[name] = success
+            bar.update(len(res))
     finally:
-        if env is not None and hasattr(env, "close"):
-            env.close()
+        bar.close()
+        if in_process:
+            _close_env()
+    folders: list[Path] = []
+    failed: list[str] = []
+    for suite, ep in todo:
+        name = _folder_name(suite, ep.episode_id)
+        if ok[name] or include_failed:
+            folders.append(Path(out_dir) / name)
+        else:
+            failed.append(name)
     if failed:
         print(f"expert rollouts: {len(failed)} of {len(todo)} did not succeed and are not annotated: {', '.join(failed)}", file=sys.stderr)
     if not folders:
         raise RuntimeError(f"preset {preset}: no successful expert trajectory out of {len(todo)}")
     return folders
+
+
+_ENV: dict[tuple[int, int], Any] = {}  # this process's simulator, reused across tasks
+atexit.register(lambda: _close_env())
+
+
+def _record_chunk(items: list[tuple[str, Any]], out_dir: str, image_size: int, max_steps: int) -> list[tuple[str, bool]]:
+    """One task: record the expert trajectories of ``items``; returns ``(folder name, success)``."""
+    record = _need("mobilevla.sim.expert", "record_expert_trajectory")
+    env = _ENV.get((image_size, max_steps))
+    if env is None:
+        env_cls = _need("mobilevla.sim.env", "MobileVLAEnv")
+        sim_config = _need("mobilevla.sim.config", "SimConfig")
+        _close_env()
+        env = _ENV[(image_size, max_steps)] = env_cls(sim_config(robot="go2", image_size=image_size, max_steps=max_steps))
+    res = []
+    for suite, ep in items:
+        name = _folder_name(suite, ep.episode_id)
+        res.append((name, bool(record(env, ep, Path(out_dir) / name, suite=suite).success)))
+    return res
+
+
+def _close_env() -> None:
+    envs = list(_ENV.values())
+    _ENV.clear()
+    for env in envs:
+        if hasattr(env, "close"):
+            env.close()
 
 
 __all__ = ["record_preset", "preset_episodes", "SimulatorUnavailable", "QUARD_EXPERT_TASKS"]

@@ -31,32 +31,52 @@ SOURCE = "policy-rollout"
 
 def record_policy_rollouts(checkpoint: str | Path, episodes: Sequence[Any], out: str | Path, *, beta: float = 0.5,
                            seed: int = 0, batch: int = 16, image_size: int = 64, visible_stop_m: float | None = None,
-                           face_turn_frac: float = 1.0, max_steps: int | None = None, progress: bool = False) -> list[str]:
+                           face_turn_frac: float = 1.0, max_steps: int | None = None, progress: bool = False,
+                           executor: Any = None, workers: int = 1) -> list[str]:
     """Roll ``checkpoint`` out on ``episodes`` (``EvalEpisode``), label every state with the
     expert, write ``out/<episode_id>/``; returns the trajectory folders in episode order.
-    ``max_steps``: cap each rollout (None: the episode's own budget)."""
+    ``max_steps``: cap each rollout (None: the episode's own budget). ``executor``
+    (``mobilevla.executor``, default local) and ``workers``: one task per ``batch`` episodes,
+    each writing its folders (on a cluster, ``out`` must be a filesystem every node sees)."""
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta must be in [0, 1], got {beta}")
-    from .model_policy import CheckpointPolicy, load_checkpoint_policy, make_render_env
+    from ..executor import as_executor, iter_chunks, map_unordered
+    from .model_policy import load_checkpoint_policy
+    from .runner import _POOL
 
     out = Path(out)
-    model = load_checkpoint_policy(checkpoint, "decoder")
+    load_checkpoint_policy(checkpoint, "decoder")  # fail early on a bad checkpoint
     folders = [out / _safe(e.episode_id) for e in episodes]
-    todo = [(e, f) for e, f in zip(episodes, folders) if not (f / "trajectory.json").exists()]
-    envs: list[Any] = []
+    todo = [e for e, f in zip(episodes, folders) if not (f / "trajectory.json").exists()]
+    ex = as_executor(executor)
+    in_process = ex.kind == "local" and workers <= 1
+    opts = dict(checkpoint=str(Path(checkpoint).resolve()), out=str(out.resolve()), beta=beta, seed=seed, image_size=image_size,
+                visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac, max_steps=max_steps, label=str(checkpoint))
+    done = 0
     try:
-        for k in range(0, len(todo), batch):
-            chunk = todo[k:k + batch]
-            while len(envs) < len(chunk):
-                envs.append(make_render_env("go2", image_size))
-            lanes = [CheckpointPolicy(seed=seed, model=model, action_interface="decoder") for _ in chunk]
-            _play(envs[:len(chunk)], lanes, chunk, beta, seed, visible_stop_m, face_turn_frac, str(checkpoint), max_steps)
+        for names in map_unordered(_rollout_chunk, iter_chunks(todo, batch), workers=workers, executor=ex, extra=(opts,)):
+            done += len(names)
             if progress:
-                print(f"  policy rollouts {min(k + batch, len(todo))}/{len(todo)}", file=sys.stderr, flush=True)
+                print(f"  policy rollouts {done}/{len(todo)}", file=sys.stderr, flush=True)
     finally:
-        for e in envs:
-            e.close()
+        if in_process:
+            _POOL.close()
     return [str(f) for f in folders]
+
+
+def _rollout_chunk(chunk: Sequence[Any], opts: dict[str, Any]) -> list[str]:
+    """One task: roll the checkpoint out on ``chunk`` in lockstep; returns the folder names."""
+    from .model_policy import CheckpointPolicy, load_checkpoint_policy
+    from .runner import _POOL
+
+    model = load_checkpoint_policy(opts["checkpoint"], "decoder")
+    out = Path(opts["out"])
+    envs = _POOL.get("go2", len(chunk), opts["image_size"], True)
+    lanes = [CheckpointPolicy(seed=opts["seed"], model=model, action_interface="decoder") for _ in chunk]
+    pairs = [(e, out / _safe(e.episode_id)) for e in chunk]
+    _play(envs, lanes, pairs, opts["beta"], opts["seed"], opts["visible_stop_m"], opts["face_turn_frac"], opts["label"],
+          opts["max_steps"])
+    return [f.name for _, f in pairs]
 
 
 class _Lane:

@@ -115,3 +115,18 @@ def test_expert_rollouts_are_the_same_on_local_and_ray(cluster, tmp_path):
         ta, tb = (json.loads((f / "trajectory.json").read_text()) for f in (fa, fb))
         assert ta == tb
         assert sorted(p.name for p in (fa / "rgb").iterdir()) == sorted(p.name for p in (fb / "rgb").iterdir())
+
+
+@pytest.mark.slow
+def test_dagger_rollouts_are_the_same_on_local_and_ray(cluster, ckpt, tmp_path):
+    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.eval.rollouts import record_policy_rollouts
+
+    eps = tiny_vln_episodes("r2r", "train", 2, PRESETS["smoke"])
+    kw = dict(beta=0.5, seed=1, batch=1, image_size=32, max_steps=3)
+    a = record_policy_rollouts(ckpt, eps, tmp_path / "local", **kw)
+    b = record_policy_rollouts(ckpt, eps, tmp_path / "ray", executor="ray", workers=2, **kw)
+    assert len(a) == len(b) == 2
+    for fa, fb in zip(a, b):
+        ta, tb = (json.loads((tmp_path / d / "trajectory.json").read_text()) for d in (fa, fb))
+        assert ta["source"] == "policy-rollout" and ta == tb

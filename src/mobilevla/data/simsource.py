@@ -22,7 +22,6 @@ Unload is left out: the expert only walks to the tray (it has no unload sequenci
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import importlib
 import json
@@ -163,7 +162,6 @@ def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = No
 
 
 _ENV: dict[tuple[int, int], Any] = {}  # this process's simulator, reused across tasks
-atexit.register(lambda: _close_env())
 
 
 def _record_chunk(items: list[tuple[str, Any]], out_dir: str, image_size: int, max_steps: int) -> list[tuple[str, bool]]:

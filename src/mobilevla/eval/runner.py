@@ -26,7 +26,6 @@ again (Ray retries it; a local run resumes on the next call). ``run_checkpoint``
 
 from __future__ import annotations
 
-import atexit
 import json
 import math
 import sys
@@ -207,8 +206,7 @@ class _EnvPool:
                 env.close()
 
 
-_POOL = _EnvPool()
-atexit.register(_POOL.close)
+_POOL = _EnvPool()  # a worker's envs live as long as the worker (closing them at exit would race EGL's own teardown)
 
 
 def play_chunk(episodes: Sequence[EvalEpisode], cfg_dict: dict[str, Any], server: Any = None) -> list[dict[str, Any]]:
@@ -309,6 +307,7 @@ def run(cfg: RunConfig, episodes: Sequence[EvalEpisode] | None = None, *, progre
     if todo:
         chunks = iter_chunks(todo, _chunk_size(cfg, probe))
         task_cfg = _task_config(cfg)
+        task_cfg["render"] = cfg.render or bool(getattr(probe, "needs_render", False))  # also for a policy actor's tasks
         server = None
         if ex.policy_actor and hasattr(probe, "act_batch"):
             from .policy_server import start_policy_server

@@ -37,7 +37,8 @@ def checkpoint_of(run: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", nargs="+", required=True)
+    ap.add_argument("--runs", nargs="*", default=[])
+    ap.add_argument("--no-summary", action="store_true", help="play and log only (several studies filling one --out at once)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--fit", type=int, default=200, help="training episodes replayed closed-loop (0: none)")
@@ -65,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     for split, eps in sets.items():
         for b in ("forward", "random", "oracle"):
             d = out / f"{b}-{split}"
+            if (d / "metrics.json").exists() and args.runs:
+                continue  # played before (baselines are the same for every run)
             print(f"[study] {b} on {len(eps)} {split} episodes", file=sys.stderr, flush=True)
             run_suite(RunConfig(policy=b, suite="r2r", split=split, out=str(d), image_size=p.image_size), episodes=eps)
     for run in args.runs:
@@ -75,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
                            trace=False, progress=False)
+    if args.no_summary or not args.runs:
+        return 0
     md = [f"# Seed study: preset `{args.preset}`, {args.episodes} {args.split} episodes, fit on {args.fit} training episodes", ""]
     for split in sets:
         fwd = log_rows(out / f"forward-{split}")

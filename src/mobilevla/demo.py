@@ -119,8 +119,8 @@ class DemoPreset:
 # The demo's model is the tiny preset (hidden 128, 2 layers, 1.4M parameters), with the history
 # as the executed commands and the step index (model.history_format=nav_step: ~30 instead of
 # ~230 prompt tokens, so SFT steps take half the time, and the model knows how long it has been
-# walking). (sft.stop_repeat=3, which the second session used, measured no better: the policy
-# stops too often already; docs/results.md.)
+# walking). (sft.stop_repeat=3 measured no better: the policy stops too often already;
+# docs/experiments/2026-12-13-development-log.md.)
 DEMO_MODEL = ["model.history_format=nav_step"]
 
 PRESETS: dict[str, DemoPreset] = {
@@ -132,11 +132,11 @@ PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick",
-        # 400 train episodes (fifth session; 144 before): 400 distinct instructions, and a seed
-        # spread of 2.4 SR points instead of 9.8 (docs/results.md)
+        # 400 train episodes (144 before): 400 distinct instructions, and a seed spread of 2.4 SR
+        # points instead of 9.8 (docs/experiments/2026-12-13-development-log.md)
         vln_train={"r2r": 400},
         expert_perturb=0.08,
-        # the stop made visual (docs/results.md, fourth session): the expert stops once the goal
+        # the stop made visual (docs/experiments/2026-12-13-development-log.md): the expert stops once the goal
         # object is in view within 2 m, each stop is also recorded from 4 other poses, and the
         # tiny encoders are pretrained on the simulator's object labels before SFT
         expert_visible_stop_m=2.0,
@@ -167,8 +167,8 @@ PRESETS: dict[str, DemoPreset] = {
 
 # The longer recipe (at most 2 hours on 2 cores, stage times summed): the quick preset plus one
 # round of DAgger on its training episodes (eval.rollouts; docs/training.md)
-PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagger_episodes=200, dagger_beta=0.5,
-                           dagger_steps=1000)
+PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagger_episodes=100, dagger_beta=0.5,
+                           dagger_steps=500)
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:

@@ -94,3 +94,27 @@ def test_stage_folder_made_with_other_settings_is_refused(tmp_path):
     only_a = lambda ov: [o for o in ov if not o.startswith("grpo.")]  # noqa: E731
     st.run("s", tmp_path / "s", lambda d: calls.append(1) or {}, ["a=1", "grpo.b=3"], relevant=only_a)
     assert calls == [1]  # what the folder does not depend on may differ
+
+
+def test_override_changes_preset_fields_and_refuses_unknown_ones():
+    from mobilevla.demo import PRESETS, override_preset
+
+    p = override_preset(PRESETS["quick"], ["dagger_rounds=2", "dagger_beta=0.25", "eval_split=val_unseen", "interfaces=[\"parsing\"]"])
+    assert (p.dagger_rounds, p.dagger_beta, p.eval_split, p.interfaces) == (2, 0.25, "val_unseen", ("parsing",))
+    assert PRESETS["quick"].dagger_rounds == 0  # the preset itself is untouched
+    with pytest.raises(SystemExit, match="did you mean 'dagger_steps'"):
+        override_preset(PRESETS["quick"], ["dagger_step=3"])
+    with pytest.raises(SystemExit, match="unknown preset field"):
+        override_preset(PRESETS["quick"], ["no-equals-sign"])
+
+
+def test_study_is_quick_plus_dagger_and_headlines_come_from_the_test_split():
+    from dataclasses import asdict
+
+    from mobilevla.demo import PRESETS
+    from mobilevla.eval.ablations import ablation_presets
+
+    q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
+    assert {k for k in q if q[k] != s[k]} == {"name", "dagger_rounds", "dagger_episodes", "dagger_steps"}
+    assert PRESETS["quick"].eval_split == "test" and PRESETS["quick"].eval_episodes >= 200
+    assert all(p.eval_split == "val_unseen" for p in ablation_presets().values())  # choices on val_unseen

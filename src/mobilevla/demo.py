@@ -184,6 +184,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
                    help="change a preset field, e.g. --override dagger_rounds=1 (JSON values; repeatable)")
     p.add_argument("--shared", default=None, help="folder for the stage folders (default --out): runs that share stages share them")
     p.add_argument("--train-only", action="store_true", help="stop after training; print the checkpoint")
+    from .executor import add_cli_arguments
+
+    add_cli_arguments(p)  # --executor local|ray [--address ...]: where the evaluation and rollouts run
     p.set_defaults(func=_cmd_demo)
     return p
 
@@ -217,16 +220,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.workers is not None:
         preset = replace(preset, workers=args.workers)
     preset = override_preset(preset, args.override)
+    from .executor import from_cli
+
+    executor = from_cli(args)
     out = Path(args.out or f"runs/demo-{preset.name}")
     if args.train_only:
         os.environ.setdefault("MUJOCO_GL", "egl")
         out.mkdir(parents=True, exist_ok=True)
         (out / "demo_config.json").write_text(json.dumps({"preset": asdict(preset)}, indent=1), encoding="utf-8")
-        _, ckpt = Pipeline(preset, out, progress=not args.quiet, shared=args.shared).train()
+        _, ckpt = Pipeline(preset, out, progress=not args.quiet, shared=args.shared, executor=executor).train()
         (out / "CHECKPOINT").write_text(str(ckpt) + "\n", encoding="utf-8")
         print(ckpt)
         return 0
-    res = run_demo(preset, out, progress=not args.quiet, shared=args.shared)
+    res = run_demo(preset, out, progress=not args.quiet, shared=args.shared, executor=executor)
     print(res["tables_md"])
     print(f"\nreport: {out / 'report.md'}\nmetrics: {out / 'metrics.json'}", file=sys.stderr)
     return 0
@@ -427,8 +433,10 @@ class Pipeline:
     """The demo's stages for one preset and variant; stage folders are keyed by their inputs,
     so variants that share a prefix (data, SFT stage 1, ...) share its folders."""
 
-    def __init__(self, preset: DemoPreset, out: Path, variant: Variant | None = None, progress: bool = True, shared: Path | None = None):
+    def __init__(self, preset: DemoPreset, out: Path, variant: Variant | None = None, progress: bool = True, shared: Path | None = None,
+                 executor: Any = None):
         self.p = preset
+        self.executor = executor  # mobilevla.executor.ExecutorConfig for the evaluation and the rollouts (None: local)
         self.v = variant or Variant()
         self.out = Path(out)
         self.shared = Path(shared) if shared else self.out
@@ -560,7 +568,7 @@ class Pipeline:
                 folders = record_policy_rollouts(ckpt, eps, d / "trajectories", beta=beta, seed=p.seed, batch=p.eval_batch,
                                                  image_size=p.image_size, visible_stop_m=p.expert_visible_stop_m,
                                                  face_turn_frac=p.expert_face_turn_frac, max_steps=p.model_max_steps,
-                                                 progress=self.progress)
+                                                 progress=self.progress, executor=self.executor, workers=p.workers)
                 res = generate(load_sources(folders), d / "data", DataConfig(mix={"step": 1.0}, seed=p.seed + r, step_facts=p.step_facts),
                                progress=self.progress)
                 from .trajectory import Trajectory
@@ -620,7 +628,7 @@ class Pipeline:
                 m = run_checkpoint(ckpt, suite=suite, split=p.eval_split, out=d, episodes=eps, action_interface=iface,
                                    workers=p.workers, seed=fold, max_steps=max_steps, image_size=p.image_size,
                                    save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities,
-                                   batch=p.eval_batch)
+                                   batch=p.eval_batch, executor=self.executor)
                 return {"metrics": m}
             plan.append((f"model-{iface}", suite, fold, fn))
 
@@ -630,7 +638,7 @@ class Pipeline:
 
                 cfg = RunConfig(policy=policy, suite=eps[0].suite, split=p.eval_split, out=str(d), workers=1, seed=fold,
                                 image_size=p.image_size)
-                return {"metrics": run_suite(cfg, episodes=eps)}
+                return {"metrics": run_suite(cfg, episodes=eps, executor=self.executor)}
             plan.append((policy, tag, fold, fn))
 
         for fold in range(p.folds):
@@ -699,13 +707,13 @@ class Pipeline:
         return ds, ck
 
 
-def run_demo(preset: DemoPreset, out: Path, progress: bool = True, shared: Path | None = None) -> dict[str, Any]:
+def run_demo(preset: DemoPreset, out: Path, progress: bool = True, shared: Path | None = None, executor: Any = None) -> dict[str, Any]:
     os.environ.setdefault("MUJOCO_GL", "egl")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     (out / "demo_config.json").write_text(json.dumps({"preset": asdict(preset)}, indent=1), encoding="utf-8")
-    pipe = Pipeline(preset, out, progress=progress, shared=shared)
+    pipe = Pipeline(preset, out, progress=progress, shared=shared, executor=executor)
     ds, ckpt = pipe.train()
     from .configuration import save_config
 

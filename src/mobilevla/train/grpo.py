@@ -79,7 +79,10 @@ def grpo_update(model, ref, rollout: Rollout, batch, positions, advantages, gcfg
         if gcfg.beta != 0.0:
             ref_logp = gather_completion(ref(batch, run_decoder=False)["token_logprobs"], positions, mask)
         if gcfg.epochs_per_batch > 1:  # pi_old: the policy that sampled, re-scored by teacher forcing
+            was_training = model.training
+            model.eval()  # as it sampled: no dropout noise in the ratio
             old_logp = gather_completion(model(batch, run_decoder=False)["token_logprobs"], positions, mask)
+            model.train(was_training)
     stats: dict[str, Any] = {}
     clip_fracs = []
     for _ in range(gcfg.epochs_per_batch):
@@ -94,6 +97,11 @@ def grpo_update(model, ref, rollout: Rollout, batch, positions, advantages, gcfg
             stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
         optimizer.step()
         clip_fracs.append(stats["clip_frac"])
+        with torch.no_grad():  # how far pi_theta has moved from pi_old on this batch (0 in the first epoch)
+            m = mask.to(logp.device).bool()
+            ratio = (logp.detach() - old)[m].exp()
+            stats["ratio_std"] = float(ratio.std()) if ratio.numel() > 1 else 0.0
+            stats["ratio_max_dev"] = float((ratio - 1).abs().max()) if ratio.numel() else 0.0
     stats["loss"] = float(loss.detach())
     stats["clip_frac_max"] = max(clip_fracs)
     return stats

@@ -108,7 +108,7 @@ def test_kill_and_resume_loses_and_duplicates_nothing(tmp_path):
            "--no-progress", "--rate-limit", "60"]
     for kill_at in (0.2, 0.55):  # kill twice, at different points
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 600  # a loaded machine may take minutes to start the child
         while _lines(journal) < kill_at * ref.planned and time.monotonic() < deadline:
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)

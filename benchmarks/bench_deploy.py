@@ -55,7 +55,6 @@ def main() -> int:
         t = time.perf_counter()
         pol.act(obs, "go to the kitchen")
         lat.append((time.perf_counter() - t) * 1e3)
-    inproc_p50 = percentile(lat, 50)
     rows.append(("in-process act", 1, percentile(lat, 50), percentile(lat, 95), percentile(lat, 99), 1e3 / (sum(lat) / len(lat))))
     for n in ns[1:]:
         reps = max(args.decisions // n, 5)

@@ -187,7 +187,6 @@ def main() -> None:
     parts = set(args.only or ["sft", "grpo", "memory"])
     if parts != {"sft", "grpo", "memory"} and not args.no_record:
         ap.error("--only runs are not recorded (the section holds all parts); add --no-record")
-    from mobilevla.model import MobileVLAPolicy
     from mobilevla.train.sft import train_sft
     from mobilevla.train.toydata import corpus, make_toy_dataset
 

@@ -17,7 +17,6 @@ from mobilevla.schema import (
     parse_step_answer,
 )
 from mobilevla.types import (
-    DEFAULT_BEHAVIORS,
     BehaviorVocab,
     CameraIntrinsics,
     NavCommand,

@@ -218,7 +218,6 @@ class DDSTwin:
             }
             self._servers.append(_make_server(arm.ARM_ACTION_SERVICE_NAME, arm.ARM_ACTION_API_VERSION, arm_handlers))
             topic = "rt/odommodestate"
-        from unitree_sdk2py.idl.unitree_go.msg.dds_ import SportModeState_
 
         self._pub = ChannelPublisher(topic, SportModeState_)
         self._pub.Init()

@@ -16,7 +16,6 @@ features), ptv3 (Pointcept's PointTransformerV3, only when ``pointcept`` is impo
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Callable
 

@@ -50,7 +50,7 @@ from .robots import RobotSpec, get_robot
 from .scenes import CEILING_HEIGHT, SPLITS, Scene, generate_scene
 from .sensors import RGBDCamera, camera_to_robot, clip_depth, sample_points
 from .skills import SkillResult, SkillRunner
-from .world import G_CEILING, G_ROBOT, G_SMALL, G_WORLD, WorldIndex, build_model
+from .world import G_CEILING, G_ROBOT, G_SMALL, G_WORLD, build_model
 
 DISCRETE_ACTIONS = {0: "stop", 1: "forward", 2: "left", 3: "right"}
 CHASE_DISTANCE_M = 2.6  # chase view: eye this far from the look-at point when the room allows
@@ -224,7 +224,7 @@ class MobileVLAEnv(gym.Env):
 
     def step(self, action: TaskAction | dict | Sequence, render: bool = True):
         """One control period. ``render=False``: no RGB-D / points this step, ``obs`` is None."""
-        w = self._require()
+        self._require()
         self._nonfinite = _nonfinite(action)
         applied, clamped, rejected = self.sanitize(action)
         result, collided = self.runner.step(applied)

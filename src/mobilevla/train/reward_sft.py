@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import torch
 
 from .reward_sft_math import reward_weighted_nll, reward_weights
 from .rollout import gather_completion

@@ -1,4 +1,4 @@
-"""Training speed and memory (issue #7).
+"""Training speed and memory.
 
 1. SFT tokens/s of the real loop (``train_sft``: data pipeline + forward + backward + AdamW)
    against the bare forward + backward + AdamW of the same model on one pre-collated batch.

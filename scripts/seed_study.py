@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from mobilevla.demo import PRESETS, tiny_vln_episodes
-    from mobilevla.eval.metrics import vln_per_episode
+    from mobilevla.eval.metrics import vln_rows_of_run
     from mobilevla.eval.model_policy import run_checkpoint
     from mobilevla.eval.runner import RunConfig, run_suite
     from mobilevla.eval.stats import compare_rows, metric_intervals, seed_ci
@@ -59,8 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.fit:
         sets["train"] = tiny_vln_episodes("r2r", "train", args.fit, p)
 
-    def log_rows(d: Path) -> list[dict]:
-        return vln_per_episode([json.loads(x) for x in (d / "episodes.jsonl").read_text().splitlines() if x.strip()], None)
+    log_rows = vln_rows_of_run
 
     summary: dict = {"split": args.split, "episodes": args.episodes, "fit": args.fit, "preset": args.preset, "runs": {}}
     for split, eps in sets.items():

@@ -209,21 +209,16 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from .episode_log import read_jsonl
-    from .metrics import vln_per_episode
+    from .metrics import vln_rows_of_run
     from .stats import compare_rows, metric_intervals
 
     try:
         rows = []
         for arg in (args.a, args.b):
-            p = Path(arg)
-            log = p / "episodes.jsonl" if p.is_dir() else p
-            if not log.exists():
-                raise ValueError(f"{log}: no such log")
-            recs = read_jsonl(log)
-            rows.append(vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]))
+            got = vln_rows_of_run(arg)
+            if not got:
+                raise ValueError(f"{arg}: no episodes logged (a run folder or its episodes.jsonl)")
+            rows.append(got)
         cmp = compare_rows(rows[0], rows[1], alpha=args.alpha)
     except ValueError as e:
         print(f"mobilevla eval compare: error: {e}", file=sys.stderr)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -212,6 +213,19 @@ def vln_metrics_from_logs(
     in it when given. Without ``gt``, nDTW and SDTW are left out.
     """
     return mean_metrics(vln_per_episode(records, gt, dtw, success_distance, where))
+
+
+def vln_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
+    """``vln_per_episode`` of a run folder's ``episodes.jsonl`` (or of that file itself), without
+    nDTW; an empty list when the run has no log. Errors name FILE:LINE."""
+    from ..io import read_jsonl
+
+    p = Path(run)
+    log = p / "episodes.jsonl" if p.is_dir() or not p.suffix else p
+    if not log.exists():
+        return []
+    recs = read_jsonl(log)
+    return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs])
 
 
 def vln_per_episode(

@@ -217,7 +217,7 @@ class CheckpointPolicy:
 
     # ------------------------------------------------------------------ traces
     def _trace_path(self) -> Path:
-        return self.trace_dir / f"{_safe(self.episode_id)}.jsonl"
+        return self.trace_dir / f"{episode_stem(self.episode_id)}.jsonl"
 
     def _write_trace(self, out: PolicyOutput, pose: list[float], observation: Any) -> None:
         row = {
@@ -231,11 +231,11 @@ class CheckpointPolicy:
         if self.save_frames:
             import imageio.v3 as iio
 
-            d = self.trace_dir / _safe(self.episode_id)
+            d = self.trace_dir / episode_stem(self.episode_id)
             d.mkdir(parents=True, exist_ok=True)
             name = f"{self.t:04d}.png"
             iio.imwrite(d / name, observation.rgb[-1])
-            row["frame"] = f"{_safe(self.episode_id)}/{name}"
+            row["frame"] = f"{episode_stem(self.episode_id)}/{name}"
         with open(self._trace_path(), "a", encoding="utf-8") as fh:
             fh.write(json.dumps(row, allow_nan=False) + "\n")
 
@@ -256,8 +256,9 @@ def _finite_action(a: TaskAction) -> TaskAction:
     return TaskAction(*(v if math.isfinite(v) else 0.0 for v in a.velocity), a.behavior)
 
 
-def _safe(s: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s) or "episode"
+def episode_stem(episode_id: str) -> str:
+    """An episode id as a file or folder name (traces, per-episode pages, rollout folders)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(episode_id)) or "episode"
 
 
 def _stable_seed(text: str) -> int:

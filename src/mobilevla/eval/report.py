@@ -408,7 +408,7 @@ def claim(ev: Path, runs: Mapping[str, Mapping[str, Any]], model: str = "model-d
     """Does the model beat random and forward-only on SR? Paired on the same episodes (all
     folds pooled): exact McNemar on success, paired bootstrap on SPL and NE
     (``eval.stats.compare_rows``); the verdict is the test's at ``CLAIM_ALPHA``."""
-    from .metrics import vln_per_episode
+    from .metrics import vln_rows_of_run
     from .stats import compare_rows
 
     out: dict[str, Any] = {"model": model, "suite": suite, "alpha": CLAIM_ALPHA}
@@ -420,15 +420,15 @@ def claim(ev: Path, runs: Mapping[str, Mapping[str, Any]], model: str = "model-d
     def rows(policy: str) -> list[dict[str, Any]] | None:
         got: list[dict[str, Any]] = []
         for f in folds:
-            recs = _read_log(ev / f"{policy}-{suite}-f{f}")
-            if not recs:
+            rows_f = vln_rows_of_run(ev / f"{policy}-{suite}-f{f}")
+            if not rows_f:
                 return None
-            got += vln_per_episode(recs, None)
+            got += rows_f
         return got
 
     mine = rows(model)
-    out.update(measured=True, folds=len(folds), episodes=len(mine or []), model_SR=runs[f"{model}-{suite}-f{folds[0]}"]["SR"]
-               if len(folds) == 1 else sum(r["SR"] for r in mine or []) / max(1, len(mine or [])))
+    mine = mine or []
+    out.update(measured=True, folds=len(folds), episodes=len(mine), model_SR=sum(r["SR"] for r in mine) / max(1, len(mine)))
     for b in ("random", "forward"):
         theirs = rows(b)
         if mine and theirs:
@@ -485,12 +485,12 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
         tdir = ev / name / "traces"
         if not pol.startswith("model") or not tdir.exists():
             continue
-        from .model_policy import read_traces
+        from .model_policy import episode_stem, read_traces
 
         traces = read_traces(tdir)
         recs = _read_log(ev / name)
         for rec in recs[:html_pages]:
-            stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in str(rec["episode_id"]))
+            stem = episode_stem(rec["episode_id"])
             tr = traces.get(stem)
             if tr is None:
                 continue

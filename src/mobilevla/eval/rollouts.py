@@ -41,12 +41,12 @@ def record_policy_rollouts(checkpoint: str | Path, episodes: Sequence[Any], out:
     if not 0.0 <= beta <= 1.0:
         raise ValueError(f"beta must be in [0, 1], got {beta}")
     from ..executor import as_executor, iter_chunks, map_unordered
-    from .model_policy import load_checkpoint_policy
+    from .model_policy import episode_stem, load_checkpoint_policy
     from .runner import _POOL
 
     out = Path(out)
     load_checkpoint_policy(checkpoint, "decoder")  # fail early on a bad checkpoint
-    folders = [out / _safe(e.episode_id) for e in episodes]
+    folders = [out / episode_stem(e.episode_id) for e in episodes]
     todo = [e for e, f in zip(episodes, folders) if not (f / "trajectory.json").exists()]
     ex = as_executor(executor)
     in_process = ex.kind == "local" and workers <= 1
@@ -66,14 +66,14 @@ def record_policy_rollouts(checkpoint: str | Path, episodes: Sequence[Any], out:
 
 def _rollout_chunk(chunk: Sequence[Any], opts: dict[str, Any]) -> list[str]:
     """One task: roll the checkpoint out on ``chunk`` in lockstep; returns the folder names."""
-    from .model_policy import CheckpointPolicy, load_checkpoint_policy
+    from .model_policy import CheckpointPolicy, episode_stem, load_checkpoint_policy
     from .runner import _POOL
 
     model = load_checkpoint_policy(opts["checkpoint"], "decoder")
     out = Path(opts["out"])
     envs = _POOL.get("go2", len(chunk), opts["image_size"], True)
     lanes = [CheckpointPolicy(seed=opts["seed"], model=model, action_interface="decoder") for _ in chunk]
-    pairs = [(e, out / _safe(e.episode_id)) for e in chunk]
+    pairs = [(e, out / episode_stem(e.episode_id)) for e in chunk]
     _play(envs, lanes, pairs, opts["beta"], opts["seed"], opts["visible_stop_m"], opts["face_turn_frac"], opts["label"],
           opts["max_steps"])
     return [f.name for _, f in pairs]
@@ -153,10 +153,6 @@ def _play(envs, policies, chunk, beta, seed, visible_stop_m, face_turn_frac, che
             ln.step(o.action)
     for ln in lanes:
         ln.save(checkpoint)
-
-
-def _safe(s: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in str(s)) or "episode"
 
 
 __all__ = ["record_policy_rollouts", "SOURCE"]

@@ -11,7 +11,9 @@ For ``--records`` step records sampled (seeded) from the dataset, on the same re
 Reported: behavior accuracy and stop recall; median |vx - vx*| and |omega - omega*|; on the
 steps where the expert turns (|omega*| > 0.3): how often the decoder's omega has the expert's
 sign, and how often the generated reasoning names the expert's side ("turning left", "curve
-to the right", "turn left on the spot", ...), beside the label rationale's rate.
+to the right", "turn left on the spot", ...), beside the label rationale's rate and beside a
+policy that repeats the history's last turn; and how often the generated reasoning's claim that
+the goal is in view ("The goal is in" / "not") matches the label's.
 
 Step records of unseen scenes: ``mobilevla data generate``-style expert trajectories on
 val_unseen episodes, made with ``--val-unseen N --cache DIR`` (the demo preset's shape).
@@ -28,12 +30,28 @@ import sys
 from pathlib import Path
 
 SIDE = re.compile(r"\b(?:turning|curve to the|rotate in place to the|turn) (left|right)\b")
+GOAL = re.compile(r"\bThe goal is (not|in) ")
 TURN = 0.3  # rad/s: the expert "turns" above this
 
 
 def side_of(text: str) -> str | None:
     m = SIDE.findall(text or "")
     return m[-1] if m else None
+
+
+def goal_claim(text: str) -> str | None:
+    """"in" / "not": the rationale's claim that the goal object is in view (template-v3 wording)."""
+    m = GOAL.search(text or "")
+    return m.group(1) if m else None
+
+
+def last_turn(history) -> str | None:
+    """The side of the last history entry when it is a turn ("turn left 15 degrees"), else None:
+    what a policy that only repeats its last turn would choose."""
+    if not isinstance(history, list) or not history or not isinstance(history[-1], dict):
+        return None
+    m = re.match(r"turn (left|right)", str(history[-1].get("nav_action", "")))
+    return m.group(1) if m else None
 
 
 def val_unseen_dataset(n: int, cache: Path, preset: str) -> Path:
@@ -106,10 +124,11 @@ def main(argv: list[str] | None = None) -> int:
             tf_v = tf["velocity"][i].float().tolist()
             gen_v = dec.velocity[i].float().tolist()
             rows.append({
-                "label": {"vx": a.velocity[0], "omega": a.velocity[2], "behavior": a.behavior, "side": side_of(label_reason)},
+                "label": {"vx": a.velocity[0], "omega": a.velocity[2], "behavior": a.behavior, "side": side_of(label_reason),
+                          "goal": goal_claim(label_reason), "last_turn": last_turn(r.history)},
                 "tf": {"vx": tf_v[0], "omega": tf_v[2], "behavior": pol.vocab.name(int(tf["behavior_logits"][i].argmax()))},
                 "gen": {"vx": gen_v[0], "omega": gen_v[2], "behavior": pol.vocab.name(int(dec.behavior_logits[i].argmax())),
-                        "side": side_of(g.texts[i])},
+                        "side": side_of(g.texts[i]), "goal": goal_claim(g.texts[i])},
             })
         print(f"  {len(rows)}/{len(recs)}", file=sys.stderr, flush=True)
     res = summarize(rows)
@@ -139,6 +158,16 @@ def summarize(rows: list[dict]) -> dict:
     out["stop_steps"] = len(stops)
     out["label_reasoning_side_acc"] = sum(r["label"]["side"] == want(r) for r in turns) / max(1, len(turns))
     out["gen_reasoning_side_acc"] = sum(r["gen"]["side"] == want(r) for r in turns) / max(1, len(turns))
+    # the heuristic "repeat the last turn of the history, else guess": is the history's cue used?
+    out["last_turn_heuristic_side_acc"] = sum(1.0 if r["label"]["last_turn"] == want(r) else 0.5 if r["label"]["last_turn"] is None else 0.0
+                                              for r in turns) / max(1, len(turns))
+    # the goal-in-view claim ("The goal is in" / "not") of the generated reasoning against the label's
+    claims = [r for r in rows if r["label"]["goal"] is not None]
+    out["goal_claims"] = len(claims)
+    out["gen_goal_claim_acc"] = sum(r["gen"]["goal"] == r["label"]["goal"] for r in claims) / max(1, len(claims))
+    out["gen_goal_false_in"] = sum(r["gen"]["goal"] == "in" and r["label"]["goal"] == "not" for r in claims)
+    out["gen_goal_missed_in"] = sum(r["gen"]["goal"] == "not" and r["label"]["goal"] == "in" for r in claims)
+    out["label_goal_in"] = sum(r["label"]["goal"] == "in" for r in claims)
     return out
 
 

@@ -38,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", nargs="*", default=[])
+    ap.add_argument("--baseline-runs", nargs="*", default=[],
+                    help="one run folder per --runs entry (same seed, other recipe): paired per seed and pooled over seeds")
     ap.add_argument("--no-summary", action="store_true", help="play and log only (several studies filling one --out at once)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--episodes", type=int, default=200)
@@ -46,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
+        ap.error(f"--baseline-runs needs one folder per --runs entry ({len(args.runs)}), got {len(args.baseline_runs)}")
 
     from mobilevla.demo import PRESETS, tiny_vln_episodes
     from mobilevla.eval.metrics import vln_rows_of_run
@@ -102,11 +106,38 @@ def main(argv: list[str] | None = None) -> int:
             summary.setdefault("seed_mean", {})[split] = {"SR": [mean, lo, hi], "seeds": srs}
             md.append(f"| **mean over {len(srs)} seeds** | {mean:.1f} [{lo:.1f}, {hi:.1f}] (Student t) | | | | |")
         md.append("")
+        if args.baseline_runs:
+            md += recipe_comparison(out, split, args.runs, args.baseline_runs, summary)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
     (out / "summary.md").write_text("\n".join(md), encoding="utf-8")
     print("\n".join(md))
     return 0
+
+
+def recipe_comparison(out: Path, split: str, runs: list[str], baselines: list[str], summary: dict) -> list[str]:
+    """Each run against its baseline run (same seed) on the same episodes, and pooled: the
+    (seed, episode) pairs of all seeds in one exact McNemar test. The baselines must have been
+    played into ``out`` before (``--runs BASELINES --no-summary``)."""
+    from mobilevla.eval.metrics import vln_rows_of_run
+    from mobilevla.eval.stats import compare_rows
+
+    md = [f"### Recipe against baseline recipe, same seed, {split}", "",
+          "| run | baseline | SR run / baseline | only run / only baseline, exact McNemar p | SPL diff [95% CI] |", "| --- | --- | --- | --- | --- |"]
+    pooled_a, pooled_b = [], []
+    res = summary.setdefault("recipe_comparison", {}).setdefault(split, {})
+    for k, (r, b) in enumerate(zip(runs, baselines)):
+        ra, rb = vln_rows_of_run(out / f"{Path(r).name}-{split}"), vln_rows_of_run(out / f"{Path(b).name}-{split}")
+        c = compare_rows(ra, rb, alpha=0.05)
+        res[f"{Path(r).name} vs {Path(b).name}"] = c.to_dict()
+        md.append(f"| {Path(r).name} | {Path(b).name} | {c.sr_a:.1f} / {c.sr_b:.1f} | {c.only_a} / {c.only_b}, p = {c.p_mcnemar:.3g} | "
+                  f"{c.spl_diff['diff']:+.1f} [{c.spl_diff['lo']:+.1f}, {c.spl_diff['hi']:+.1f}] |")
+        pooled_a += [{**x, "episode_id": f"s{k}-{x['episode_id']}"} for x in ra]
+        pooled_b += [{**x, "episode_id": f"s{k}-{x['episode_id']}"} for x in rb]
+    c = compare_rows(pooled_a, pooled_b, alpha=0.05)
+    res["pooled"] = c.to_dict()
+    md += [f"| **pooled ({len(runs)} seeds, {c.n} pairs)** | | {c.sr_a:.1f} / {c.sr_b:.1f} | {c.only_a} / {c.only_b}, p = {c.p_mcnemar:.3g} ({c.verdict} at p < 0.05) | |", ""]
+    return md
 
 
 if __name__ == "__main__":

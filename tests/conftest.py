@@ -19,7 +19,7 @@ def lockstep_ckpt(tmp_path_factory):
     import torch
 
     from mobilevla.config import load_config
-    from mobilevla.demo import DEMO_MODEL
+    from mobilevla.experiments.presets import DEMO_MODEL
     from mobilevla.model import MobileVLAPolicy
 
     torch.manual_seed(0)

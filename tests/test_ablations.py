@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from mobilevla.eval.ablations import ABLATIONS, measured_columns, main
+from mobilevla.experiments.ablations import ABLATIONS, measured_columns, main
 
 PAPER_TABLES = {"tab:decoder_ablation", "tab:component_ablation", "tab:cot_necessity", "tab:ablation_rewards", "tab:decoder_design",
                 "tab:wm_sweep", "tab:teacher_ablation", "tab:optimization_objective + tab:grpo_vs_ppo", "tab:modal_increment"}
@@ -28,8 +28,9 @@ def test_row_counts_match_the_paper():
 
 
 def test_variants_are_valid_configs():
-    from mobilevla.demo import PRESETS, build_config
-    from mobilevla.eval.ablations import _row_variant
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.experiments.variants import build_config
+    from mobilevla.experiments.ablations import _row_variant
 
     for a in ABLATIONS.values():
         for k, r in enumerate(a.rows):
@@ -53,8 +54,28 @@ def test_cli_lists_and_rejects_unknown(capsys):
     assert "did you mean 'lambda_mov'" in capsys.readouterr().err
 
 
+def test_mobilevla_eval_ablation_is_the_harness(capsys):
+    from mobilevla import cli
+
+    assert cli.main(["eval", "ablation", "--list"]) == 0  # mounted under eval by the top-level CLI
+    assert "tab:wm_sweep" in capsys.readouterr().out
+    assert cli.main(["eval", "ablation", "lamda_mov", "--preset", "medium"]) == 2
+    assert "did you mean 'lambda_mov'" in capsys.readouterr().err
+
+
+def test_ablation_rows_run_the_registered_experiments_on_val_unseen():
+    from mobilevla.experiments.ablations import ablation_presets
+    from mobilevla.experiments.presets import PRESETS
+
+    abl = ablation_presets()
+    assert set(abl) == set(PRESETS) >= {"smoke", "medium", "quick", "study"}
+    m = abl["medium"]
+    assert (m.vln_train, m.sft_action_steps, m.eval_split, m.interfaces) == ({"r2r": 48}, 800, "val_unseen", ("decoder", "parsing"))
+    assert PRESETS["quick"].eval_split == "test"  # the registry itself is untouched
+
+
 def test_rewrite_rationale_keeps_actions(tmp_path):
-    from mobilevla.demo import NO_COT, rewrite_rationale
+    from mobilevla.experiments.variants import NO_COT, rewrite_rationale
 
     recs = [
         {"id": "a", "split": "train", "granularity": "step", "instruction": "go", "output": "<think>see sofa</think><answer>{\"velocity\":[0.2,0.0,0.0],\"behavior\":\"locomotion\"}</answer>",

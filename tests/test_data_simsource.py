@@ -154,7 +154,8 @@ def test_the_rationale_names_the_instructions_last_mentioned_object_as_the_targe
 
     from mobilevla.data.engine import generate
     from mobilevla.data.lexicon import Lexicon
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.sim.config import SimConfig
     from mobilevla.sim.env import MobileVLAEnv
     from mobilevla.sim.expert import record_expert_trajectory

@@ -14,14 +14,15 @@ import pytest
 def test_demo_parser_is_light():
     import argparse
 
-    from mobilevla import demo
+    from mobilevla.experiments import demo
 
     p = argparse.ArgumentParser()
     sub = p.add_subparsers()
     demo.add_parser(sub, "demo")
     args = p.parse_args(["demo"])
     assert args.preset == "quick" and args.out is None  # no flags = the README's main command
-    r = subprocess.run([sys.executable, "-c", "import sys, mobilevla.demo; print('torch' in sys.modules, 'mujoco' in sys.modules)"],
+    r = subprocess.run([sys.executable, "-c", "import sys, mobilevla.experiments.demo, mobilevla.experiments.ablations, mobilevla.demo; "
+                        "print('torch' in sys.modules, 'mujoco' in sys.modules)"],
                        capture_output=True, text=True, timeout=60)
     assert r.stdout.strip() == "False False"  # heavy imports only inside the handler
 
@@ -82,7 +83,7 @@ def test_smoke_demo_end_to_end(tmp_path):
 
 
 def test_stage_folder_made_with_other_settings_is_refused(tmp_path):
-    from mobilevla.demo import Stages
+    from mobilevla.experiments.stages import Stages
 
     calls = []
     st = Stages(tmp_path, 3, progress=False)
@@ -97,22 +98,22 @@ def test_stage_folder_made_with_other_settings_is_refused(tmp_path):
 
 
 def test_override_changes_preset_fields_and_refuses_unknown_ones():
-    from mobilevla.demo import PRESETS, override_preset
+    from mobilevla.experiments.presets import PRESETS, override_experiment
 
-    p = override_preset(PRESETS["quick"], ["dagger_rounds=2", "dagger_beta=0.25", "eval_split=val_unseen", "interfaces=[\"parsing\"]"])
+    p = override_experiment(PRESETS["quick"], ["dagger_rounds=2", "dagger_beta=0.25", "eval_split=val_unseen", "interfaces=[\"parsing\"]"])
     assert (p.dagger_rounds, p.dagger_beta, p.eval_split, p.interfaces) == (2, 0.25, "val_unseen", ("parsing",))
     assert PRESETS["quick"].dagger_rounds == 0  # the preset itself is untouched
     with pytest.raises(SystemExit, match="did you mean 'dagger_steps'"):
-        override_preset(PRESETS["quick"], ["dagger_step=3"])
-    with pytest.raises(SystemExit, match="unknown preset field"):
-        override_preset(PRESETS["quick"], ["no-equals-sign"])
+        override_experiment(PRESETS["quick"], ["dagger_step=3"])
+    with pytest.raises(SystemExit, match="unknown experiment field"):
+        override_experiment(PRESETS["quick"], ["no-equals-sign"])
 
 
 def test_study_is_quick_plus_dagger_and_headlines_come_from_the_test_split():
     from dataclasses import asdict
 
-    from mobilevla.demo import PRESETS
-    from mobilevla.eval.ablations import ablation_presets
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.experiments.ablations import ablation_presets
 
     q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
     assert {k for k in q if q[k] != s[k]} == {"name", "dagger_rounds", "dagger_episodes", "dagger_steps"}

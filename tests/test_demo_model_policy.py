@@ -38,7 +38,7 @@ def test_episode_instruction():
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
     from mobilevla.config import load_config
-    from mobilevla.demo import DEMO_MODEL
+    from mobilevla.experiments.presets import DEMO_MODEL
     from mobilevla.model import MobileVLAPolicy
 
     cfg = load_config("tiny", overrides=[*DEMO_MODEL, "model.max_new_tokens=8"])

@@ -32,7 +32,8 @@ def test_a_row_decides_the_same_alone_and_among_others(ckpt):
 
 @pytest.mark.slow
 def test_closed_loop_actions_do_not_depend_on_the_lockstep_batch(ckpt, tmp_path):
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.eval.model_policy import run_checkpoint
 
     eps = tiny_vln_episodes("r2r", "val_unseen", 34, PRESETS["smoke"])

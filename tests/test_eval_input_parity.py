@@ -17,7 +17,8 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path):
     from mobilevla.config import load_config
     from mobilevla.data.config import DataConfig
     from mobilevla.data.engine import generate, load_sources
-    from mobilevla.demo import DEMO_MODEL, PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import DEMO_MODEL, PRESETS
     from mobilevla.eval.model_policy import CheckpointPolicy, make_render_env
     from mobilevla.model import MobileVLAPolicy
     from mobilevla.schema import CoTRecord

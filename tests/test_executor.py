@@ -43,7 +43,8 @@ def logs(out):
 
 @pytest.mark.slow
 def test_checkpoint_logs_are_the_same_on_local_and_ray(cluster, ckpt, tmp_path):
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.eval.model_policy import run_checkpoint
     from mobilevla.executor import ExecutorConfig
 
@@ -119,7 +120,8 @@ def test_expert_rollouts_are_the_same_on_local_and_ray(cluster, tmp_path):
 
 @pytest.mark.slow
 def test_dagger_rollouts_are_the_same_on_local_and_ray(cluster, ckpt, tmp_path):
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.eval.rollouts import record_policy_rollouts
 
     eps = tiny_vln_episodes("r2r", "train", 2, PRESETS["smoke"])

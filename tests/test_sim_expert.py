@@ -152,7 +152,8 @@ def test_visible_goal_stop_and_the_final_turn_speed():
     ahead (never a look-alike far from the goal); without it every episode ends at the goal.
     With ``face_turn_frac=0.8`` the turn toward the landmark before the stop is no faster than
     the path follower's turns, so the history before a stop does not give it away."""
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
 
     eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 16, PRESETS["quick"])]
     env = MobileVLAEnv(SimConfig(render=False))
@@ -183,7 +184,8 @@ def test_stop_views_are_stops_seen_from_other_poses(tmp_path):
 
     from mobilevla.data.config import DataConfig
     from mobilevla.data.engine import generate, load_sources
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.sim.expert import StopViews, stop_view_frames
 
     eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 2, PRESETS["quick"])]
@@ -236,7 +238,8 @@ def test_decoy_views_are_other_objects_ahead_labelled_with_the_experts_move(tmp_
 
     from mobilevla.data.config import DataConfig
     from mobilevla.data.engine import generate, load_sources
-    from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.experiments.episodes import tiny_vln_episodes
+    from mobilevla.experiments.presets import PRESETS
     from mobilevla.sim.expert import DecoyViews, decoy_view_frames
 
     eps = [e.spec for e in tiny_vln_episodes("r2r", "train", 2, PRESETS["quick"])]

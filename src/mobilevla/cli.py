@@ -28,7 +28,13 @@ COMMANDS: dict[str, str] = {
     "eval": "mobilevla.eval.cli",
     "serve": "mobilevla.deploy.cli",
     "robot": "mobilevla.deploy.cli",
-    "demo": "mobilevla.demo",
+    "demo": "mobilevla.experiments.demo",
+}
+
+# (command, subcommand) -> the module whose add_parser(subparsers, name) builds it: subcommands
+# that belong under a part's command but run the layers above it (an ablation trains and evaluates)
+SUBCOMMANDS: dict[tuple[str, str], str] = {
+    ("eval", "ablation"): "mobilevla.experiments.ablations",
 }
 
 
@@ -49,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module in COMMANDS.items():
         importlib.import_module(module).add_parser(sub, name)
+    for (name, subname), module in SUBCOMMANDS.items():
+        nested = next(a for a in sub.choices[name]._actions if isinstance(a, argparse._SubParsersAction))
+        importlib.import_module(module).add_parser(nested, subname)
     return parser
 
 

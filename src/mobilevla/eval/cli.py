@@ -11,6 +11,8 @@ Subcommands:
   SPL / NE of two runs on the same episodes; prints JSON, and the verdict on stderr.
 * ``mobilevla eval generate --suite r2r|rxr --split S --episodes N --out DIR``: writes the
   R2R-CE-format episode files of a generated suite.
+* ``mobilevla eval ablation NAME``: the paper's ablation tables; it trains, so it lives above
+  this layer (``experiments.ablations``) and the top-level CLI mounts it here.
 
 Only ``argparse`` (and the standard library) are imported at module level.
 """
@@ -64,13 +66,6 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
 
     add_cli_arguments(r)
     r.set_defaults(func=_cmd_run)
-
-    a = sub.add_parser("ablation", help="run one of the paper's ablation tables at tiny scale (or 'all', or --list)")
-    a.add_argument("name", nargs="?", help="ablation name, or 'all'")
-    a.add_argument("--preset", choices=("smoke", "medium", "quick", "study"), default="smoke")
-    a.add_argument("--out", default="runs/ablations")
-    a.add_argument("--list", action="store_true", help="list the ablations and their rows")
-    a.set_defaults(func=_cmd_ablation)
 
     c = sub.add_parser("compare", help="paired comparison of two runs on the same episodes (exact McNemar, paired bootstrap)")
     c.add_argument("a", help="run folder (or its episodes.jsonl) of row A")
@@ -229,15 +224,6 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     print(f"A {cmp.verdict} B: SR {cmp.sr_a:.1f} vs {cmp.sr_b:.1f} on {cmp.n} episodes, only A {cmp.only_a}, only B {cmp.only_b}, "
           f"exact McNemar p = {cmp.p_mcnemar:.3g}", file=sys.stderr)
     return 0
-
-
-def _cmd_ablation(args: argparse.Namespace) -> int:
-    from .ablations import main as ablations_main
-
-    argv = ([args.name] if args.name else []) + ["--preset", args.preset, "--out", args.out]
-    if args.list:
-        argv.append("--list")
-    return ablations_main(argv)
 
 
 def _cmd_generate(args: argparse.Namespace) -> int:

@@ -1,15 +1,17 @@
 """The ablation harness: one configuration per ablation table of the paper, run at tiny scale.
 
-``python -m mobilevla.eval.ablations NAME [--preset smoke|quick] [--out DIR]`` runs every row
-of ablation ``NAME`` through the demo pipeline (``mobilevla.demo.Pipeline``: data engine ->
-SFT 1 -> SFT 2 -> GRPO/PPO/reward-SFT -> closed-loop eval on the tiny val_unseen suite) and
-prints the table with the paper's numbers beside ours. ``NAME`` = ``all`` runs them all;
-``--list`` lists them. Stages shared by several rows (the trajectories, the dataset, SFT
-checkpoints of rows that differ only later) are computed once, in ``DIR/shared``; each table
-is written to ``DIR/<name>.md`` and ``DIR/<name>.json``; everything is resumable.
+``mobilevla eval ablation NAME [--preset smoke|medium|quick|study] [--out DIR]`` (or ``python -m
+mobilevla.experiments.ablations``) runs every row of ablation ``NAME`` through the experiment
+pipeline (``experiments.pipeline.Pipeline``: data engine -> SFT 1 -> SFT 2 -> GRPO/PPO/reward-SFT
+-> closed-loop eval on the tiny val_unseen suite) and prints the table with the paper's numbers
+beside ours. ``NAME`` = ``all`` runs them all; ``--list`` lists them. Stages shared by several
+rows (the trajectories, the dataset, SFT checkpoints of rows that differ only later) are
+computed once, in ``DIR/shared-<experiment>``; each table is written to ``DIR/<name>-<experiment>.md``
+and ``.json``; everything is resumable.
 
 Rows that need what this machine lacks (an LLM teacher endpoint for the LLaMA-3-8B and Gemini
-rationales) are listed with the paper's numbers and ``n/r``.
+rationales) are listed with the paper's numbers and ``n/r``. Only the standard library is
+imported at module level.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .report import ablation_table, group_runs
+from .presets import PRESETS, ExperimentConfig, experiment_help
 
 R2R = ("R2R SR", "R2R SPL")
 BOTH = ("R2R SR", "R2R SPL", "RxR SR", "RxR SPL")
@@ -32,7 +34,7 @@ P = ["grpo.action_source=parsing"]  # GRPO rewards read from the answer text (th
 class Row:
     settings: dict[str, str]
     paper: dict[str, float]
-    variant: dict[str, Any] = field(default_factory=dict)  # demo.Variant fields
+    variant: dict[str, Any] = field(default_factory=dict)  # experiments.variants.Variant fields
     interface: str = "decoder"
     runnable: bool = True
     note: str = ""
@@ -141,7 +143,7 @@ _add(Ablation("modalities", "Multimodal perception (App. A)", "tab:modal_increme
 
 
 def _row_variant(a: Ablation, k: int, r: Row):
-    from ..demo import Variant
+    from .variants import Variant
 
     v = dict(r.variant)
     return Variant(name=f"{a.name}-{k}", cfg=list(v.get("cfg", [])), rationale=v.get("rationale"), modalities=v.get("modalities"),
@@ -150,6 +152,8 @@ def _row_variant(a: Ablation, k: int, r: Row):
 
 def measured_columns(runs: dict[str, Any], interface: str, rl_info: dict[str, Any] | None = None) -> dict[str, list[float]]:
     """``{"R2R SR": [fold values], ...}`` (0-1) from a row's evaluation runs and GRPO log."""
+    from ..eval.report import group_runs
+
     g = group_runs(runs).get(f"model-{interface}", {})
     out: dict[str, list[float]] = {}
     for suite, tag in (("r2r", "R2R"), ("rxr", "RxR")):
@@ -164,26 +168,24 @@ def measured_columns(runs: dict[str, Any], interface: str, rl_info: dict[str, An
     return out
 
 
-def ablation_presets() -> dict[str, Any]:
-    """The demo's presets plus ``medium`` (the quick preset's model and settings at about 40% of
-    its training: 48 train episodes, SFT-2 800 steps), all evaluated on **val_unseen**: ablations
-    are choices, and choices are made on val_unseen, never on the test split that the demo's
-    headline numbers come from. Every row plays 200 episodes (about 10 SR points visible with a
-    paired test), except ``smoke``'s."""
-    from ..demo import PRESETS
+def for_ablation(p: ExperimentConfig) -> ExperimentConfig:
+    """An experiment as an ablation row runs it: evaluated on **val_unseen** with both action
+    interfaces on every fold. Ablations are choices, and choices are made on val_unseen, never on
+    the test split that the demo's headline numbers come from. Every row plays 200 episodes
+    (about 10 SR points visible with a paired test), except ``smoke``'s."""
+    return replace(p, eval_split="val_unseen", interfaces=("decoder", "parsing"), parsing_folds=p.folds)
 
-    q = PRESETS["quick"]
-    medium = replace(q, name="medium", vln_train={"r2r": 48}, sft_long_steps=120, sft_action_steps=800,
-                     quard_per_task=0, g1_per_task=0, html_pages=0)
-    out = {k: replace(v, eval_split="val_unseen", interfaces=("decoder", "parsing"), parsing_folds=v.folds)
-           for k, v in {**PRESETS, "medium": medium}.items()}
-    return out
+
+def ablation_presets() -> dict[str, ExperimentConfig]:
+    """Every registered experiment (``experiments.presets.PRESETS``) as an ablation row runs it."""
+    return {k: for_ablation(v) for k, v in PRESETS.items()}
 
 
 def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablations", progress: bool = False) -> dict[str, Any]:
-    from ..demo import Pipeline
-
-    PRESETS = ablation_presets()
+    """Every row of ablation ``name`` with experiment ``preset``; writes ``out/<name>-<preset>.md``
+    and ``.json`` and returns the table."""
+    from ..eval.report import ablation_table
+    from .pipeline import Pipeline
 
     if name not in ABLATIONS:
         import difflib
@@ -191,7 +193,7 @@ def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablat
         close = difflib.get_close_matches(name, list(ABLATIONS), n=1)
         raise ValueError(f"unknown ablation {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "") + f"; known: {sorted(ABLATIONS)}")
     a = ABLATIONS[name]
-    p = PRESETS[preset]
+    p = ablation_presets()[preset]
     if any(c.startswith("RxR") for c in a.cols) and not p.rxr_episodes:
         p = replace(p, rxr_episodes=p.eval_episodes)
     out = Path(out)
@@ -220,14 +222,23 @@ def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablat
     return res
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mobilevla.eval.ablations", description=__doc__.split("\n\n")[0])
+def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("name", nargs="?", help=f"one of {sorted(ABLATIONS)} or 'all'")
-    ap.add_argument("--preset", choices=("smoke", "medium", "quick", "study"), default="smoke")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="smoke", help=experiment_help())
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--list", action="store_true", help="list the ablations and their rows")
-    ap.add_argument("--progress", action="store_true")
-    args = ap.parse_args(argv)
+    ap.add_argument("--progress", action="store_true", help="per-step progress bars")
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
+    """``mobilevla eval ablation``: mounted under ``eval`` by the top-level CLI."""
+    p = subparsers.add_parser(name, help="run one of the paper's ablation tables at tiny scale (or 'all', or --list)")
+    add_arguments(p)
+    p.set_defaults(func=_run)
+    return p
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.list or not args.name:
         for a in ABLATIONS.values():
             print(f"{a.name:22s} {a.table:45s} {len(a.rows)} rows: {a.title}")
@@ -246,7 +257,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["ABLATIONS", "Ablation", "Row", "run_ablation", "measured_columns", "main"]
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mobilevla.experiments.ablations", description=__doc__.split("\n\n")[0])
+    add_arguments(ap)
+    return _run(ap.parse_args(argv))
+
+
+__all__ = ["ABLATIONS", "Ablation", "Row", "run_ablation", "measured_columns", "ablation_presets", "for_ablation",
+           "add_parser", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,67 @@
+"""``mobilevla demo [--preset smoke|quick|study|medium] [--out DIR]``: the whole pipeline, end to end.
+
+Simulator episodes -> CoT data engine -> vision pretraining -> SFT stage 1 and 2 -> DAgger ->
+GRPO -> closed-loop evaluation -> report (``experiments.pipeline``). Everything is seeded; the
+resolved experiment is written to ``DIR/demo_config.json``. ``smoke`` is the test-sized run
+(under 3 minutes on 2 cores); ``quick`` (the default) is the README's main command. Only the
+standard library is imported at module level (torch, mujoco and the rest load inside the handler).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from .presets import PRESETS, experiment_help, override_experiment
+
+
+def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(name, help="the whole pipeline on the embedded tiny default (resumable)",
+                              description="Simulator episodes -> CoT data engine -> SFT stage 1 and 2 -> GRPO -> "
+                              "closed-loop evaluation -> report. Re-running skips finished stages.")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help=experiment_help())
+    p.add_argument("--out", default=None, help="run folder (default runs/demo-<preset>)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, help="evaluation worker processes")
+    p.add_argument("--quiet", action="store_true", help="no per-step progress bars")
+    p.add_argument("--override", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change a preset field, e.g. --override dagger_rounds=1 (JSON values; repeatable)")
+    p.add_argument("--shared", default=None, help="folder for the stage folders (default --out): runs that share stages share them")
+    p.add_argument("--train-only", action="store_true", help="stop after training; print the checkpoint")
+    from ..executor import add_cli_arguments
+
+    add_cli_arguments(p)  # --executor local|ray [--address ...]: where the evaluation and rollouts run
+    p.set_defaults(func=_cmd_demo)
+    return p
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from ..executor import from_cli
+    from .pipeline import Pipeline, run_demo, write_experiment_config
+
+    exp = PRESETS[args.preset]
+    if args.seed is not None:
+        exp = replace(exp, seed=args.seed)
+    if args.workers is not None:
+        exp = replace(exp, workers=args.workers)
+    exp = override_experiment(exp, args.override)
+    executor = from_cli(args)
+    out = Path(args.out or f"runs/demo-{exp.name}")
+    if args.train_only:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        out.mkdir(parents=True, exist_ok=True)
+        write_experiment_config(exp, out)
+        _, ckpt = Pipeline(exp, out, progress=not args.quiet, shared=args.shared, executor=executor).train()
+        (out / "CHECKPOINT").write_text(str(ckpt) + "\n", encoding="utf-8")
+        print(ckpt)
+        return 0
+    res = run_demo(exp, out, progress=not args.quiet, shared=args.shared, executor=executor)
+    print(res["tables_md"])
+    print(f"\nreport: {out / 'report.md'}\nmetrics: {out / 'metrics.json'}", file=sys.stderr)
+    return 0
+
+
+__all__ = ["add_parser"]

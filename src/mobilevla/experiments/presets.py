@@ -1,0 +1,200 @@
+"""The experiments' one preset registry: ``ExperimentConfig`` and ``PRESETS``.
+
+An ``ExperimentConfig`` is everything one run of the pipeline depends on: the episodes and the
+expert's recording, the data engine's mix, every training stage's length and learning rate,
+and the evaluation. ``mobilevla demo --experiment NAME`` runs one; the ablation harness
+(``experiments.ablations``) runs every row of a paper table with one. Only the standard library
+is imported here.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+
+@dataclass
+class ExperimentConfig:
+    name: str
+    # episodes (train split) and the tiny VLN suite's shape
+    vln_train: dict[str, int] = field(default_factory=lambda: {"r2r": 4})
+    quard_train_per_task: int = 0
+    # 2-3 rooms, goals 5-9 m away: the goal is usually in another room, so that the 3 m success
+    # radius is not reached by chance (with 1-2 rooms and 3.5-6 m, forward-only scored SR 0.21 and
+    # random 0.17 on 24 val_unseen episodes; with these settings 0.12 and 0.00)
+    min_rooms: int = 2
+    max_rooms: int = 3
+    min_geodesic_m: float = 5.0
+    max_geodesic_m: float = 9.0
+    vln_max_steps: int = 100  # 25 s at 4 Hz; the expert needs 25-45 steps
+    # DART noise injection into the expert rollouts (sim.expert.Perturbation.rate; 0: off)
+    expert_perturb: float = 0.0
+    # VLN expert stops once the goal landmark is in view this close and ahead (None: on arrival only)
+    expert_visible_stop_m: float | None = None
+    # the expert's final turn toward the goal object, as a fraction of the turn rate limit
+    expert_face_turn_frac: float = 1.0
+    # extra views of each VLN stop from other poses near the goal (sim.expert.StopViews; 0: none),
+    # out to expert_visible_stop_m (2 m when that is None)
+    expert_stop_views: int = 0
+    # hard negatives for that stop: views of other objects close ahead, labelled with the
+    # expert's move there (sim.expert.DecoyViews; 0: none)
+    expert_decoy_views: int = 0
+    image_size: int = 64
+    # data engine: per-trajectory granularity weights (every step of every trajectory is used)
+    mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
+    # what step / nav rationales may state (data.step_facts): observable | privileged
+    step_facts: str = "observable"
+    # training
+    # vision pretraining of the tiny encoders before SFT (train.vision_pretrain; 0: off, the
+    # encoders then start from random weights and learn through the language loss only)
+    vision_pretrain_steps: int = 0
+    vision_pretrain_batch: int = 32
+    sft_long_steps: int = 4
+    sft_action_steps: int = 8
+    batch_size: int = 8
+    # The paper's 2e-4 is for LoRA on a pretrained 8B backbone; a backbone trained from scratch
+    # learns far faster at 1e-3 (measured: L_CoT 1.65 -> 0.56 after 400 SFT-2 steps, and only
+    # then does greedy reasoning stop looping)
+    sft_lr: float = 1e-3
+    # DAgger (eval.rollouts): after SFT stage 2, ``dagger_rounds`` rounds of rolling the current
+    # policy out on the first ``dagger_episodes`` training episodes, labelling every visited state
+    # with the expert (round r executes the expert's command with probability dagger_beta ** r,
+    # VLN-CE's schedule), and ``dagger_steps`` more SFT stage 2 steps on the aggregated data
+    dagger_rounds: int = 0
+    dagger_episodes: int = 200
+    dagger_beta: float = 0.5
+    dagger_steps: int = 1000
+    grpo_steps: int = 2
+    grpo_generations: int = 4
+    grpo_inputs: int = 2
+    grpo_lr: float = 1e-5
+    max_new_tokens: int = 160
+    bf16: bool = False  # bf16 autocast measured 3-4x slower than fp32 on the shared 2-core CPU
+    model_overrides: list[str] = field(default_factory=list)
+    # evaluation: headline numbers come from the test split (its scenes are disjoint from train
+    # and from val_unseen, on which choices are made); ``folds`` disjoint episode sets
+    eval_split: str = "test"
+    folds: int = 1  # disjoint episode sets, policy seeds 0..folds-1
+    eval_episodes: int = 2  # per fold, R2R-style
+    rxr_episodes: int = 0
+    quard_per_task: int = 0  # QUARD episodes per task (baselines; the model too with quard_model)
+    quard_model: bool = False  # the demo trains on VLN only, so by default the model is not run on QUARD
+    g1_per_task: int = 0  # G1 trials per task (baselines; the model too with g1_model)
+    g1_model: bool = False
+    model_max_steps: int | None = 8  # cap the model's steps (smoke); None: the suite's budget
+    interfaces: tuple[str, ...] = ("decoder", "parsing")
+    parsing_folds: int = 1  # the parsing interface is evaluated on the first folds only (time)
+    workers: int = 1
+    eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
+    html_pages: int = 4
+    seed: int = 0
+
+
+# The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with
+# the history as the executed commands and the step index (model.history_format=nav_step: ~30
+# instead of ~230 prompt tokens, so SFT steps take half the time, and the model knows how long it
+# has been walking). sft.stop_repeat=3 measured no better: the policy stops too often already
+# (docs/experiments/2026-12-13-development-log.md).
+DEMO_MODEL = ["model.history_format=nav_step"]
+
+PRESETS: dict[str, ExperimentConfig] = {
+    "smoke": ExperimentConfig(
+        name="smoke", vln_train={"r2r": 3}, sft_long_steps=2, sft_action_steps=4, batch_size=4, grpo_steps=1,
+        grpo_generations=2, grpo_inputs=1, max_new_tokens=24, model_overrides=list(DEMO_MODEL), folds=1, eval_episodes=2,
+        model_max_steps=4, html_pages=2, vision_pretrain_steps=4, vision_pretrain_batch=8,
+        dagger_rounds=1, dagger_episodes=2, dagger_steps=2,
+    ),
+    "quick": ExperimentConfig(
+        name="quick",
+        # 400 train episodes: 400 distinct instructions, and a seed spread of 2.4 SR points
+        # (9.8 with 144 episodes; docs/experiments/2026-12-13-development-log.md)
+        vln_train={"r2r": 400},
+        expert_perturb=0.08,
+        # the stop made visual (docs/experiments/2026-12-13-development-log.md): the expert stops
+        # once the goal object is in view within 2 m, each stop is also recorded from 4 other
+        # poses, and the tiny encoders are pretrained on the simulator's object labels before SFT
+        expert_visible_stop_m=2.0,
+        expert_stop_views=4,
+        vision_pretrain_steps=800,
+        sft_long_steps=200,
+        sft_action_steps=2000,
+        batch_size=8,
+        grpo_steps=20,
+        grpo_generations=4,
+        grpo_inputs=2,
+        max_new_tokens=160,
+        model_overrides=list(DEMO_MODEL),
+        # one set of 200 test episodes: enough to see about 10 SR points with a paired test
+        # (the parsing interface is an ablation row, `mobilevla eval ablation action_interface`)
+        folds=1,
+        eval_episodes=200,
+        interfaces=("decoder",),
+        rxr_episodes=0,
+        quard_per_task=2,
+        g1_per_task=1,
+        model_max_steps=None,
+        eval_batch=32,
+        html_pages=6,
+    ),
+}
+
+# The longer recipe (at most 2 hours on 2 cores, stage times summed): quick plus one round of
+# DAgger on its training episodes (eval.rollouts; docs/training.md)
+PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagger_episodes=100, dagger_beta=0.5,
+                           dagger_steps=500)
+
+# quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),
+# without the QUARD / G1 baselines and the HTML pages: the ablation tables' middle size
+PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, sft_long_steps=120,
+                            sft_action_steps=800, quard_per_task=0, g1_per_task=0, html_pages=0)
+
+DESCRIPTIONS = {
+    "smoke": "the test-sized run (< 3 min)",
+    "quick": "the main run (the default; 400 training episodes, 200 test episodes)",
+    "study": "quick + one DAgger round (<= 2 h)",
+    "medium": "quick with 48 training episodes and 800 SFT-2 steps (the ablation tables)",
+}
+
+
+def experiment_help(names=None) -> str:
+    """``smoke (...) | quick (...) | ...``: the named experiments with their descriptions (argparse help)."""
+    return " | ".join(f"{n} ({DESCRIPTIONS.get(n, '')})" for n in (names or PRESETS))
+
+
+def get_experiment(name: str) -> ExperimentConfig:
+    """The registered experiment ``name``; an unknown name is a ValueError naming the closest one."""
+    if name not in PRESETS:
+        import difflib
+
+        near = difflib.get_close_matches(name, list(PRESETS), n=1)
+        raise ValueError(f"unknown experiment {name!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                         + f"; known: {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def override_experiment(cfg: ExperimentConfig, items: list[str], prog: str = "mobilevla demo") -> ExperimentConfig:
+    """``FIELD=VALUE`` items applied to an experiment (VALUE parsed as JSON, else a string); an
+    unknown field exits with a message naming the closest one."""
+    names = {f.name for f in fields(ExperimentConfig)}
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or key not in names or key == "name":
+            import difflib
+
+            near = difflib.get_close_matches(key, sorted(names), n=1)
+            raise SystemExit(f"{prog}: {item!r}: unknown experiment field {key!r}"
+                             + (f"; did you mean {near[0]!r}?" if near else ""))
+        try:
+            val = json.loads(raw)
+        except json.JSONDecodeError:
+            val = raw
+        if isinstance(getattr(cfg, key), tuple) and isinstance(val, list):
+            val = tuple(val)
+        changes[key] = val
+    return replace(cfg, **changes)
+
+
+__all__ = ["ExperimentConfig", "PRESETS", "DEMO_MODEL", "DESCRIPTIONS", "experiment_help", "get_experiment",
+           "override_experiment"]

@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Installs everything mobilevla needs on a fresh Debian machine (root, Python 3.11, no GPU):
-# Debian packages for headless MuJoCo rendering (Mesa EGL) and for the Unitree SDK's DDS
-# (cyclonedds), then the Python package with its test extras (Ray included: the executor's
-# tests start a local Ray cluster). Idempotent and quiet on reruns.
+# Debian packages for headless MuJoCo rendering (Mesa EGL), for the Unitree SDK's DDS
+# (cyclonedds) and headless Chromium (the episode browser's test opens its pages), then the
+# Python package with its test extras (Ray included: the executor's tests start a local Ray
+# cluster). Idempotent and quiet on reruns.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY=${PYTHON:-python3}
-APT_PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 cyclonedds-dev cyclonedds-tools"
+APT_PKGS="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 cyclonedds-dev cyclonedds-tools chromium"
 
 missing=""
 for p in $APT_PKGS; do

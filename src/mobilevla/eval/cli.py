@@ -11,6 +11,9 @@ Subcommands:
   SPL / NE of two runs on the same episodes; prints JSON, and the verdict on stderr.
 * ``mobilevla eval generate --suite r2r|rxr --split S --episodes N --out DIR``: writes the
   R2R-CE-format episode files of a generated suite.
+* ``mobilevla eval browse RUN_DIR [--out DIR]``: writes the episode browser of the evaluation
+  runs in RUN_DIR (a run folder, or a folder of them such as a demo run folder):
+  ``RUN_DIR/episodes/index.html`` (``eval.browser``).
 * ``mobilevla eval ablation NAME``: the paper's ablation tables; it trains, so it lives above
   this layer (``experiments.ablations``) and the top-level CLI mounts it here.
 
@@ -79,6 +82,11 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     g.add_argument("--episodes", type=int, default=20)
     g.add_argument("--out", required=True)
     g.set_defaults(func=_cmd_generate)
+
+    b = sub.add_parser("browse", help="write the episode browser of evaluation runs: RUN_DIR/episodes/index.html")
+    b.add_argument("run_dir", help="an evaluation run folder (with episodes.jsonl), or a folder of them (a demo run folder)")
+    b.add_argument("--out", default=None, help="output folder (default RUN_DIR/episodes)")
+    b.set_defaults(func=_cmd_browse)
 
     def _help(args: argparse.Namespace) -> int:
         p.print_help()
@@ -233,4 +241,16 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     eps, gt = generate_vln_suite(args.suite, args.split, args.episodes)
     paths = write_vlnce_split(args.out, args.suite, args.split, eps, gt)
     print(json.dumps({"episodes": len(eps), "files": [str(p) for p in paths]}))
+    return 0
+
+
+def _cmd_browse(args: argparse.Namespace) -> int:
+    from .browser import build_browser
+
+    try:
+        res = build_browser(args.run_dir, args.out)
+    except (ValueError, OSError) as e:
+        print(f"mobilevla eval browse: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: res[k] for k in ("index", "runs", "episodes")}))
     return 0

@@ -16,7 +16,7 @@ A measured cell over several folds (seeds) is ``mean ± std``; a cell that was n
 Figures: ``bev_figure`` (agent vs reference paths, top view, 3 m success circle). Pages:
 ``episode_page`` (ego frame next to the reasoning written at each step, from the traces of
 ``eval.model_policy``). ``build_demo_report`` writes ``report.md``, ``metrics.json``,
-``figures/`` and ``episodes/`` of a demo run.
+``figures/`` and ``episodes/`` (the episode browser of every run, ``eval.browser``) of a demo run.
 """
 
 from __future__ import annotations
@@ -479,29 +479,12 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
                     others[_label(b)] = {r["episode_id"]: r for r in br}
         f = bev_figure(figs / f"bev-{name}.png", recs[:6], _refs(ev / name), title=f"{_label(pol)}: {suite} {preset.get('eval_split', 'val_unseen')} (fold {fold})", others=others)
         figures.append(str(f.relative_to(out)))
-    page_links = []
-    for name in sorted(runs):
-        pol, suite, fold = split_run_name(name)
-        tdir = ev / name / "traces"
-        if not pol.startswith("model") or not tdir.exists():
-            continue
-        from .model_policy import episode_stem, read_traces
+    page_links: list[str] = []
+    if html_pages:  # the episode browser of every run (eval.browser): episodes/index.html
+        from .browser import build_browser
 
-        traces = read_traces(tdir)
-        recs = _read_log(ev / name)
-        for rec in recs[:html_pages]:
-            stem = episode_stem(rec["episode_id"])
-            tr = traces.get(stem)
-            if tr is None:
-                continue
-            p = episode_page(pages / name / f"{stem}.html", rec, tr, tdir, instruction=str(tr[0].get("instruction", "")) if tr else "",
-                             title=f"{_label(pol)}: {suite} episode {rec['episode_id']}")
-            page_links.append((f"{name}/{stem}", str(p.relative_to(out)), bool(rec.get("success"))))
-    if page_links:
-        idx = ["<!doctype html><meta charset='utf-8'><title>episodes</title><h2>Episodes</h2><ul>"]
-        idx += [f"<li><a href='{html.escape(os.path.relpath(out / p, pages))}'>{html.escape(n)}</a> {'success' if ok else 'fail'}</li>" for n, p, ok in page_links]
-        idx.append("</ul>")
-        (pages / "index.html").write_text("\n".join(idx), encoding="utf-8")
+        logged = [ev / n for n in sorted(runs) if (ev / n / "episodes.jsonl").is_file()]
+        page_links = [f"episodes/{p}" for p in build_browser(out, pages, runs=logged)["pages"]] if logged else []
     verdict = claim(ev, runs)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cmd = command or f"mobilevla demo --preset {preset.get('name')}" + (f" --out {out}" if str(out) != f"runs/demo-{preset.get('name')}" else "")
@@ -545,14 +528,15 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     if figures:
         md += ["## BEV maps (agent vs reference)", ""] + [f"![{f}]({f})" for f in figures] + [""]
     if page_links:
-        md += ["## Episodes (ego frames + reasoning per step)", "", "[episodes/index.html](episodes/index.html)", ""]
+        md += ["## Episodes (outcome, failure cause and bird's-eye view of each; frames and reasoning per step)", "",
+               "[episodes/index.html](episodes/index.html)", ""]
     if timings:
         md += ["## Timings (s)", "", md_table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in timings.items()]), ""]
     text = "\n".join(md)
     (out / "report.md").write_text(text, encoding="utf-8")
     metrics = {"preset": preset, "checkpoint": checkpoint, "date": date, "command": cmd, "runs": dict(runs),
                "summary": summarize(runs), "claim": verdict, "tables": tables, "timings": dict(timings or {}),
-               "data_stats": data_stats or {}, "training": training or {}, "figures": figures, "pages": [p for _, p, _ in page_links]}
+               "data_stats": data_stats or {}, "training": training or {}, "figures": figures, "pages": page_links}
     tmp = out / ".metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=1, default=_json_default), encoding="utf-8")
     os.replace(tmp, out / "metrics.json")

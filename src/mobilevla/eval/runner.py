@@ -4,7 +4,8 @@
 
 * ``config.json``: the resolved run configuration;
 * ``episodes.jsonl``: one line per episode (design.md section 4 log + ``actions``,
-  ``step_ms``, ``reasoning``, ``suite``, ``split``, ``task``/``scenario``, ``success``, ...);
+  ``step_ms``, ``reasoning``, ``suite``, ``split``, ``task``/``scenario``, ``success``,
+  ``collisions``, ``scene`` (seed and options), ``goal_xy``, ``instruction``, ...);
 * ``gt.json.gz``: the reference locations of the episodes (VLN suites), so that
   ``mobilevla eval metrics --logs out/episodes.jsonl --gt out/gt.json.gz`` recomputes them;
 * ``metrics.json``: ``suite_metrics_from_logs`` of the whole log.
@@ -111,7 +112,15 @@ class _Rollout:
             "steps": len(self.actions),
             "actions": self.actions,
             "step_ms": self.step_ms,
+            "collisions": sum(bool(i.get("collided")) for i in infos[1:]),  # steps whose motion was blocked
         }
+        spec = ep.spec
+        if getattr(spec, "scene_seed", None) is not None:  # the scene, for its bird's-eye view (eval.browser)
+            rec["scene"] = {"seed": int(spec.scene_seed), "options": dict(spec.scene_options)}
+        if getattr(spec, "goal_xy", None) is not None:
+            rec["goal_xy"] = [float(v) for v in spec.goal_xy]  # simulator frame (x, y), m
+        if ep.instruction:
+            rec["instruction"] = ep.instruction
         if self.talks or any(self.reasoning):
             rec["reasoning"] = self.reasoning  # aligned with actions, step by step
         if any(self.policy_ms):

@@ -367,6 +367,18 @@ def _run_section(name: str, cfg: Mapping[str, Any], metrics: list[tuple[str, str
     return out
 
 
+def _run_name(run: Path, root: Path, taken: set[str]) -> str:
+    """A run's name in the browser: its folder name (``eval/`` dropped), unique among ``taken``."""
+    run, root = run.resolve(), root.resolve()
+    name = run.relative_to(root).as_posix().removeprefix("eval/") if root in run.parents else run.name
+    base, k = name, 1
+    while name in taken:
+        k += 1
+        name = f"{base}-{k}"
+    taken.add(name)
+    return name
+
+
 def build_browser(root: str | os.PathLike, out: str | os.PathLike | None = None, runs: Sequence[str | os.PathLike] | None = None) -> dict[str, Any]:
     """Write the browser of the evaluation runs under ``root`` (or of ``runs``) into ``out``
     (default ``root/episodes``). Returns ``{"index", "runs", "episodes", "pages"}`` (paths
@@ -393,9 +405,7 @@ def build_browser(root: str | os.PathLike, out: str | os.PathLike | None = None,
         gt_file = run / "gt.json.gz"
         gt = read_json_any(gt_file) if gt_file.is_file() else None
         traces = read_traces(run / "traces")
-        name = run.name if run == root or root not in run.parents else run.relative_to(root).as_posix().removeprefix("eval/")
-        name = name if name not in names else run.relative_to(root).as_posix()
-        names.add(name)
+        name = _run_name(run, root, names)
         sub = out / episode_stem(name)
         rows, links = [], []
         for rec in recs:

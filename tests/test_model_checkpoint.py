@@ -135,3 +135,51 @@ def _meta(d, **kw):
     m = json.loads((d / "metadata.json").read_text())
     m.update(kw)
     (d / "metadata.json").write_text(json.dumps(m))
+
+
+def test_a_small_checkpoint_reloads_as_small_with_identical_outputs(tmp_path):
+    """The policy is rebuilt from its own PolicyConfig in config.yaml, with its preset's model
+    (small: hidden 256, 4 layers), not from the whole-system config or the tiny preset."""
+    from dataclasses import replace
+
+    from mobilevla.model.config import policy_config
+
+    base = policy_config("small")
+    cfg = replace(base, model=replace(base.model, max_new_tokens=6))
+    pol = MobileVLAPolicy.build(cfg, corpus=["go to the chair", "turn left at the sofa"]).eval()
+    loaded = MobileVLAPolicy.from_pretrained(pol.save_pretrained(tmp_path / "small"))
+    assert loaded.cfg == cfg and (loaded.cfg.model.hidden_size, loaded.cfg.model.num_layers) == (256, 4)
+    assert json.loads((tmp_path / "small" / "metadata.json").read_text())["preset"] == "small"
+    a, b = pol.state_dict(), loaded.state_dict()
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+    o1, o2 = pol.act(_obs(), "go to the chair"), loaded.act(_obs(), "go to the chair")
+    assert o1.raw == o2.raw and o1.action == o2.action and o1.behavior_probs == o2.behavior_probs
+
+
+def test_a_whole_system_config_checkpoint_loads_its_policy_sections(saved):
+    """A checkpoint whose config.yaml is the whole-system config (training runs, older
+    checkpoints) keeps those sections as its record; the policy reads only its own."""
+    from mobilevla.model.config import PolicyConfig
+
+    text = yaml.safe_load((saved / "config.yaml").read_text())
+    assert {"sft", "grpo", "sim", "model", "behaviors"} <= set(text)
+    pol = MobileVLAPolicy.from_pretrained(saved)
+    assert type(pol.cfg) is PolicyConfig and pol.cfg.model.hidden_size == 64 and pol.cfg.preset == "tiny"
+
+
+def test_an_unknown_preset_is_named_not_replaced_by_tiny(saved, tmp_path):
+    d = _copy(saved, tmp_path)
+    cfg = yaml.safe_load((d / "config.yaml").read_text())
+    cfg["preset"] = "smal"
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    with pytest.raises(CheckpointError, match=r"config.yaml: unknown model preset 'smal'.*'small'"):
+        MobileVLAPolicy.from_pretrained(d)
+
+
+def test_every_config_preset_has_its_model_preset():
+    from mobilevla.config import PRESETS
+    from mobilevla.model.config import MODEL_PRESETS
+
+    assert PRESETS.names() == MODEL_PRESETS.names() == ["tiny", "small", "navila-8b"]
+    for name in PRESETS.names():
+        assert load_config(name).model == MODEL_PRESETS.get(name)

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 import torch
+import yaml
 
 from mobilevla.config import load_config
 from mobilevla.trajectory import ObjectInView, StepLabel
@@ -131,7 +132,8 @@ def test_sft_stage_one_starts_from_the_pretrained_encoders(smoke, tmp_path):
     for mod in ("rgb", "depth"):
         for k, v in pol.encoders[mod].state_dict().items():
             assert torch.equal(v, sd[f"{mod}.{k}"]), (mod, k)
-    assert pol.cfg.sft.encoder_init == str(tmp_path / "vis")  # the provenance is saved with the checkpoint
+    # the provenance is saved with the checkpoint (its config.yaml records the run's whole config)
+    assert yaml.safe_load((r.final / "config.yaml").read_text())["sft"]["encoder_init"] == str(tmp_path / "vis")
 
 
 def test_train_vision_cli(smoke, tmp_path):

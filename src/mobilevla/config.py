@@ -33,7 +33,7 @@ from .configuration import (
 from .data.config import DataConfig
 from .deploy.config import RuntimeConfig, ServerConfig
 from .eval.config import EvalConfig
-from .model.config import DecoderConfig, LoRAConfig, ModelConfig, tiny_model_config
+from .model.config import ModelConfig, navila_8b_model_config, small_model_config, tiny_model_config
 from .sim.config import SimConfig
 from .train.config import GRPOConfig, SFTConfig
 from .types import DEFAULT_BEHAVIORS
@@ -66,7 +66,7 @@ def _tiny() -> MobileVLAConfig:
 
 @PRESETS.register("small", "the tiny recipe at hidden 256, 4 layers, vocab 2048 (about 4x the parameters)")
 def _small() -> MobileVLAConfig:
-    return MobileVLAConfig(preset="small")
+    return MobileVLAConfig(preset="small", model=small_model_config())
 
 
 @PRESETS.register("navila-8b", "local NaVILA / LLaMA-3-8B, SigLIP, Depth Anything V2, PTv3, LoRA r16, bf16 (GPU)")
@@ -74,30 +74,7 @@ def _navila_8b() -> MobileVLAConfig:
     return MobileVLAConfig(
         preset="navila-8b",
         sim=SimConfig(image_size=384),
-        model=ModelConfig(
-            backbone=os.environ.get("MOBILEVLA_NAVILA_PATH", "checkpoints/navila-llama3-8b-8f"),
-            hidden_size=4096,
-            num_layers=32,
-            num_heads=32,
-            num_kv_heads=8,
-            intermediate_size=14336,
-            vocab_size=128256,
-            max_seq_len=4096,
-            rgb_encoder="siglip",
-            depth_encoder="depth_anything_v2",
-            point_encoder="point_transformer",
-            rgb_projector="navila_downsample",
-            freeze_encoders=True,
-            rgb_frames=8,
-            rgb_tokens=196,
-            depth_tokens=64,
-            point_tokens=64,
-            image_size=384,
-            num_points=4096,
-            torch_dtype="bfloat16",
-            lora=LoRAConfig(enabled=True, r=16, alpha=32),
-            decoder=DecoderConfig(num_heads=8),
-        ),
+        model=navila_8b_model_config(),
         sft=SFTConfig(batch_size=4, grad_accum=4, bf16=True),
         grpo=GRPOConfig(bf16=True, max_new_tokens=160),
     )

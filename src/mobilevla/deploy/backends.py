@@ -78,8 +78,12 @@ class MobileVLABackend:
     """Serves a ``MobileVLAPolicy`` with one ``act_batch`` call per batch."""
 
     def __init__(self, policy: Any, model_id: str = "mobilevla", control_rate_hz: float = 4.0,
-                 max_instruction_chars: int = MAX_INSTRUCTION_CHARS, max_history_entries: int = MAX_HISTORY_ENTRIES):
+                 max_instruction_chars: int = MAX_INSTRUCTION_CHARS, max_history_entries: int = MAX_HISTORY_ENTRIES,
+                 robot: str | None = None):
         self.policy = policy
+        # the embodiment the policy was trained for (its action limits go in the metadata);
+        # None: the policy's own config's sim.robot, if it has one
+        self.robot = robot
         self.model_id = model_id
         self.control_rate_hz = control_rate_hz
         self.max_instruction_chars = max_instruction_chars
@@ -91,8 +95,12 @@ class MobileVLABackend:
 
         import os
 
-        policy = MobileVLAPolicy.from_pretrained(path, map_location=device or "cpu")
+        from ..model.checkpoint import saved_config
+        from ..sim.config import SimConfig
 
+        policy = MobileVLAPolicy.from_pretrained(path, map_location=device or "cpu")
+        # the training run's record in the checkpoint names the robot; the default one otherwise
+        kw.setdefault("robot", (saved_config(path).get("sim") or {}).get("robot", SimConfig().robot))
         return cls(policy, model_id=kw.pop("model_id", os.path.basename(os.path.normpath(str(path)))), **kw)
 
     def _model_cfg(self):
@@ -120,7 +128,7 @@ class MobileVLABackend:
             getattr(c, "point_channels", 3),
         )
         limits = None
-        robot = getattr(getattr(getattr(self.policy, "cfg", None), "sim", None), "robot", None)
+        robot = self.robot or getattr(getattr(getattr(self.policy, "cfg", None), "sim", None), "robot", None)
         if robot is not None:  # the embodiment the checkpoint was trained for
             from ..sim.robots import get_robot
 

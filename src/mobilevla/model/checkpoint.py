@@ -5,7 +5,10 @@ Layout (format version 1)::
     CKPT/
       model.safetensors      every tensor that is not an external frozen pretrained weight
       tokenizer.json (+ tokenizer_config.json ...)   the tokenizer, HF format
-      config.yaml            the resolved MobileVLAConfig
+      config.yaml            the config the policy was built from: its PolicyConfig sections
+                             (preset, seed, behaviors, model), which a reload rebuilds it from,
+                             and, for a policy built from the whole-system MobileVLAConfig (a
+                             training run), the other sections too, as the run's record
       behaviors.json         the behavior vocabulary, in class-id order
       metadata.json          format, format_version, mobilevla version, created, param counts,
                              external weights (backbone / encoder directories), dtype, user metadata
@@ -29,7 +32,8 @@ import torch
 FORMAT = "mobilevla-policy"
 FORMAT_VERSION = 1
 WEIGHTS = "model.safetensors"
-REQUIRED = ("metadata.json", "config.yaml", "behaviors.json", WEIGHTS, "tokenizer.json")
+CONFIG = "config.yaml"
+REQUIRED = ("metadata.json", CONFIG, "behaviors.json", WEIGHTS, "tokenizer.json")
 
 
 class CheckpointError(ValueError):
@@ -104,6 +108,36 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     if v < 1:
         raise CheckpointError(f"{p}: unsupported format_version {v}")
     return meta
+
+
+def saved_config(path: str | os.PathLike) -> dict[str, Any]:
+    """A checkpoint's config.yaml as saved: the policy's sections and, for a training run, the
+    rest of its whole-system config (``CheckpointError`` naming the file if unreadable)."""
+    from ..configuration import ConfigError, load_yaml_dict
+
+    try:
+        return load_yaml_dict(Path(path) / CONFIG)
+    except ConfigError as e:
+        raise CheckpointError(f"{Path(path) / CONFIG}: {e}") from None
+
+
+def read_policy_config(path: str | os.PathLike):
+    """The ``PolicyConfig`` in a checkpoint's config.yaml: the saved preset's model
+    overlaid with the saved model section (a config.yaml of the whole-system config, as older
+    checkpoints and training runs write, gives the same); an unknown preset or key is a
+    ``CheckpointError`` naming the file."""
+    from ..configuration import ConfigError
+    from .config import policy_config_from_dict
+
+    saved = saved_config(path)
+    try:
+        cfg = policy_config_from_dict(saved)
+    except ConfigError as e:
+        raise CheckpointError(f"{Path(path) / CONFIG}: {e}") from None
+    if "prompt_layout" not in (saved.get("model") or {}):
+        # saved before model.prompt_layout existed: it was trained with the older order
+        cfg.model.prompt_layout = "history_last"
+    return cfg
 
 
 def read_behaviors(path: str | os.PathLike) -> list[str]:

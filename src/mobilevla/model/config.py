@@ -5,8 +5,11 @@ Only dataclasses here (no torch import), so config parsing and ``--help`` stay f
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
+from typing import Any
 
+from ..configuration import ConfigError, PresetRegistry, merge_dict
 from ..types import DEFAULT_BEHAVIORS
 
 
@@ -88,20 +91,78 @@ class ModelConfig:
 # cache, so batch-1 generation is not bound by DRAM bandwidth (benchmarks/bench_model.py)
 TINY_MODEL = {"hidden_size": 128, "num_layers": 2, "num_heads": 4, "intermediate_size": 344, "rgb_tokens": 8, "vocab_size": 1024}
 
+# The model of each named preset (the whole-system presets in ``mobilevla.config`` use these).
+MODEL_PRESETS: PresetRegistry[ModelConfig] = PresetRegistry("model")
 
+
+@MODEL_PRESETS.register("tiny", "small Llama (hidden 128, 2 layers, vocab 1024) from scratch + small trainable encoders")
 def tiny_model_config() -> ModelConfig:
     """The ``tiny`` preset's model: ``ModelConfig`` with ``TINY_MODEL``."""
     return replace(ModelConfig(), **TINY_MODEL)
+
+
+@MODEL_PRESETS.register("small", "the tiny recipe at hidden 256, 4 layers, vocab 2048 (ModelConfig's defaults)")
+def small_model_config() -> ModelConfig:
+    return ModelConfig()
+
+
+@MODEL_PRESETS.register("navila-8b", "local NaVILA / LLaMA-3-8B, SigLIP, Depth Anything V2, point transformer, LoRA r16, bf16")
+def navila_8b_model_config() -> ModelConfig:
+    """The paper's model: a local NaVILA checkpoint (``MOBILEVLA_NAVILA_PATH``) with frozen
+    pretrained encoders and LoRA r16 / alpha 32 on the backbone."""
+    return ModelConfig(
+        backbone=os.environ.get("MOBILEVLA_NAVILA_PATH", "checkpoints/navila-llama3-8b-8f"),
+        hidden_size=4096,
+        num_layers=32,
+        num_heads=32,
+        num_kv_heads=8,
+        intermediate_size=14336,
+        vocab_size=128256,
+        max_seq_len=4096,
+        rgb_encoder="siglip",
+        depth_encoder="depth_anything_v2",
+        point_encoder="point_transformer",
+        rgb_projector="navila_downsample",
+        freeze_encoders=True,
+        rgb_frames=8,
+        rgb_tokens=196,
+        depth_tokens=64,
+        point_tokens=64,
+        image_size=384,
+        num_points=4096,
+        torch_dtype="bfloat16",
+        lora=LoRAConfig(enabled=True, r=16, alpha=32),
+        decoder=DecoderConfig(num_heads=8),
+    )
 
 
 @dataclass
 class PolicyConfig:
     """What a ``MobileVLAPolicy`` is built from: the model, its behavior vocabulary, the seed of
     its initial weights and the preset's name. The whole-system ``MobileVLAConfig`` has these
-    same fields (and more), so either builds a policy; a checkpoint saved from this one holds
-    only these sections in its config.yaml."""
+    same fields (and more), so either builds a policy; a checkpoint's config.yaml holds these
+    sections (and, for a policy built from the whole-system config, the other sections too, which
+    a reload leaves out)."""
 
     preset: str = "tiny"
     seed: int = 0
     behaviors: list[str] = field(default_factory=lambda: list(DEFAULT_BEHAVIORS))
     model: ModelConfig = field(default_factory=tiny_model_config)
+
+
+POLICY_SECTIONS = ("preset", "seed", "behaviors", "model")
+
+
+def policy_config(preset: str = "tiny") -> PolicyConfig:
+    """The ``PolicyConfig`` of a named preset (ConfigError naming the closest one if unknown)."""
+    return PolicyConfig(preset=preset, model=MODEL_PRESETS.get(preset))
+
+
+def policy_config_from_dict(data: dict[str, Any]) -> PolicyConfig:
+    """The ``PolicyConfig`` in a saved config (a checkpoint's config.yaml): its preset's model,
+    overlaid strictly with the saved ``preset``, ``seed``, ``behaviors`` and ``model`` sections;
+    any other section (the rest of a whole-system config) is not part of the policy."""
+    preset = data.get("preset", "tiny")
+    if not isinstance(preset, str):
+        raise ConfigError(f"preset must be a name, got {preset!r}")
+    return merge_dict(policy_config(preset), {k: data[k] for k in POLICY_SECTIONS if k in data})

@@ -21,7 +21,16 @@ import torch.nn.functional as F
 from ..schema import FormatError, parse_output
 from ..types import BehaviorVocab, Observation, PolicyOutput, TaskAction
 from .backbone import TINY, apply_lora, build_backbone, lm_parts, navila_layout
-from .checkpoint import CheckpointError, compare_tensors, load_tensors, read_behaviors, read_metadata, write_checkpoint
+from .checkpoint import (
+    CONFIG,
+    CheckpointError,
+    compare_tensors,
+    load_tensors,
+    read_behaviors,
+    read_metadata,
+    read_policy_config,
+    write_checkpoint,
+)
 from .decoder import DecoderOutput, build_decoder
 from .encoders import build_encoders
 from .generation import GenerationOutput, StopSpec, generate
@@ -108,7 +117,7 @@ class MobileVLAPolicy(nn.Module):
     # ------------------------------------------------------------------ construction
     @classmethod
     def build(cls, cfg, tokenizer=None, corpus=None) -> "MobileVLAPolicy":
-        """Build from a ``MobileVLAConfig``. Tiny: trains a BPE on ``corpus`` unless a tokenizer
+        """Build from a ``PolicyConfig`` (or a ``MobileVLAConfig``, which has its fields). Tiny: trains a BPE on ``corpus`` unless a tokenizer
         is given. Local backbone: its tokenizer, weights, and (NaVILA) vision tower and
         projector, from local files only; LoRA applied when ``model.lora.enabled``."""
         m = cfg.model
@@ -412,7 +421,7 @@ class MobileVLAPolicy(nn.Module):
 
         def extra(tmp: Path) -> None:
             self.tokenizer.save_pretrained(str(tmp))
-            save_config(self.cfg, tmp / "config.yaml")
+            save_config(self.cfg, tmp / CONFIG)
             (tmp / "behaviors.json").write_text(json.dumps(self.vocab.to_list()), encoding="utf-8")
 
         n_all = sum(p.numel() for p in self.parameters())
@@ -429,21 +438,12 @@ class MobileVLAPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str | torch.device = "cpu", expect_behaviors: Sequence[str] | None = None) -> "MobileVLAPolicy":
-        """Load and validate a checkpoint; every mismatch is named in the error."""
-        from ..config import CONFIG_FILENAME, load_config
-        from ..configuration import ConfigError, load_yaml_dict
-
+        """Load and validate a checkpoint; every mismatch is named in the error. The policy is
+        rebuilt from the ``PolicyConfig`` in its config.yaml (``pol.cfg``): any preset it was
+        saved with (``model.config.MODEL_PRESETS``), an unknown one is an error."""
         p = Path(path)
         meta = read_metadata(p)
-        try:
-            saved = load_yaml_dict(p / CONFIG_FILENAME)
-            preset = str(saved.get("preset", "tiny"))
-            cfg = load_config(preset=preset if preset in ("tiny", "navila-8b") else "tiny", path=p / CONFIG_FILENAME)
-        except ConfigError as e:
-            raise CheckpointError(f"{p}/config.yaml: {e}") from None
-        if "prompt_layout" not in (saved.get("model") or {}):
-            # saved before model.prompt_layout existed: it was trained with the older order
-            cfg.model.prompt_layout = "history_last"
+        cfg = read_policy_config(p)
         behaviors = read_behaviors(p)
         if behaviors != list(cfg.behaviors):
             raise CheckpointError(f"{p}: behaviors.json {behaviors} does not match config.yaml behaviors {list(cfg.behaviors)}")

@@ -2,14 +2,15 @@
 
 1. SFT tokens/s of the real loop (``train_sft``: data pipeline + forward + backward + AdamW)
    against the bare forward + backward + AdamW of the same model on one pre-collated batch.
-2. One GRPO update (5 inputs x 8 candidates): batched candidate sampling with a shared
-   prefill per input (the default), batched with the prompts repeated N times, and
-   sequential sampling of the same candidates, as the authors' code does it.
+2. One whole GRPO update (5 inputs x 8 candidates) per (sampling, scoring) mode: batched
+   sampling with a shared prefill per input and scoring with each prompt once per group (the
+   default), down to sequential sampling and one-candidate-at-a-time scoring, as the
+   authors' code does it (``--only grpo`` records this table as its own section).
 3. Peak resident memory of each stage for the tiny preset (each in its own subprocess).
 4. Computed full-preset (navila-8b) memory: weights, gradients, AdamW state for LoRA SFT and
    GRPO (policy + frozen reference).
 
-    python benchmarks/bench_train.py [--quick] [--no-record] [--only sft|grpo|memory ...]
+    python benchmarks/bench_train.py [--quick] [--no-record] [--only sft|grpo|memory ...] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -69,13 +70,34 @@ def bench_sft(toy, steps: int, bf16: bool, tmp: Path) -> dict:
     return {"precision": tag, "loop_tokens_per_s": loop_tps, "bare_tokens_per_s": bare_tps, "overhead": 1 - loop_tps / bare_tps}
 
 
+# (sampling, scoring) per GRPO row: sampling as generate_candidates takes it, scoring as train.scoring
+GRPO_MODES = {
+    "shared/shared": (dict(batched=True, shared_prefill=True), "shared"),
+    "shared/repeated": (dict(batched=True, shared_prefill=True), "repeated"),
+    "repeated/repeated": (dict(batched=True, shared_prefill=False), "repeated"),
+    "sequential/repeated": (dict(batched=False), "repeated"),
+    "sequential/sequential": (dict(batched=False), "sequential"),
+}
+GRPO_LABELS = {
+    "shared/shared": "batched, shared prefill | shared prompt (default)",
+    "shared/repeated": "batched, shared prefill | prompts repeated N times",
+    "repeated/repeated": "batched, prompts repeated N times | prompts repeated N times",
+    "sequential/repeated": "sequential | prompts repeated N times",
+    "sequential/sequential": "sequential | one candidate at a time (authors')",
+}
+
+
 def bench_grpo(toy, init, reps: int, compiled: bool = False) -> dict:
+    """Whole GRPO updates (sampling, rewards, pi_ref scoring, forward + backward, AdamW) per
+    (sampling, scoring) mode; best of ``reps`` per mode, modes interleaved."""
     from mobilevla.model import MobileVLAPolicy
+    from mobilevla.model.fastpath import configure_fast_path
     from mobilevla.train.data import EncodedDataset, load_stage_records
-    from mobilevla.train.grpo import frozen_reference, grpo_update, reward_config
+    from mobilevla.train.grpo import frozen_reference, reward_config
     from mobilevla.train.grpo_math import group_advantages
     from mobilevla.train.loop_utils import build_optimizer
-    from mobilevla.train.rollout import make_rollout, scoring_batch
+    from mobilevla.train.rollout import make_rollout
+    from mobilevla.train.scoring import Sequences, grpo_update
     from mobilevla.train.sft import make_accelerator
 
     cfg = _cfg()
@@ -86,36 +108,55 @@ def bench_grpo(toy, init, reps: int, compiled: bool = False) -> dict:
     ds = EncodedDataset(load_stage_records([toy["step"]], "grpo"), pol.processor, with_target=False)
     exs = [ds[i] for i in range(g.inputs_per_update)]
     acc = make_accelerator(False)
-    opt = build_optimizer(pol.named_parameters(), g.lr, 0.0)
     params = [p for p in pol.parameters() if p.requires_grad]
+    start = {k: v.clone() for k, v in pol.state_dict().items()}
     rc = reward_config(g)
-    res = {}
-    from mobilevla.model.fastpath import configure_fast_path
-
-    kw = {"shared": dict(batched=True, shared_prefill=True), "batched": dict(batched=True, shared_prefill=False), "sequential": dict(batched=False),
-          "shared_compiled": dict(batched=True, shared_prefill=True)}
-    modes = ("shared", "batched", "sequential") + (("shared_compiled",) if compiled else ())
+    res: dict = {}
+    modes = list(GRPO_MODES) + (["shared/shared+compiled"] if compiled else [])
     timings: dict[str, dict] = {}
     for mode in modes * reps:
-        configure_fast_path(pol.lm, compile=mode == "shared_compiled")
+        sampling, scoring = GRPO_MODES[mode.removesuffix("+compiled")]
+        pol.load_state_dict(start)  # every run updates the same policy: same candidates per sampling mode
+        opt = build_optimizer(pol.named_parameters(), g.lr, 0.0)
+        configure_fast_path(pol.lm, compile=mode.endswith("+compiled"))
         t0 = time.perf_counter()
-        r = make_rollout(pol, exs, rc, g.num_generations, max_new_tokens=g.max_new_tokens, generator=torch.Generator().manual_seed(0), **kw[mode])
+        r = make_rollout(pol, exs, rc, g.num_generations, max_new_tokens=g.max_new_tokens, generator=torch.Generator().manual_seed(0), **sampling)
         t1 = time.perf_counter()
         configure_fast_path(pol.lm, compile=False)
         adv, _ = group_advantages(r.rewards, g.num_generations)
-        batch, pos = scoring_batch(pol.processor, r.examples, r.completion_ids, r.completion_mask, r.reasoning_mask)
-        grpo_update(pol, ref, r, batch, pos, adv, g, opt, acc, params)
+        seqs = Sequences(r.examples, r.completion_ids, r.completion_mask, r.reasoning_mask, group_size=g.num_generations)
+        grpo_update(pol, ref, seqs, adv, g, opt, acc, params, scoring=scoring)
         t2 = time.perf_counter()
-        new_tok = int(r.completion_mask.sum())
         best = res.get(mode)
         if best is None or t2 - t0 < best["update_s"]:
-            res[mode] = {"sample_s": t1 - t0, "update_s": t2 - t0, "new_tokens": new_tok}
+            res[mode] = {"sample_s": t1 - t0, "score_s": t2 - t1, "update_s": t2 - t0, "new_tokens": int(r.completion_mask.sum())}
             timings[mode] = r.timing_ms
-    for mode in modes[:2] + modes[3:]:
-        res[f"speedup_sampling_{mode}"] = res["sequential"]["sample_s"] / res[mode]["sample_s"]
-        res[f"speedup_update_{mode}"] = res["sequential"]["update_s"] / res[mode]["update_s"]
+    base = res["sequential/sequential"]["update_s"]
+    prev = res["shared/repeated"]["update_s"]
+    for mode in modes:
+        res[mode]["speedup"] = base / res[mode]["update_s"]
+        res[mode]["speedup_prev"] = prev / res[mode]["update_s"]
     res["timing_ms"] = timings
+    res["modes"] = modes
     return res
+
+
+def grpo_table(grpo: dict) -> list[str]:
+    lines = ["### One GRPO update (5 inputs x 8 candidates, max 64 new tokens)", "",
+             "| sampling | teacher-forced scoring | sampling s | scoring + backward + AdamW s | whole update s | new tokens "
+             "| speed-up vs sequential, one at a time | vs shared prefill, repeated prompts |",
+             "|---|---|---|---|---|---|---|---|"]
+    for mode in grpo["modes"]:
+        r = grpo[mode]
+        label = GRPO_LABELS.get(mode, "batched, shared prefill, compiled decode step (compilation excluded) | shared prompt")
+        lines.append(f"| {label} | {r['sample_s']:.2f} | {r['score_s']:.2f} | {r['update_s']:.2f} | {r['new_tokens']} | "
+                     f"{r['speedup']:.1f}x | {r['speedup_prev']:.1f}x |")
+    lines += ["", "The whole update is sampling, rewards, pi_ref's scoring pass, the policy's forward and backward and one AdamW step. "
+              "Same generator seed in every mode; the scoring modes give the same log-probabilities and gradients up to float "
+              "rounding (tests/test_grpo_scoring.py). Every run starts from the same weights and optimizer "
+              "state; shared prefill and repeated prompts draw the same candidates, sequential sampling draws its random numbers "
+              "in another order (other candidates, other token counts). Best of the repetitions per mode."]
+    return lines
 
 
 STAGE_SNIPPET = r"""
@@ -183,10 +224,11 @@ def main() -> None:
     ap.add_argument("--no-record", action="store_true", help="print only; do not write benchmarks/RESULTS.md")
     ap.add_argument("--compile", action="store_true", help="GRPO: add a row with the compiled decode step (compiles once, tens of seconds)")
     ap.add_argument("--only", choices=["sft", "grpo", "memory"], action="append", help="run only these parts (repeatable); default all")
+    ap.add_argument("--note", default="", help="a sentence recorded under the tables (e.g. how the machine was loaded)")
     args = ap.parse_args()
     parts = set(args.only or ["sft", "grpo", "memory"])
-    if parts != {"sft", "grpo", "memory"} and not args.no_record:
-        ap.error("--only runs are not recorded (the section holds all parts); add --no-record")
+    if parts not in ({"sft", "grpo", "memory"}, {"grpo"}) and not args.no_record:
+        ap.error("only the whole benchmark or --only grpo (its own section) is recorded; add --no-record")
     from mobilevla.train.sft import train_sft
     from mobilevla.train.toydata import corpus, make_toy_dataset
 
@@ -206,24 +248,7 @@ def main() -> None:
         init = train_sft(cfg, [toy["step"]], tmp / "init", stage="action", corpus=corpus()).final
     if "grpo" in parts:
         grpo = bench_grpo(toy, init, reps=1 if args.quick else 2, compiled=args.compile)
-        sh, b, q = grpo["shared"], grpo["batched"], grpo["sequential"]
-
-        def brk(mode):
-            t = grpo["timing_ms"][mode]
-            return ", ".join(f"{k} {t[k] / 1e3:.2f}" for k in ("encode", "prefill", "generate", "score") if k in t)
-
-        lines += ["" if lines else "", "### One GRPO update (5 inputs x 8 candidates, max 64 new tokens)", "",
-                  "| sampling | sampling + scoring s | whole update s | new tokens | speed-up sampling / update | sampling breakdown s |", "|---|---|---|---|---|---|",
-                  f"| batched, shared prefill (ours, default) | {sh['sample_s']:.2f} | {sh['update_s']:.2f} | {sh['new_tokens']} | {grpo['speedup_sampling_shared']:.1f}x / {grpo['speedup_update_shared']:.1f}x | {brk('shared')} |",
-                  f"| batched, prompts repeated N times | {b['sample_s']:.2f} | {b['update_s']:.2f} | {b['new_tokens']} | {grpo['speedup_sampling_batched']:.1f}x / {grpo['speedup_update_batched']:.1f}x | {brk('batched')} |",
-                  f"| sequential (authors') | {q['sample_s']:.2f} | {q['update_s']:.2f} | {q['new_tokens']} | 1.0x / 1.0x | {brk('sequential')} |",
-                  *([f"| batched, shared prefill, compiled decode step (best run, compilation excluded) | {grpo['shared_compiled']['sample_s']:.2f} | "
-                     f"{grpo['shared_compiled']['update_s']:.2f} | {grpo['shared_compiled']['new_tokens']} | {grpo['speedup_sampling_shared_compiled']:.1f}x / "
-                     f"{grpo['speedup_update_shared_compiled']:.1f}x | {brk('shared_compiled')} |"] if args.compile else []),
-                  "", "Same generator seed in every mode. Shared prefill and repeated prompts give the same candidates up to float rounding "
-                  "(identical in the micro test model, tests/test_train_rollout_sampling.py); here a prefill over 5 vs 40 rows rounds differently, "
-                  "some samples diverge, and the new-token counts differ a little.",
-                  "Speed-ups are against the sequential row; best of the repetitions per mode."]
+        lines += ["" if lines else "", *grpo_table(grpo)]
     if "memory" in parts:
         mem = bench_memory(toy, init, tmp)
         lines += ["", "### Peak resident memory per stage (tiny preset, CPU, whole process incl. Python/torch)", "",
@@ -233,11 +258,14 @@ def main() -> None:
         lines += ["", "### navila-8b, computed (GiB; activations, KV cache and frozen encoders not included)", "", "| item | GiB |", "|---|---|"]
         lines += [f"| {k} | {v:.1f} |" for k, v in full]
     body = "\n".join(lines) + "\n\nThe machine is shared during development: numbers are noisy; each table compares side by side in one run."
+    if args.note:
+        body += " " + args.note
     print(body)
     if not args.no_record:
         from _results import record
 
-        record("train", "python benchmarks/bench_train.py" + (" --quick" if args.quick else ""), body)
+        cmd = "python benchmarks/bench_train.py" + (" --quick" if args.quick else "") + (" --only grpo" if parts == {"grpo"} else "")
+        record("train" if parts != {"grpo"} else "train: GRPO update", cmd, body)
 
 
 if __name__ == "__main__":

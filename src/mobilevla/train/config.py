@@ -64,6 +64,10 @@ class GRPOConfig:
     adv_eps: float = 1e-4
     action_source: str = "decoder"  # decoder (the frozen decoder on H_rea) | parsing (the answer text)
     batched_sampling: bool = True  # False: candidates one after another, as the authors' code does
+    # teacher-forced scoring of the candidates (train.scoring): shared (each prompt once per group) |
+    # repeated (each candidate with its own copy of the prompt) | sequential (one at a time, the authors')
+    scoring: str = "shared"
+    score_batch: int = 64  # most candidates per forward pass (memory); 0 = all at once
     temperature: float = 1.0
     top_p: float = 1.0
     max_new_tokens: int = 64

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 import torch
 
 from .data import EncodedDataset, load_stage_records
-from .grpo_math import advantage_contributions, group_advantages, grpo_loss
+from .grpo_math import advantage_contributions, group_advantages
 from .loop_utils import (
     EpochBatches,
     RunLogger,
@@ -39,7 +39,8 @@ from .loop_utils import (
     save_checkpoint,
 )
 from .rewards import RewardConfig
-from .rollout import Rollout, gather_completion, make_rollout, scoring_batch
+from .rollout import Rollout, make_rollout, scoring_batch
+from .scoring import Sequences, grpo_update
 from .sft import load_policy, make_accelerator
 
 OBJECTIVES = ("grpo", "ppo", "reward_sft")
@@ -70,46 +71,12 @@ def frozen_reference(policy):
     return ref
 
 
-def grpo_update(model, ref, rollout: Rollout, batch, positions, advantages, gcfg, optimizer, acc, params) -> dict[str, Any]:
-    """``epochs_per_batch`` optimisation epochs of -J_GRPO on one rollout batch."""
-    mask = rollout.completion_mask
-    ref_logp = None
-    old_logp = None
-    with torch.no_grad():
-        if gcfg.beta != 0.0:
-            ref_logp = gather_completion(ref(batch, run_decoder=False)["token_logprobs"], positions, mask)
-        if gcfg.epochs_per_batch > 1:  # pi_old: the policy that sampled, re-scored by teacher forcing
-            was_training = model.training
-            model.eval()  # as it sampled: no dropout noise in the ratio
-            old_logp = gather_completion(model(batch, run_decoder=False)["token_logprobs"], positions, mask)
-            model.train(was_training)
-    stats: dict[str, Any] = {}
-    clip_fracs = []
-    for _ in range(gcfg.epochs_per_batch):
-        with acc.autocast():
-            out = model(batch, run_decoder=False)
-            logp = gather_completion(out["token_logprobs"], positions, mask)  # (M, T)
-            old = logp.detach() if old_logp is None else old_logp
-            loss, stats = grpo_loss(logp, old, ref_logp, advantages.to(logp.device), mask.to(logp.device), clip_eps=gcfg.clip_eps, beta=gcfg.beta)
-        optimizer.zero_grad(set_to_none=True)
-        acc.backward(loss)
-        if gcfg.max_grad_norm > 0:
-            stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
-        optimizer.step()
-        clip_fracs.append(stats["clip_frac"])
-        with torch.no_grad():  # how far pi_theta has moved from pi_old on this batch (0 in the first epoch)
-            m = mask.to(logp.device).bool()
-            ratio = (logp.detach() - old)[m].exp()
-            stats["ratio_std"] = float(ratio.std()) if ratio.numel() > 1 else 0.0
-            stats["ratio_max_dev"] = float((ratio - 1).abs().max()) if ratio.numel() else 0.0
-    stats["loss"] = float(loss.detach())
-    stats["clip_frac_max"] = max(clip_fracs)
-    return stats
-
-
-def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[str, Any]:
-    ok = ~torch.isnan(r.rewards)
-    rw = r.rewards[ok]
+def reward_stats(per_func: torch.Tensor, rewards: torch.Tensor, names: Sequence[str], weights: Sequence[float],
+                 num_generations: int, adv: torch.Tensor, frac_zero_std: float) -> dict[str, Any]:
+    """The logged reward and advantage statistics of one update. per_func: (R, K) reward terms
+    of the R scored candidates (NaN = unscorable), rewards: (R,), adv: (R,)."""
+    ok = ~torch.isnan(rewards)
+    rw = rewards[ok]
     s: dict[str, Any] = {
         "reward": float(rw.mean()) if rw.numel() else float("nan"),
         "reward_std": float(rw.std()) if rw.numel() > 1 else 0.0,
@@ -117,16 +84,21 @@ def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[
         "adv_mean": float(adv.mean()), "adv_std": float(adv.std()) if adv.numel() > 1 else 0.0,
         "adv_min": float(adv.min()), "adv_max": float(adv.max()), "adv_abs_mean": float(adv.abs().mean()),
         "frac_zero_std_groups": frac_zero_std,
-        "completion_len": float(r.completion_mask.float().sum(-1).mean()),
     }
-    for k, name in enumerate(r.reward_names):
-        col = r.per_func[:, k]
+    for k, name in enumerate(names):
+        col = per_func[:, k]
         col = col[~torch.isnan(col)]
         s[f"reward_{name}"] = float(col.mean()) if col.numel() else float("nan")
-    if r.num_generations > 1:
-        contrib = advantage_contributions(r.per_func, r.weights, r.num_generations)
-        for k, name in enumerate(r.reward_names):
+    if num_generations > 1:
+        contrib = advantage_contributions(per_func, weights, num_generations)
+        for k, name in enumerate(names):
             s[f"adv_contrib_{name}"] = float(contrib[k])
+    return s
+
+
+def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[str, Any]:
+    s = reward_stats(r.per_func, r.rewards, r.reward_names, r.weights, r.num_generations, adv, frac_zero_std)
+    s["completion_len"] = float(r.completion_mask.float().sum(-1).mean())
     return s
 
 
@@ -229,19 +201,21 @@ def train_grpo(
                 max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
             )
             adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
-            batch, positions = scoring_batch(unwrapped.processor, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
             t1 = time.perf_counter()
             lr = base_optimizer.param_groups[0]["lr"]
             if g.objective == "grpo":
-                ustats = grpo_update(model, ref, rollout, batch, positions, adv, g, optimizer, acc, params)
-            elif g.objective == "ppo":
-                from .ppo import ppo_update
-
-                ustats = ppo_update(model, ref, value_head, rollout, batch, positions, g, optimizer, acc, params)
+                seqs = Sequences(rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask, group_size=N)
+                ustats = grpo_update(model, ref, seqs, adv, g, optimizer, acc, params)
             else:
-                from .reward_sft import reward_sft_update
+                batch, positions = scoring_batch(unwrapped.processor, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
+                if g.objective == "ppo":
+                    from .ppo import ppo_update
 
-                ustats = reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
+                    ustats = ppo_update(model, ref, value_head, rollout, batch, positions, g, optimizer, acc, params)
+                else:
+                    from .reward_sft import reward_sft_update
+
+                    ustats = reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
             scheduler.step()
             step += 1
             epoch, index = next_position(batches, ep, idx)

@@ -1,4 +1,4 @@
-"""The data engine on real simulator expert trajectories (``mobilevla data generate --preset``)."""
+"""The data engine on real simulator expert trajectories (``mobilevla data generate --record``)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def smoke(tmp_path_factory):
     """One CLI run of the smoke preset (a few seconds on 2 cores), shared by the tests below."""
     out = tmp_path_factory.mktemp("cot") / "smoke"
     t0 = time.monotonic()
-    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress")
+    r = _cli("generate", "--record", "smoke", "--out", str(out), "--no-progress")
     assert r.returncode == 0, r.stderr
     return out, r, time.monotonic() - t0
 
@@ -60,12 +60,12 @@ def test_smoke_preset_rerun_reuses_everything(smoke):
     out, _, _ = smoke
     before = (out / "mobilevla_cot.jsonl").read_bytes()
     stamp = {p: p.stat().st_mtime_ns for p in (out / "trajectories").glob("*/trajectory.json")}
-    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress")
+    r = _cli("generate", "--record", "smoke", "--out", str(out), "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "0 teacher calls" in r.stderr and "reused" in r.stderr
     assert (out / "mobilevla_cot.jsonl").read_bytes() == before
     assert {p: p.stat().st_mtime_ns for p in stamp} == stamp  # no trajectory was recorded again
-    r = _cli("generate", "--preset", "smoke", "--out", str(out), "--no-progress", "--mix", "episode=1,step=1,nav=1")
+    r = _cli("generate", "--record", "smoke", "--out", str(out), "--no-progress", "--mix", "episode=1,step=1,nav=1")
     assert r.returncode == 2 and "mix" in r.stderr  # resume with another plan refused
 
 

@@ -1,4 +1,4 @@
-"""`mobilevla demo --preset smoke` end to end (slow: about 1-2 minutes on 2 shared cores)."""
+"""`mobilevla demo --experiment smoke` end to end (slow: about 1-2 minutes on 2 shared cores)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def test_demo_parser_is_light():
     sub = p.add_subparsers()
     demo.add_parser(sub, "demo")
     args = p.parse_args(["demo"])
-    assert args.preset == "quick" and args.out is None  # no flags = the README's main command
+    assert args.experiment == "quick" and args.out is None  # no flags = the README's main command
     r = subprocess.run([sys.executable, "-c", "import sys, mobilevla.experiments.demo, mobilevla.experiments.ablations, mobilevla.demo; "
                         "print('torch' in sys.modules, 'mujoco' in sys.modules)"],
                        capture_output=True, text=True, timeout=60)
@@ -32,7 +32,7 @@ def test_smoke_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "mobilevla.cli", "demo", "--preset", "smoke", "--out", str(out), "--quiet"]
+    cmd = [sys.executable, "-m", "mobilevla.cli", "demo", "--experiment", "smoke", "--out", str(out), "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     took = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]

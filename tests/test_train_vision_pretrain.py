@@ -32,7 +32,7 @@ from test_train_loops import MICRO  # noqa: E402  (the micro-sized tiny preset)
 def smoke(tmp_path_factory):
     """Expert trajectories and their CoT dataset from the data engine's smoke preset."""
     out = tmp_path_factory.mktemp("vision") / "smoke"
-    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", "generate", "--preset", "smoke", "--out", str(out), "--no-progress"],
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "data", "generate", "--record", "smoke", "--out", str(out), "--no-progress"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     trajs = sorted(str(d) for d in (out / "trajectories").iterdir() if (d / "trajectory.json").exists())

@@ -16,16 +16,21 @@ def add_parser(sub: argparse._SubParsersAction, name: str) -> None:
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    """The config flags shared by every command that takes a config."""
-    p.add_argument("--preset", default="tiny", help="named preset (default: tiny)")
+    """The config flags: ``--preset``, ``--config``, ``--set KEY=VALUE`` (and, for ``show``, the
+    same overrides as positional arguments)."""
+    from .configuration import add_set_argument
+
+    p.add_argument("--preset", default="tiny", help="config preset: tiny (default) | small | navila-8b")
     p.add_argument("--config", default=None, help="YAML file overlaid on the preset")
-    p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="dotted overrides, e.g. sft.lr=1e-4")
+    add_set_argument(p, dest="set_overrides")
+    p.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE", help="dotted overrides, as with --set")
 
 
 def resolve(args: argparse.Namespace):
+    """Preset, then ``--config``, then the positional overrides, then the ``--set`` ones."""
     from .config import load_config
 
-    return load_config(args.preset, args.config, args.overrides)
+    return load_config(args.preset, args.config, [*args.overrides, *args.set_overrides])
 
 
 def _presets(args: argparse.Namespace) -> int:

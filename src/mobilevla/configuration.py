@@ -4,15 +4,19 @@ Every part of the package keeps its own config dataclass next to its code
 (``mobilevla/<part>/config.py``); ``mobilevla.config`` composes them into one
 ``MobileVLAConfig`` and registers the named presets. This module knows nothing about the
 parts: it only turns dicts and ``a.b.c=value`` strings into dataclasses, refusing unknown
-keys with a "did you mean" hint.
+keys with a "did you mean" hint. On the command line, every command takes its overrides as
+``--set KEY=VALUE`` (``add_set_argument``); a renamed flag keeps working through
+``DeprecatedAlias``.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import difflib
 import json
 import os
+import sys
 import types
 import typing
 from pathlib import Path
@@ -243,3 +247,32 @@ class PresetRegistry(typing.Generic[T]):
         if name not in self._factories:
             raise ConfigError(f"unknown {self.kind} preset {name!r}{_suggest(name, self._factories)}; known: {self.names()}")
         return self._factories[name]()
+
+
+# --------------------------------------------------------------------------------------
+# Command-line flags
+# --------------------------------------------------------------------------------------
+
+
+def add_set_argument(p: argparse.ArgumentParser, example: str = "sft.lr=1e-4", dest: str = "overrides",
+                     what: str = "dotted config override") -> argparse.Action:
+    """``--set KEY=VALUE`` (repeatable, applied in order) into ``args.<dest>`` (a list)."""
+    return p.add_argument("--set", dest=dest, action="append", default=[], metavar="KEY=VALUE",
+                          help=f"{what}, e.g. --set {example} (repeatable)")
+
+
+class DeprecatedAlias(argparse.Action):
+    """The former name of a flag: stores into the new flag's ``dest`` (appends with
+    ``append=True``) and says on stderr which flag to use. Hidden from ``--help``."""
+
+    def __init__(self, option_strings, dest, new: str = "", append: bool = False, **kw):
+        kw.setdefault("default", argparse.SUPPRESS)
+        kw.setdefault("help", argparse.SUPPRESS)
+        super().__init__(option_strings, dest, **kw)
+        self.new, self.append = new, append
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog}: {option_string} is the former name of {self.new}; use {self.new}", file=sys.stderr)
+        if self.append:
+            values = [*(getattr(namespace, self.dest, None) or []), values]
+        setattr(namespace, self.dest, values)

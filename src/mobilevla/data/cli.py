@@ -69,14 +69,18 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _add_engine_commands(ds) -> None:
+    from ..configuration import DeprecatedAlias
+
     g = ds.add_parser(
         "generate",
         help="run the CoT data engine (teacher -> 4-stage QC) and write a MobileVLA-CoT dataset",
-        description="Annotates train-split trajectories (simulator expert rollouts with --preset, or folders with "
+        description="Annotates train-split trajectories (simulator expert rollouts with --record, or folders with "
         "--trajectories). Resumable: rerun the same command after an interruption.",
     )
     src = g.add_mutually_exclusive_group(required=True)
-    src.add_argument("--preset", choices=["smoke", "quick"], help="record simulator expert trajectories (train split) first")
+    src.add_argument("--record", choices=["smoke", "quick"], help="record simulator expert trajectories (train split) first, "
+                     "sizes of data.config.DATA_PRESETS: smoke (4 episodes) | quick (56)")
+    src.add_argument("--preset", dest="record", choices=["smoke", "quick"], action=DeprecatedAlias, new="--record")
     src.add_argument("--trajectories", nargs="+", metavar="DIR", help="trajectory folders, or folders of them")
     g.add_argument("--out", required=True, help="output folder (dataset, observations, statistics, review queue)")
     g.add_argument("--teacher", choices=["template", "openai"], default="template")
@@ -88,14 +92,14 @@ def _add_engine_commands(ds) -> None:
     g.add_argument("--timeout", type=float, default=None, help="seconds per teacher request")
     g.add_argument("--max-retries", type=int, default=None)
     g.add_argument("--mix", default=None, help="granularity weights, e.g. episode=18,step=78,nav=38 (the default)")
-    g.add_argument("--episodes", type=int, default=None, help="with --preset: expert episodes per suite")
+    g.add_argument("--episodes", type=int, default=None, help="with --record: expert episodes per suite")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--rate-limit", type=float, default=0.0, help="at most N teacher calls per second (0: no limit)")
     g.add_argument("--retry-errors", action="store_true", help="re-request samples whose teacher call failed before")
     g.add_argument("--no-auto-verify", action="store_true", help="no automatic verifier in the manual stage")
     g.add_argument("--config", default=None, help="a YAML file with a `data:` section (or DataConfig fields)")
     g.add_argument("--no-progress", action="store_true")
-    g.add_argument("--workers", type=int, default=1, help="with --preset: expert recordings in parallel (processes or Ray tasks)")
+    g.add_argument("--workers", type=int, default=1, help="with --record: expert recordings in parallel (processes or Ray tasks)")
     from ..executor import add_cli_arguments
 
     add_cli_arguments(g)
@@ -180,12 +184,12 @@ def _generate(args: argparse.Namespace) -> int:
         if args.no_auto_verify:
             cfg = replace(cfg, qc=replace(cfg.qc, auto_verify=False))
         out = Path(args.out)
-        if args.preset:
+        if args.record:
             from .simsource import record_preset
 
             from ..executor import from_cli
 
-            folders = record_preset(args.preset, out / "trajectories", episodes=args.episodes, seed=cfg.seed, progress=not args.no_progress,
+            folders = record_preset(args.record, out / "trajectories", episodes=args.episodes, seed=cfg.seed, progress=not args.no_progress,
                                     executor=from_cli(args), workers=args.workers)
             sources = load_sources(folders)
         else:

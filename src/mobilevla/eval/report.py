@@ -487,7 +487,7 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
         page_links = [f"episodes/{p}" for p in build_browser(out, pages, runs=logged)["pages"]] if logged else []
     verdict = claim(ev, runs)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    cmd = command or f"mobilevla demo --preset {preset.get('name')}" + (f" --out {out}" if str(out) != f"runs/demo-{preset.get('name')}" else "")
+    cmd = command or f"mobilevla demo --experiment {preset.get('name')}" + (f" --out {out}" if str(out) != f"runs/demo-{preset.get('name')}" else "")
     md = [f"# MobileVLA-R1 2.0 demo report (`{preset.get('name')}` preset)", "",
           f"Command: `{cmd}`; finished {date}; checkpoint `{checkpoint}`.", "",
           f"Tiny scale: a {_params(checkpoint)} Llama trained from scratch on simulator expert data for minutes on a CPU, evaluated "

@@ -1,6 +1,6 @@
 """The ablation harness: one configuration per ablation table of the paper, run at tiny scale.
 
-``mobilevla eval ablation NAME [--preset smoke|medium|quick|study] [--out DIR]`` (or ``python -m
+``mobilevla eval ablation NAME [--experiment smoke|medium|quick|study] [--out DIR]`` (or ``python -m
 mobilevla.experiments.ablations``) runs every row of ablation ``NAME`` through the experiment
 pipeline (``experiments.pipeline.Pipeline``: data engine -> SFT 1 -> SFT 2 -> GRPO/PPO/reward-SFT
 -> closed-loop eval on the tiny val_unseen suite) and prints the table with the paper's numbers
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from .presets import PRESETS, ExperimentConfig, experiment_help
+from .presets import PRESETS, ExperimentConfig, add_experiment_argument
 
 R2R = ("R2R SR", "R2R SPL")
 BOTH = ("R2R SR", "R2R SPL", "RxR SR", "RxR SPL")
@@ -181,8 +181,8 @@ def ablation_presets() -> dict[str, ExperimentConfig]:
     return {k: for_ablation(v) for k, v in PRESETS.items()}
 
 
-def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablations", progress: bool = False) -> dict[str, Any]:
-    """Every row of ablation ``name`` with experiment ``preset``; writes ``out/<name>-<preset>.md``
+def run_ablation(name: str, experiment: str = "smoke", out: str | Path = "runs/ablations", progress: bool = False) -> dict[str, Any]:
+    """Every row of ablation ``name`` with ``experiment``; writes ``out/<name>-<experiment>.md``
     and ``.json`` and returns the table."""
     from ..eval.report import ablation_table
     from .pipeline import Pipeline
@@ -193,38 +193,38 @@ def run_ablation(name: str, preset: str = "smoke", out: str | Path = "runs/ablat
         close = difflib.get_close_matches(name, list(ABLATIONS), n=1)
         raise ValueError(f"unknown ablation {name!r}" + (f" (did you mean {close[0]!r}?)" if close else "") + f"; known: {sorted(ABLATIONS)}")
     a = ABLATIONS[name]
-    p = ablation_presets()[preset]
+    p = ablation_presets()[experiment]
     if any(c.startswith("RxR") for c in a.cols) and not p.rxr_episodes:
         p = replace(p, rxr_episodes=p.eval_episodes)
     out = Path(out)
-    shared = out / f"shared-{preset}"
+    shared = out / f"shared-{experiment}"
     rows_out = []
     for k, r in enumerate(a.rows):
         row: dict[str, Any] = {**r.settings, "paper": r.paper, "ours": {}, "note": r.note}
         if r.runnable:
             v = _row_variant(a, k, r)
-            pipe = Pipeline(p, out / f"{preset}-{name}" / f"row{k}", v, progress=progress, shared=shared)
+            pipe = Pipeline(p, out / f"{experiment}-{name}" / f"row{k}", v, progress=progress, shared=shared)
             _, ckpt = pipe.train()
             ev = pipe.evaluate(ckpt, baselines=False)
             row["ours"] = measured_columns(ev["runs"], r.interface, getattr(pipe, "rl_info", None))
             row["checkpoint"] = str(ckpt)
         rows_out.append(row)
     ours_cols = tuple(a.cols)
-    text = ablation_table(f"{a.title} ({a.table}), preset {preset}", a.head, rows_out, [c for c in a.cols], ours_cols)
+    text = ablation_table(f"{a.title} ({a.table}), preset {experiment}", a.head, rows_out, [c for c in a.cols], ours_cols)
     for r in rows_out:
         if r["note"]:
             text += f"\n\n{' / '.join(r[h] for h in a.head)}: not run ({r['note']})."
     # the advantage contributions are fractions; print them in percent like the paper
-    res = {"name": name, "table": a.table, "preset": preset, "rows": rows_out, "markdown": text}
+    res = {"name": name, "table": a.table, "preset": experiment, "rows": rows_out, "markdown": text}
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}-{preset}.md").write_text(text + "\n", encoding="utf-8")
-    (out / f"{name}-{preset}.json").write_text(json.dumps(res, indent=1, default=str), encoding="utf-8")
+    (out / f"{name}-{experiment}.md").write_text(text + "\n", encoding="utf-8")
+    (out / f"{name}-{experiment}.json").write_text(json.dumps(res, indent=1, default=str), encoding="utf-8")
     return res
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("name", nargs="?", help=f"one of {sorted(ABLATIONS)} or 'all'")
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="smoke", help=experiment_help())
+    add_experiment_argument(ap, "smoke")
     ap.add_argument("--out", default="runs/ablations")
     ap.add_argument("--list", action="store_true", help="list the ablations and their rows")
     ap.add_argument("--progress", action="store_true", help="per-step progress bars")
@@ -249,7 +249,7 @@ def _run(args: argparse.Namespace) -> int:
     names = sorted(ABLATIONS) if args.name == "all" else [args.name]
     try:
         for n in names:
-            res = run_ablation(n, args.preset, args.out, progress=args.progress)
+            res = run_ablation(n, args.experiment, args.out, progress=args.progress)
             print(res["markdown"] + "\n")
     except ValueError as e:
         print(f"ablations: error: {e}", file=sys.stderr)

@@ -1,7 +1,10 @@
-"""``mobilevla demo [--preset smoke|quick|study|medium] [--out DIR]``: the whole pipeline, end to end.
+"""``mobilevla demo [--experiment smoke|quick|study|medium] [--out DIR] [--set FIELD=VALUE]``: the
+whole pipeline, end to end.
 
 Simulator episodes -> CoT data engine -> vision pretraining -> SFT stage 1 and 2 -> DAgger ->
-GRPO -> closed-loop evaluation -> report (``experiments.pipeline``). Everything is seeded; the
+GRPO -> closed-loop evaluation -> report (``experiments.pipeline``). ``--set`` changes a field of
+the experiment (``experiments.presets.ExperimentConfig``). ``--preset`` and ``--override`` are
+the former names of ``--experiment`` and ``--set``. Everything is seeded; the
 resolved experiment is written to ``DIR/demo_config.json``. ``smoke`` is the test-sized run
 (under 3 minutes on 2 cores); ``quick`` (the default) is the README's main command. Only the
 standard library is imported at module level (torch, mujoco and the rest load inside the handler).
@@ -15,20 +18,21 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .presets import PRESETS, experiment_help, override_experiment
+from ..configuration import DeprecatedAlias, add_set_argument
+from .presets import PRESETS, add_experiment_argument, override_experiment
 
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
     p = subparsers.add_parser(name, help="the whole pipeline on the embedded tiny default (resumable)",
                               description="Simulator episodes -> CoT data engine -> SFT stage 1 and 2 -> GRPO -> "
                               "closed-loop evaluation -> report. Re-running skips finished stages.")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help=experiment_help())
-    p.add_argument("--out", default=None, help="run folder (default runs/demo-<preset>)")
+    add_experiment_argument(p, "quick")
+    p.add_argument("--out", default=None, help="run folder (default runs/demo-<experiment>)")
     p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="evaluation worker processes")
     p.add_argument("--quiet", action="store_true", help="no per-step progress bars")
-    p.add_argument("--override", action="append", default=[], metavar="FIELD=VALUE",
-                   help="change a preset field, e.g. --override dagger_rounds=1 (JSON values; repeatable)")
+    add_set_argument(p, "dagger_rounds=1", dest="set", what="change a field of the experiment (JSON values)")
+    p.add_argument("--override", dest="set", action=DeprecatedAlias, new="--set", append=True)
     p.add_argument("--shared", default=None, help="folder for the stage folders (default --out): runs that share stages share them")
     p.add_argument("--train-only", action="store_true", help="stop after training; print the checkpoint")
     from ..executor import add_cli_arguments
@@ -42,12 +46,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from ..executor import from_cli
     from .pipeline import Pipeline, run_demo, write_experiment_config
 
-    exp = PRESETS[args.preset]
+    exp = PRESETS[args.experiment]
     if args.seed is not None:
         exp = replace(exp, seed=args.seed)
     if args.workers is not None:
         exp = replace(exp, workers=args.workers)
-    exp = override_experiment(exp, args.override)
+    exp = override_experiment(exp, args.set)
     executor = from_cli(args)
     out = Path(args.out or f"runs/demo-{exp.name}")
     if args.train_only:

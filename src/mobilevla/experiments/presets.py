@@ -150,16 +150,25 @@ PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 4
                             sft_action_steps=800, quard_per_task=0, g1_per_task=0, html_pages=0)
 
 DESCRIPTIONS = {
-    "smoke": "the test-sized run (< 3 min)",
-    "quick": "the main run (the default; 400 training episodes, 200 test episodes)",
-    "study": "quick + one DAgger round (<= 2 h)",
-    "medium": "quick with 48 training episodes and 800 SFT-2 steps (the ablation tables)",
+    "smoke": "the test-sized run, under 3 min",
+    "quick": "the default, the main run: 400 training episodes, 200 test episodes",
+    "study": "quick + one DAgger round, at most 2 h",
+    "medium": "quick with 48 training episodes and 800 SFT-2 steps, for the ablation tables",
 }
 
 
 def experiment_help(names=None) -> str:
-    """``smoke (...) | quick (...) | ...``: the named experiments with their descriptions (argparse help)."""
-    return " | ".join(f"{n} ({DESCRIPTIONS.get(n, '')})" for n in (names or PRESETS))
+    """``smoke: ...; quick: ...``: the named experiments with their descriptions (argparse help)."""
+    return "; ".join(f"{n}: {DESCRIPTIONS.get(n, '')}" for n in (names or PRESETS))
+
+
+def add_experiment_argument(p, default: str) -> None:
+    """``--experiment NAME`` (a registered experiment) into ``args.experiment``; ``--preset``
+    is its former name (``--preset`` names a config preset everywhere else)."""
+    from ..configuration import DeprecatedAlias
+
+    p.add_argument("--experiment", choices=sorted(PRESETS), default=default, help=experiment_help())
+    p.add_argument("--preset", dest="experiment", choices=sorted(PRESETS), action=DeprecatedAlias, new="--experiment")
 
 
 def get_experiment(name: str) -> ExperimentConfig:
@@ -196,5 +205,5 @@ def override_experiment(cfg: ExperimentConfig, items: list[str], prog: str = "mo
     return replace(cfg, **changes)
 
 
-__all__ = ["ExperimentConfig", "PRESETS", "DEMO_MODEL", "DESCRIPTIONS", "experiment_help", "get_experiment",
+__all__ = ["ExperimentConfig", "PRESETS", "DEMO_MODEL", "DESCRIPTIONS", "experiment_help", "add_experiment_argument", "get_experiment",
            "override_experiment"]

@@ -1,5 +1,5 @@
 """``mobilevla train vision|sft|grpo``: vision pretraining of the tiny encoders, the supervised
-stages and offline GRPO (and its baselines).
+stages, offline GRPO (and its baselines) and closed-loop GRPO in the simulator.
 
 Only argparse is imported at module level; torch and the model load inside the handlers.
 
@@ -9,6 +9,7 @@ Only argparse is imported at module level; torch and the model load inside the h
     mobilevla train sft --stage action --data step.jsonl --out runs/sft2 --init runs/sft1/final
     mobilevla train grpo               --data step.jsonl --out runs/grpo --init runs/sft2/final
     mobilevla train grpo ... --set grpo.objective=ppo          # the ablation baselines
+    mobilevla train grpo --out runs/grpo-cl --init runs/sft2/final --set grpo.mode=closed_loop
     accelerate launch -m mobilevla.cli train sft ...            # several GPUs
 """
 
@@ -19,8 +20,9 @@ import json
 import sys
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", nargs="+", required=True, metavar="JSONL", help="MobileVLA-CoT JSONL file(s)")
+def _common(p: argparse.ArgumentParser, data_required: bool = True) -> None:
+    p.add_argument("--data", nargs="+", required=data_required, default=[], metavar="JSONL",
+                   help="MobileVLA-CoT JSONL file(s)" + ("" if data_required else " (offline GRPO; closed-loop GRPO plays generated episodes)"))
     p.add_argument("--out", required=True, help="run directory (logs, checkpoints, final/)")
     p.add_argument("--config", default=None, help="YAML config (partial) applied over the preset")
     p.add_argument("--preset", default="tiny", help="config preset (tiny, navila-8b)")
@@ -50,8 +52,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     _common(sft)
     sft.add_argument("--stage", choices=("long", "action"), default="action", help="long = L_CoT on episode/nav records; action = L_SFT on step records")
     sft.set_defaults(func=_run_sft)
-    grpo = sub.add_parser("grpo", help="offline GRPO with the frozen decoder (or --set grpo.objective=ppo|reward_sft)")
-    _common(grpo)
+    grpo = sub.add_parser("grpo", help="offline GRPO with the frozen decoder (or --set grpo.objective=ppo|reward_sft; "
+                          "--set grpo.mode=closed_loop: rollouts in the simulator)")
+    _common(grpo, data_required=False)
     grpo.set_defaults(func=_run_grpo)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
@@ -105,6 +108,9 @@ def _run_grpo(args) -> int:
     cfg = _cfg(args)
     if args.init is None and args.resume is None:
         print("mobilevla train grpo: error: --init CKPT (the stage-2 SFT checkpoint) or --resume is required", file=sys.stderr)
+        return 2
+    if cfg.grpo.mode != "closed_loop" and not args.data:
+        print("mobilevla train grpo: error: --data JSONL is required (offline GRPO trains on step records)", file=sys.stderr)
         return 2
     r = train_grpo(cfg, args.data, args.out, init=args.init, resume=args.resume, root=args.root)
     last = r.history[-1] if r.history else {}

@@ -1,4 +1,4 @@
-"""Training configuration (owned by ``mobilevla.train``): both SFT stages and offline GRPO.
+"""Training configuration (owned by ``mobilevla.train``): both SFT stages, offline and closed-loop GRPO.
 
 Defaults are the paper's (Implementation details, SFT and GRPO sections); fields the paper
 does not fix say so and keep common values.
@@ -6,7 +6,7 @@ does not fix say so and keep common values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass
@@ -42,9 +42,31 @@ class SFTConfig:
 
 
 @dataclass
+class ClosedLoopConfig:
+    """Closed-loop GRPO (``grpo.mode=closed_loop``; ours, beyond the paper): each group is N
+    rollouts in the simulator from one training episode's start. The rollout's reward is
+    lambda_success * S + lambda_progress * P + lambda_spl * SPL - lambda_collision * C plus the
+    paper's step rewards averaged over its decisions (weights ``grpo.lambda_mov/beh/fmt``)."""
+
+    suite: str = "r2r"  # r2r | rxr: generated VLN episodes of the train split
+    shape: str = "tiny"  # the generated suite's shape (tasks.vln_suite.SHAPES)
+    episodes: int = 200  # the pool of start states (train episodes 0 .. episodes-1)
+    max_steps: int = 0  # decisions per rollout; 0 = the episode's budget
+    history_steps: int = 4  # state-action pairs in the prompt, as the evaluation's checkpoint policy
+    lambda_success: float = 1.0  # S: stopped within the success distance (3 m)
+    lambda_progress: float = 1.0  # P: (d_0 - d_T) / d_0 along the geodesic, clipped to [-1, 1]
+    lambda_spl: float = 0.5  # SPL: S * l / max(p, l), l = start geodesic distance, p = path length
+    lambda_collision: float = 0.5  # C: fraction of decisions whose step collided
+    # the step rewards' targets: the simulator expert's decision at each visited state
+    expert_visible_stop_m: float = 0.0  # 0 = stop only on arrival (sim.expert.ExpertPolicy visible_stop_m=None)
+    expert_face_turn_frac: float = 1.0
+
+
+@dataclass
 class GRPOConfig:
-    num_generations: int = 8  # N candidates per input
-    inputs_per_update: int = 5
+    mode: str = "offline"  # offline (the paper: recorded step inputs) | closed_loop (rollouts in the simulator)
+    num_generations: int = 8  # N candidates per input (closed loop: rollouts per start state)
+    inputs_per_update: int = 5  # inputs (closed loop: start states) per update
     steps: int = 1000
     lr: float = 1e-6
     weight_decay: float = 0.0  # not given by the paper
@@ -80,8 +102,10 @@ class GRPOConfig:
     value_lr: float = 1e-4
     # Reward-weighted SFT baseline: w = M * softmax(r / tau) over one greedy output per input
     reward_sft_temperature: float = 1.0
+    closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
     bf16: bool = False
     max_grad_norm: float = 1.0
+    curves: bool = True  # write grpo_curves.png beside log.jsonl at the end of a run
     log_every: int = 1
     save_every: int = 100  # steps; 0 = only at the end
     keep_last: int = 2

@@ -10,6 +10,12 @@ code it never does). The decoder is frozen (policy stage ``grpo``).
 
 ``objective``: ``grpo`` | ``ppo`` (value head + GAE, ``ppo.py``) | ``reward_sft`` (greedy,
 reward-weighted CE, ``reward_sft.py``); the same loop, data, rewards and logging.
+
+``mode``: ``offline`` (the above) | ``closed_loop`` (``closed_loop.py``: each group is N
+rollouts in the simulator from one training episode's start, with episode-level rewards; the
+same update, checkpoints, resume and logs). The candidates are re-scored as ``scoring.py``
+describes (``grpo.scoring``); ``grpo_curves.png`` (``curves.py``) is written beside
+``log.jsonl`` at the end of a run.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from .scoring import Sequences, grpo_update
 from .sft import load_policy, make_accelerator
 
 OBJECTIVES = ("grpo", "ppo", "reward_sft")
+MODES = ("offline", "closed_loop")
 
 
 @dataclass
@@ -102,6 +109,15 @@ def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[
     return s
 
 
+def closed_loop_stats(col) -> dict[str, Any]:
+    """The logged statistics of one closed-loop update (``closed_loop.ClosedLoopBatch``)."""
+    s = reward_stats(col.per_func, col.rewards, col.names, col.weights, col.num_generations, col.advantages, col.frac_zero_std)
+    m = col.sequences.completion_mask
+    s.update(completion_len=float(m.float().sum(-1).mean()) if len(m) else 0.0, decisions=len(col.sequences),
+             episode_steps=sum(col.steps) / len(col.steps), play_s=col.timing_s["play"])
+    return s
+
+
 def train_grpo(
     cfg,
     data: Sequence[str | os.PathLike],
@@ -114,7 +130,8 @@ def train_grpo(
     policy=None,
     write_final: bool = True,
 ) -> GRPOResult:
-    """Run offline GRPO (or the PPO / reward-SFT baseline, ``cfg.grpo.objective``).
+    """Run offline GRPO (or the PPO / reward-SFT baseline, ``cfg.grpo.objective``), or
+    closed-loop GRPO in the simulator (``cfg.grpo.mode == "closed_loop"``: ``data`` unused).
 
     The starting policy is ``init`` (normally the stage-2 SFT checkpoint) or ``policy``;
     ``resume`` (a checkpoint dir or ``"auto"``) continues a run exactly.
@@ -126,11 +143,16 @@ def train_grpo(
         raise ValueError(f"unknown objective {g.objective!r}; expected one of {list(OBJECTIVES)}")
     if g.num_generations < 2 and g.objective == "grpo":
         raise ValueError("GRPO needs num_generations >= 2 (a group baseline)")
+    if g.mode not in MODES:
+        raise ValueError(f"unknown grpo.mode {g.mode!r}; expected one of {list(MODES)}")
+    closed = g.mode == "closed_loop"
+    if closed and g.objective != "grpo":
+        raise ValueError(f"grpo.mode=closed_loop trains with objective grpo, not {g.objective!r}")
     out_dir = Path(out_dir)
     ckpt_root = out_dir / "checkpoints"
     acc = make_accelerator(g.bf16)
     main = acc.is_main_process
-    records = load_stage_records(data, "grpo", root=root)
+    records = None if closed else load_stage_records(data, "grpo", root=root)
     if resume == "auto":
         resume = latest_checkpoint(ckpt_root)
     if resume:
@@ -160,8 +182,13 @@ def train_grpo(
         ref.eval()
         ref.to(acc.device)
 
-    ds = EncodedDataset(records, policy.processor, with_target=False)
-    batches = EpochBatches(len(ds), g.inputs_per_update, cfg.seed, rank=acc.process_index, world=acc.num_processes)
+    if closed:
+        from .closed_loop import ClosedLoopGroups
+
+        source = ClosedLoopGroups(g, policy.cfg.model.image_size)  # start states and their envs
+    else:
+        source = EncodedDataset(records, policy.processor, with_target=False)
+    batches = EpochBatches(len(source), g.inputs_per_update, cfg.seed, rank=acc.process_index, world=acc.num_processes)
     value_head = None
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = build_optimizer(policy.named_parameters(), g.lr, g.weight_decay)
@@ -194,17 +221,22 @@ def train_grpo(
         while step < g.steps:
             t0 = time.perf_counter()
             ep, idx, b_idx = next(stream)
-            examples = [ds[i] for i in b_idx]
             unwrapped = acc.unwrap_model(model)
-            rollout = make_rollout(
-                unwrapped, examples, rcfg, N, sample=sample, temperature=g.temperature, top_p=g.top_p,
-                max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
-            )
-            adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
+            if closed:
+                col = source.collect(unwrapped, b_idx, sampler, rcfg)
+                seqs, adv = col.sequences, col.row_advantages
+                row = closed_loop_stats(col)
+            else:
+                rollout = make_rollout(
+                    unwrapped, [source[i] for i in b_idx], rcfg, N, sample=sample, temperature=g.temperature, top_p=g.top_p,
+                    max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
+                )
+                adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
+                seqs = Sequences(rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask, group_size=N)
+                row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
             t1 = time.perf_counter()
             lr = base_optimizer.param_groups[0]["lr"]
             if g.objective == "grpo":
-                seqs = Sequences(rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask, group_size=N)
                 ustats = grpo_update(model, ref, seqs, adv, g, optimizer, acc, params)
             else:
                 batch, positions = scoring_batch(unwrapped.processor, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
@@ -220,7 +252,6 @@ def train_grpo(
             step += 1
             epoch, index = next_position(batches, ep, idx)
             t2 = time.perf_counter()
-            row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
             row.update(ustats)
             row.update(lr=lr, rollout_s=t1 - t0, update_s=t2 - t1, well_formed=row.get("reward_fmt", float("nan")))
             history.append({"step": step, **row})
@@ -245,7 +276,13 @@ def train_grpo(
         if bar is not None:
             bar.close()
         logger.close()
+        if closed:
+            source.close()
     policy = acc.unwrap_model(model)
+    if main and g.curves and logger.path.exists():
+        from .curves import plot_grpo_curves
+
+        plot_grpo_curves(logger.path)  # grpo_curves.png beside log.jsonl
     final = None
     if write_final and step >= g.steps and main:
         final = save_final(out_dir, policy, {"trainer": g.objective, "step": step})

@@ -11,19 +11,11 @@ from mobilevla.config import load_config
 from mobilevla.train.loop_utils import read_log
 from mobilevla.train.toydata import corpus, make_toy_dataset
 
-from test_train_loops import MICRO  # noqa: E402
+from test_train_loops import MICRO, one_thread  # noqa: E402, F401  (one_thread: autouse, one torch thread)
 
 CL = MICRO + ["grpo.mode=closed_loop", "grpo.num_generations=3", "grpo.inputs_per_update=2", "grpo.closed_loop.episodes=3",
               "grpo.closed_loop.max_steps=3", "grpo.max_new_tokens=20", "grpo.lr=1e-3", "grpo.save_every=0"]
 TIMES = ("time", "rollout_s", "update_s", "play_s")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

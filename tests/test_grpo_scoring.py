@@ -10,15 +10,7 @@ import torch
 from mobilevla.config import load_config
 from mobilevla.train.toydata import corpus, make_toy_dataset
 
-from test_train_loops import MICRO  # noqa: E402
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from test_train_loops import MICRO, one_thread  # noqa: E402, F401  (one_thread: autouse, one torch thread)
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
-from .types import Pose2D, TaskAction
+from .types import Pose2D, TaskAction, executed_nav_command
 
 
 def _r(x: float, n: int = 2) -> float:
@@ -75,4 +75,16 @@ def pose_list(observation: Any, info: dict[str, Any] | None = None) -> list[floa
     return [0.0, 0.0, 0.0] if p is None else p.to_list()
 
 
-__all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list"]
+def prompt_history(history: list[dict[str, Any]], before: Pose2D | None, pose: Pose2D | None, n: int,
+                   forward_step_m: float = 0.25, turn_step_deg: float = 15.0) -> list[dict[str, Any]] | None:
+    """The last ``n`` entries of a policy's own history for its next prompt (None when empty).
+    The last entry's ``nav_action`` becomes the motion its step produced, from pose ``before``
+    to ``pose`` (``types.executed_nav_command``, as the expert's labels are); with a pose
+    unknown, the command its action amounts to stays."""
+    if history and before is not None and pose is not None:
+        h = history[-1]
+        h["nav_action"] = executed_nav_command(before, pose, h["action"]["behavior"], forward_step_m, turn_step_deg).text()
+    return (history[-n:] if n > 0 else None) or None
+
+
+__all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history"]

@@ -42,8 +42,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..history import history_entry, known_pose, nav_text, pose_list
-from ..types import PolicyOutput, TaskAction, executed_nav_command
+from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..types import PolicyOutput, TaskAction
 
 INTERFACES = ("decoder", "parsing")
 _CACHE: dict[tuple[str, str], Any] = {}  # one loaded model per (checkpoint, interface) and process
@@ -180,15 +180,10 @@ class CheckpointPolicy:
             points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
         )
-        # the previous step's command is the motion it produced, as the expert's labels are
-        # (types.executed_nav_command); with no pose, the command its action amounts to stays
         pose = known_pose(observation, info)
-        if self.history and pose is not None and self._pose is not None:
-            h = self.history[-1]
-            h["nav_action"] = executed_nav_command(self._pose, pose, h["action"]["behavior"], self.forward_step_m, self.turn_step_deg).text()
+        hist = prompt_history(self.history, self._pose, pose, self.history_steps, self.forward_step_m, self.turn_step_deg)
         self._pose = pose
-        hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
-        return obs, self.instruction, hist or None
+        return obs, self.instruction, hist
 
     def gen_kwargs(self) -> dict[str, Any]:
         kw: dict[str, Any] = {}

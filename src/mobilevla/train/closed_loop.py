@@ -9,7 +9,7 @@ and the simulator expert (``sim.expert.ExpertPolicy``) labels the visited state,
 of the paper's step rewards. The prompt is built as the evaluation's checkpoint policy builds
 it: the last ``rgb_frames`` ego frames, the depth and points of the current step, and the
 last ``history_steps`` state-action pairs whose ``nav_action`` is the motion each step
-produced (``types.executed_nav_command``).
+produced (``history.prompt_history``).
 
 A rollout's terms (``episode_terms``, on the env's per-step ``info``):
 
@@ -36,8 +36,8 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from ..history import history_entry, known_pose, nav_text, pose_list
-from ..types import Observation, TaskAction, executed_nav_command
+from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..types import Observation, TaskAction
 from .grpo_math import combine_rewards, group_advantages
 from .rewards import RewardConfig
 from .rollout import _pad_cat, make_rollout
@@ -97,12 +97,9 @@ class PromptLane:
         obs = Observation(rgb=rgb, depth=depth, points=observation.points, intrinsics=observation.intrinsics,
                           pose=observation.pose, points_frame=observation.points_frame)
         pose = known_pose(observation, info)
-        if self.history and pose is not None and self._pose is not None:
-            h = self.history[-1]
-            h["nav_action"] = executed_nav_command(self._pose, pose, h["action"]["behavior"], self.forward_step_m, self.turn_step_deg).text()
+        hist = prompt_history(self.history, self._pose, pose, self.history_steps, self.forward_step_m, self.turn_step_deg)
         self._pose = pose
-        hist = self.history[-self.history_steps:] if self.history_steps > 0 else None
-        return obs, hist or None
+        return obs, hist
 
     def record(self, action: TaskAction, observation: Observation, info: dict[str, Any]) -> None:
         self.history.append(history_entry(self.t, pose_list(observation, info), action, nav_text(action, self.control_period_s)))

@@ -1,9 +1,9 @@
 """Does the policy's reasoning name the instruction's goal? From a demo run's evaluation logs.
 
-    python scripts/target_naming.py RUN [RUN ...]
+    python tools/target_naming.py RUN [RUN ...]
 
 For each R2R-style episode of ``RUN/eval/model-decoder-r2r-f*/episodes.jsonl`` (a ``mobilevla demo``
-run of the quick preset, whose val_unseen episodes it regenerates to read the instructions) it
+run, whose evaluation episodes demo_logs.py regenerates to read the instructions) it
 compares the target of the first sentence of the reasoning ("My target is the tv ...") with the
 object of the instruction's last sentence ("Stop next to the black tv."): at step 0, and over
 all steps grouped by step index (0, 1-4, 5 and later). It also counts how many of the goal-in-view

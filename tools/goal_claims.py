@@ -1,6 +1,6 @@
 """Does a checkpoint's reasoning see the goal? Teacher-forced check on step records.
 
-    python scripts/goal_claims.py CKPT DATA.jsonl [--n 256] [--shuffle-observations]
+    python tools/goal_claims.py CKPT DATA.jsonl [--n 256] [--shuffle-observations]
 
 Greedy reasoning for ``n`` step records of a MobileVLA-CoT file (a fixed random sample), from the
 record's own prompt and observation. The goal claim of the template rationale ("The goal is in

@@ -9,7 +9,8 @@ update on the same rollout, so that the ratio leaves 1 and clipping can act (in 
 code it never does). The decoder is frozen (policy stage ``grpo``).
 
 ``objective``: ``grpo`` | ``ppo`` (value head + GAE, ``ppo.py``) | ``reward_sft`` (greedy,
-reward-weighted CE, ``reward_sft.py``); the same loop, data, rewards and logging.
+reward-weighted CE, ``reward_sft.py``); the same loop, data, rewards and logging, each
+objective a row of ``OBJECTIVE_TABLE`` (its update and what it needs).
 
 ``mode``: ``offline`` (the above) | ``closed_loop`` (``closed_loop.py``: each group is N
 rollouts in the simulator from one training episode's start, with episode-level rewards; the
@@ -25,7 +26,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 
@@ -49,8 +50,52 @@ from .rollout import Rollout, make_rollout, scoring_batch
 from .scoring import Sequences, grpo_update
 from .sft import load_policy, make_accelerator
 
-OBJECTIVES = ("grpo", "ppo", "reward_sft")
 MODES = ("offline", "closed_loop")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """One row of the objective table: how its rollouts are drawn and how it updates.
+
+    ``update(model, ref, value_head, rollout, seqs, advantages, gcfg, optimizer, acc, params)``
+    returns the update's logged statistics (``rollout`` is None in closed loop)."""
+
+    update: Callable[..., dict[str, Any]]
+    sample: bool = True  # N sampled candidates per input (False: one greedy output)
+    reference: bool = True  # a frozen pi_ref for the KL term (when beta != 0)
+    value_head: bool = False
+    closed_loop: bool = False  # may run with grpo.mode=closed_loop
+
+
+def _grpo(model, ref, value_head, rollout, seqs, adv, g, optimizer, acc, params):
+    return grpo_update(model, ref, seqs, adv, g, optimizer, acc, params)
+
+
+def _teacher_forcing(model, rollout):
+    proc = getattr(model, "module", model).processor
+    return scoring_batch(proc, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
+
+
+def _ppo(model, ref, value_head, rollout, seqs, adv, g, optimizer, acc, params):
+    from .ppo import ppo_update
+
+    batch, positions = _teacher_forcing(model, rollout)
+    return ppo_update(model, ref, value_head, rollout, batch, positions, g, optimizer, acc, params)
+
+
+def _reward_sft(model, ref, value_head, rollout, seqs, adv, g, optimizer, acc, params):
+    from .reward_sft import reward_sft_update
+
+    batch, positions = _teacher_forcing(model, rollout)
+    return reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
+
+
+OBJECTIVE_TABLE = {
+    "grpo": Objective(_grpo, closed_loop=True),
+    "ppo": Objective(_ppo, value_head=True),
+    "reward_sft": Objective(_reward_sft, sample=False, reference=False),
+}
+OBJECTIVES = tuple(OBJECTIVE_TABLE)
 
 
 @dataclass
@@ -141,12 +186,13 @@ def train_grpo(
     g = cfg.grpo
     if g.objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {g.objective!r}; expected one of {list(OBJECTIVES)}")
+    obj = OBJECTIVE_TABLE[g.objective]
     if g.num_generations < 2 and g.objective == "grpo":
         raise ValueError("GRPO needs num_generations >= 2 (a group baseline)")
     if g.mode not in MODES:
         raise ValueError(f"unknown grpo.mode {g.mode!r}; expected one of {list(MODES)}")
     closed = g.mode == "closed_loop"
-    if closed and g.objective != "grpo":
+    if closed and not obj.closed_loop:
         raise ValueError(f"grpo.mode=closed_loop trains with objective grpo, not {g.objective!r}")
     out_dir = Path(out_dir)
     ckpt_root = out_dir / "checkpoints"
@@ -160,7 +206,7 @@ def train_grpo(
         ref_dir = out_dir / "reference"
         policy = load_policy(cfg, resume, None)
         ref = load_policy(cfg, ref_dir, None) if ref_dir.exists() else None
-        if ref is None and g.objective != "reward_sft" and g.beta != 0.0:
+        if ref is None and obj.reference and g.beta != 0.0:
             raise FileNotFoundError(f"cannot resume {resume}: the frozen reference {ref_dir} is missing")
     else:
         if policy is None:
@@ -171,7 +217,7 @@ def train_grpo(
     policy.set_stage("grpo")
     policy.train()
     policy.to(acc.device)
-    if ref is None and g.objective != "reward_sft" and g.beta != 0.0:
+    if ref is None and obj.reference and g.beta != 0.0:
         ref = frozen_reference(policy)
         if main:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -192,7 +238,7 @@ def train_grpo(
     value_head = None
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = build_optimizer(policy.named_parameters(), g.lr, g.weight_decay)
-    if g.objective == "ppo":
+    if obj.value_head:
         from .ppo import ValueHead
 
         value_head = ValueHead(policy.hidden_size).to(acc.device)
@@ -208,8 +254,7 @@ def train_grpo(
     model, optimizer = acc.prepare(policy, optimizer)
     base_optimizer = getattr(optimizer, "optimizer", optimizer)
     rcfg = reward_config(g)
-    N = 1 if g.objective == "reward_sft" else g.num_generations
-    sample = g.objective != "reward_sft"
+    N = g.num_generations if obj.sample else 1
 
     logger = RunLogger(out_dir, tensorboard=g.tensorboard, enabled=main, start_step=step)
     if main:
@@ -228,7 +273,7 @@ def train_grpo(
                 row = closed_loop_stats(col)
             else:
                 rollout = make_rollout(
-                    unwrapped, [source[i] for i in b_idx], rcfg, N, sample=sample, temperature=g.temperature, top_p=g.top_p,
+                    unwrapped, [source[i] for i in b_idx], rcfg, N, sample=obj.sample, temperature=g.temperature, top_p=g.top_p,
                     max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
                 )
                 adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
@@ -236,18 +281,7 @@ def train_grpo(
                 row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
             t1 = time.perf_counter()
             lr = base_optimizer.param_groups[0]["lr"]
-            if g.objective == "grpo":
-                ustats = grpo_update(model, ref, seqs, adv, g, optimizer, acc, params)
-            else:
-                batch, positions = scoring_batch(unwrapped.processor, rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask)
-                if g.objective == "ppo":
-                    from .ppo import ppo_update
-
-                    ustats = ppo_update(model, ref, value_head, rollout, batch, positions, g, optimizer, acc, params)
-                else:
-                    from .reward_sft import reward_sft_update
-
-                    ustats = reward_sft_update(model, rollout, batch, positions, g, optimizer, acc, params)
+            ustats = obj.update(model, ref, value_head, None if closed else rollout, seqs, adv, g, optimizer, acc, params)
             scheduler.step()
             step += 1
             epoch, index = next_position(batches, ep, idx)
@@ -289,4 +323,4 @@ def train_grpo(
     return GRPOResult(out_dir=out_dir, final=final, steps=step, history=history, policy=policy)
 
 
-__all__ = ["OBJECTIVES", "GRPOResult", "train_grpo", "grpo_update", "frozen_reference", "reward_config"]
+__all__ = ["OBJECTIVES", "OBJECTIVE_TABLE", "Objective", "GRPOResult", "train_grpo", "grpo_update", "frozen_reference", "reward_config"]

@@ -90,7 +90,7 @@ def shared_prefix_logprobs(policy, prompts: Sequence[dict[str, Any]], completion
     am = batch["attention_mask"].to(dev).long()  # (B, P)
     pos = (am.cumsum(-1) - 1).clamp(min=0)  # left padding: the prompt's tokens at 0 .. p-1
     pre = body(inputs_embeds=embeds, attention_mask=am, position_ids=pos, use_cache=True)
-    kv = [(layer.keys, layer.values) for layer in pre.past_key_values.layers]  # each (B, H, P, d_h)
+    kv = [(layer.keys, layer.values) for layer in pre.cache.layers]  # each (B, H, P, d_h)
     last = pre.last_hidden_state[:, -1]  # (B, d): predicts each completion's first token
     ids_all = completion_ids.to(dev)  # (M, T)
     cm_all = completion_mask.to(dev).bool()

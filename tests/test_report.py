@@ -156,3 +156,47 @@ def test_build_demo_report_writes_files(tmp_path):
     assert {"runs", "summary", "claim", "tables", "preset", "timings"} <= set(m)
     assert m["summary"]["model-decoder"]["r2r"]["SR"][0] == pytest.approx(0.375)
     assert "vln" in res["tables"]
+
+
+def _run_with_log(run, trainer, updates=4):
+    """A training run folder: ``final/metadata.json`` naming its trainer (as ``model.policy`` saves
+    it) and ``log.jsonl``."""
+    (run / "final").mkdir(parents=True)
+    (run / "final" / "metadata.json").write_text(json.dumps({"format": "mobilevla-policy", "user": {"trainer": trainer, "step": updates}}))
+    with open(run / "log.jsonl", "w") as f:
+        for s in range(1, updates + 1):
+            f.write(json.dumps({"step": s, "reward": 0.1 * s, "reward_mov": 0.05 * s, "reward_beh": 0.5, "reward_fmt": 1.0, "kl": 0.001 * s,
+                                "clip_frac": 0.1, "clip_frac_max": 0.2, "ratio_std": 0.01, "ratio_max_dev": 0.05,
+                                "frac_zero_std_groups": 0.25}) + "\n")
+    return run / "final"
+
+
+PRESET = {"name": "smoke", "min_geodesic_m": 5, "max_geodesic_m": 9, "vln_max_steps": 100}
+
+
+def test_demo_report_shows_the_grpo_runs_curves(tmp_path):
+    from mobilevla.train.curves import plot_grpo_curves
+
+    # drawn from the log when the run has no grpo_curves.png of its own
+    ck = _run_with_log(tmp_path / "runs" / "grpo-abc", "grpo")
+    out = tmp_path / "demo"
+    R.build_demo_report(out, RUNS, preset=PRESET, checkpoint=str(ck), html_pages=0)
+    png = out / "figures" / "grpo_curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000
+    md = (out / "report.md").read_text()
+    assert "![GRPO curves](figures/grpo_curves.png)" in md
+    caption = md.split("![GRPO curves](figures/grpo_curves.png)")[1].strip().splitlines()[0]
+    assert "`grpo-abc`" in caption and "reward per component" in caption and "zero-variance groups" in caption
+    assert "figures/grpo_curves.png" in json.loads((out / "metrics.json").read_text())["figures"]
+    # the run's own figure is copied as it is
+    own = plot_grpo_curves(ck.parent / "log.jsonl", title="the run's own title")
+    R.build_demo_report(out, RUNS, preset=PRESET, checkpoint=str(ck), html_pages=0)
+    assert png.read_bytes() == own.read_bytes()
+
+
+def test_demo_report_has_no_grpo_curves_for_an_sft_checkpoint(tmp_path):
+    ck = _run_with_log(tmp_path / "runs" / "sft-action-abc", "sft-action")
+    (tmp_path / "demo").mkdir()
+    R.build_demo_report(tmp_path / "demo", RUNS, preset=PRESET, checkpoint=str(ck), html_pages=0)
+    assert not (tmp_path / "demo" / "figures" / "grpo_curves.png").exists()
+    assert "GRPO curves" not in (tmp_path / "demo" / "report.md").read_text()

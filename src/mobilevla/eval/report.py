@@ -4,7 +4,8 @@ The tables, in the layouts of the paper's tables, are ``eval.tables`` (re-export
 Figures: ``bev_figure`` (agent vs reference paths, top view, 3 m success circle). Pages:
 ``episode_page`` (ego frame next to the reasoning written at each step, from the traces of
 ``eval.model_policy``). ``build_demo_report`` writes ``report.md``, ``metrics.json``,
-``figures/`` and ``episodes/`` (the episode browser of every run, ``eval.browser``) of a demo run.
+``figures/`` (BEV maps; ``grpo_curves.png`` when the checkpoint is a GRPO-family run's) and
+``episodes/`` (the episode browser of every run, ``eval.browser``) of a demo run.
 """
 
 from __future__ import annotations
@@ -234,6 +235,8 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
                     others[policy_label(b)] = {r["episode_id"]: r for r in br}
         f = bev_figure(figs / f"bev-{name}.png", recs[:6], _refs(ev / name), title=f"{policy_label(pol)}: {suite} {preset.get('eval_split', 'val_unseen')} (fold {fold})", others=others)
         figures.append(str(f.relative_to(out)))
+    curves = _grpo_curves_figure(checkpoint, figs)
+    curves_rel = str(curves.relative_to(out)) if curves is not None else None
     page_links: list[str] = []
     if html_pages:  # the episode browser of every run (eval.browser): episodes/index.html
         from .browser import build_browser
@@ -280,6 +283,10 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     if training:
         md += ["## Training", "", md_table(["stage", "steps", "seconds", "last logged"],
                                            [[k, v.get("steps"), v.get("seconds"), _short_row(v.get("last"))] for k, v in training.items()]), ""]
+    if curves_rel:
+        md += ["## GRPO curves", "", f"![GRPO curves]({curves_rel})", "",
+               f"Per update of `{Path(checkpoint).parent.name}`: reward per component, KL to pi_ref, clip fraction, "
+               "ratio spread, zero-variance groups.", ""]
     if figures:
         md += ["## BEV maps (agent vs reference)", ""] + [f"![{f}]({f})" for f in figures] + [""]
     if page_links:
@@ -291,7 +298,7 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     (out / "report.md").write_text(text, encoding="utf-8")
     metrics = {"preset": preset, "checkpoint": checkpoint, "date": date, "command": cmd, "runs": dict(runs),
                "summary": summarize(runs), "claim": verdict, "tables": tables, "timings": dict(timings or {}),
-               "data_stats": data_stats or {}, "training": training or {}, "figures": figures, "pages": page_links}
+               "data_stats": data_stats or {}, "training": training or {}, "figures": figures + ([curves_rel] if curves_rel else []), "pages": page_links}
     tmp = out / ".metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=1, default=_json_default), encoding="utf-8")
     os.replace(tmp, out / "metrics.json")
@@ -299,6 +306,31 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     if verdict.get("measured"):
         tables_md += "\n\n" + _claim_text(verdict)
     return {"tables": tables, "tables_md": tables_md, "metrics": metrics}
+
+
+def _grpo_curves_figure(checkpoint: str, figs: Path) -> Path | None:
+    """``figs/grpo_curves.png``: the curves of the GRPO-family run that wrote ``checkpoint``
+    (its ``metadata.json`` names a trainer that is not an SFT stage and ``log.jsonl`` lies beside it), copied
+    from the run's ``grpo_curves.png`` or drawn from its log (``train.curves``); None otherwise."""
+    run = Path(checkpoint).parent
+    log = run / "log.jsonl"
+    try:
+        meta = json.loads((Path(checkpoint) / "metadata.json").read_text(encoding="utf-8"))
+        trainer = str(meta["user"]["trainer"])  # the trainer's metadata, saved under "user" (model.policy)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not trainer or trainer.startswith("sft") or not log.is_file():
+        return None
+    import shutil
+
+    from ..train.curves import CURVES_NAME, plot_grpo_curves
+
+    figs.mkdir(parents=True, exist_ok=True)
+    dst = figs / CURVES_NAME
+    if (run / CURVES_NAME).is_file():
+        shutil.copyfile(run / CURVES_NAME, dst)
+        return dst
+    return plot_grpo_curves(log, dst, title=f"GRPO curves: {run.name}")
 
 
 def _params(checkpoint: str) -> str:

@@ -19,8 +19,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..history import history_entry, known_pose, nav_text, pose_list
-from ..types import TaskAction, executed_nav_command
+from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..types import TaskAction
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
 from .latency import LatencyRecord, LatencyStats
@@ -134,7 +134,8 @@ class RobotRuntime:
     # ------------------------------------------------------------------ loop
     # Each request carries the last ``history_steps`` state-action pairs in the training data's
     # form: step index, pose, action and the command as the motion it produced (from the
-    # odometry poses before and after it; without odometry, the command the action amounts to).
+    # odometry poses before and after it; without odometry, the command the action amounts to),
+    # by the rule the evaluation's checkpoint policy uses (history.prompt_history).
     def run(self) -> RunResult:
         cfg = self.config
         result = RunResult()
@@ -165,12 +166,9 @@ class RobotRuntime:
                 t_pre = time.perf_counter()
                 try:
                     pose = known_pose(obs)
-                    if history and pose is not None and last_pose is not None:  # the motion the last command produced
-                        h = history[-1]
-                        h["nav_action"] = executed_nav_command(last_pose, pose, h["action"]["behavior"]).text()
+                    sent = prompt_history(history, last_pose, pose, cfg.history_steps)  # the last command as the motion it produced
                     last_pose = pose
-                    sent = history[-cfg.history_steps:] if cfg.history_steps > 0 else []
-                    reply: InferReply = self.client.infer(wire, self.instruction, sent or None)
+                    reply: InferReply = self.client.infer(wire, self.instruction, sent)
                 except ServerError as e:
                     self.controller.stop()
                     result.server_errors.append(str(e))

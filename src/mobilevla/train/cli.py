@@ -1,7 +1,8 @@
 """``mobilevla train vision|sft|grpo``: vision pretraining of the tiny encoders, the supervised
 stages, offline GRPO (and its baselines) and closed-loop GRPO in the simulator.
 
-Only argparse is imported at module level; torch and the model load inside the handlers.
+Only argparse is imported at module level; torch and the model load inside the handlers (the
+parser reads the preset names from the light ``model.config``).
 
     mobilevla train vision --trajectories runs/demo-quick/trajectories --out runs/vision
     mobilevla train sft --stage long   --data long.jsonl --out runs/sft1 --set sft.encoder_init=runs/vision
@@ -20,12 +21,20 @@ import json
 import sys
 
 
+def _preset_names(tiny_cnn: bool = False) -> str:
+    """The model presets' names (``model.config.MODEL_PRESETS``, the whole-system presets'
+    models); ``tiny_cnn``: only those whose RGB encoder is the trainable ``tiny_cnn``."""
+    from ..model.config import MODEL_PRESETS
+
+    return ", ".join(n for n in MODEL_PRESETS.names() if not tiny_cnn or MODEL_PRESETS.get(n).rgb_encoder == "tiny_cnn")
+
+
 def _common(p: argparse.ArgumentParser, data_required: bool = True) -> None:
     p.add_argument("--data", nargs="+", required=data_required, default=[], metavar="JSONL",
                    help="MobileVLA-CoT JSONL file(s)" + ("" if data_required else " (offline GRPO; closed-loop GRPO plays generated episodes)"))
     p.add_argument("--out", required=True, help="run directory (logs, checkpoints, final/)")
     p.add_argument("--config", default=None, help="YAML config (partial) applied over the preset")
-    p.add_argument("--preset", default="tiny", help="config preset (tiny, navila-8b)")
+    p.add_argument("--preset", default="tiny", help=f"config preset ({_preset_names()}; `mobilevla config presets` describes them)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="dotted config override, e.g. sft.lr=1e-4 (repeatable)")
     p.add_argument("--init", default=None, metavar="CKPT", help="start from this policy (or training) checkpoint")
     p.add_argument("--resume", default=None, metavar="CKPT|auto", help="continue a run exactly (optimizer, schedule, RNG, data position)")
@@ -39,7 +48,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> None:
     vis.add_argument("--trajectories", nargs="+", required=True, metavar="DIR",
                      help="trajectory folders, or folders of them (e.g. a demo run's trajectories/)")
     vis.add_argument("--out", required=True, help="output folder (encoders.safetensors, vision_pretrain.json, log.jsonl)")
-    vis.add_argument("--preset", default="tiny", help="config preset whose model the encoders are for (tiny)")
+    vis.add_argument("--preset", default="tiny", help=f"config preset whose model the encoders are for ({_preset_names(tiny_cnn=True)})")
     vis.add_argument("--config", default=None, help="YAML config (partial) applied over the preset")
     vis.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="dotted config override, e.g. model.image_size=96")
     vis.add_argument("--steps", type=int, default=800)

@@ -1,7 +1,7 @@
 """Data-engine configuration (owned by ``mobilevla.data``).
 
 ``DataConfig`` is the ``data`` section of ``MobileVLAConfig``; ``DATA_PRESETS`` holds the
-``mobilevla data generate --preset`` sizes. Units: metres, seconds, radians.
+``mobilevla data generate --record`` sizes. Units: metres, seconds, radians.
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class DataConfig:
             raise ValueError(f"data.step_facts must be observable or privileged, got {self.step_facts!r}")
 
 
-# `mobilevla data generate --preset NAME`: train-split episodes per suite (QUARD: in all, cycling
+# `mobilevla data generate --record NAME`: train-split episodes per suite (QUARD: in all, cycling
 # the tasks the expert demonstrates), the sim image size and the step cap per episode.
 DATA_PRESETS: dict[str, dict] = {
     "smoke": {"suites": {"r2r": 3, "quard": 1}, "image_size": 64, "max_steps": 120},

@@ -96,9 +96,10 @@ class DataConfig:
             raise ValueError(f"data.step_facts must be observable or privileged, got {self.step_facts!r}")
 
 
-# `mobilevla data generate --record NAME`: train-split episodes per suite (QUARD: in all, cycling
-# the tasks the expert demonstrates), the sim image size and the step cap per episode.
+# `mobilevla data generate --record NAME`: train-split episodes per task family (QUARD and G1: in
+# all, cycling the six QUARD tasks / the twelve G1 scenario-task pairs), the sim image size and
+# the step cap per episode.
 DATA_PRESETS: dict[str, dict] = {
     "smoke": {"suites": {"r2r": 3, "quard": 1}, "image_size": 64, "max_steps": 120},
-    "quick": {"suites": {"r2r": 24, "rxr": 12, "quard": 20}, "image_size": 64, "max_steps": 200},
+    "quick": {"suites": {"r2r": 24, "rxr": 12, "quard": 24, "g1": 12}, "image_size": 64, "max_steps": 200},
 }

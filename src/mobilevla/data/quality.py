@@ -44,6 +44,7 @@ COLORS = ("red", "green", "blue", "yellow", "white", "black", "brown", "gray", "
 class QCResult:
     id: str
     granularity: str
+    family: str = ""  # the source's task family (its suite: r2r, rxr, quard, g1, ...)
     failed_stage: str | None = None  # None: retained
     reason: str | None = None  # short category, e.g. "malformed tags"
     detail: str = ""
@@ -102,6 +103,17 @@ def _stage_format(req: AnnotationRequest, text: str, meta: dict[str, Any], fixes
     return think, answer
 
 
+def embodiment_behaviors(embodiment: str) -> tuple[str, ...]:
+    """The behaviors of the vocabulary an embodiment has (``sim.robots``: Go2 crawls, the G1
+    reaches, grasps, lifts, transports and places)."""
+    from ..sim.robots import ROBOTS
+
+    spec = ROBOTS.get(embodiment)
+    if spec is None:
+        raise _Reject("action", "unknown embodiment", f"no robot {embodiment!r} (expected one of {sorted(ROBOTS)})")
+    return tuple(spec.skills)
+
+
 def _stage_action(req: AnnotationRequest, answer: str, vocab: BehaviorVocab, qc: QCConfig, fixes: list[str]) -> tuple[str, TaskAction | None]:
     g = req.granularity
     if g == "step":
@@ -122,6 +134,9 @@ def _stage_action(req: AnnotationRequest, answer: str, vocab: BehaviorVocab, qc:
             raise _Reject("action", "unknown embodiment", str(e)) from None
         if not lim.contains(act):
             raise _Reject("action", "out-of-range command", f"{list(act.velocity)} outside {lim.to_dict()} for {req.embodiment}")
+        if act.behavior not in embodiment_behaviors(req.embodiment):
+            raise _Reject("action", "behavior not available to the embodiment",
+                          f"{act.behavior!r} is not one of the {req.embodiment} behaviors {list(embodiment_behaviors(req.embodiment))}")
         from ..schema import format_step_answer
 
         canon = format_step_answer(act)
@@ -220,7 +235,7 @@ def check(
     verdict: dict[str, Any] | None = None,
 ) -> QCResult:
     """Run the four stages on one reply. ``verdict``: a reviewer's ``{"verdict": "accept"|"reject", "reason": ...}``."""
-    res = QCResult(req.id, req.granularity)
+    res = QCResult(req.id, req.granularity, family=req.suite)
     fixes: list[str] = []
     try:
         _stage_raw(text, meta)
@@ -253,7 +268,25 @@ def check(
 
 
 def statistics(results: list[QCResult]) -> dict[str, Any]:
-    """Per stage: input, retained, retained %, removal reasons; final counts per granularity."""
+    """Per stage: input, retained, retained %, removal reasons; final counts per granularity;
+    ``families``: the same per task family (the sources' suites)."""
+    out = _stage_table(results)
+    fams = sorted({r.family for r in results})
+    out["families"] = {f: _family_row(_stage_table([r for r in results if r.family == f])) for f in fams}
+    return out
+
+
+def _family_row(t: dict[str, Any]) -> dict[str, Any]:
+    first = t["rows"][0]["input"] if t["rows"] else 0
+    removed = {r["stage"]: r["input"] - r["retained"] for r in t["rows"] if r["input"] != r["retained"]}
+    reasons = Counter({k: v for r in t["rows"] for k, v in r["reasons"].items()})
+    return {"input": first, "retained": t["final"]["total"],
+            "retained_pct": round(100.0 * t["final"]["total"] / first, 1) if first else 100.0,
+            "removed": removed, "main_reason": " / ".join(k for k, _ in reasons.most_common(3)) if reasons else "--",
+            "final": t["final"]}
+
+
+def _stage_table(results: list[QCResult]) -> dict[str, Any]:
     rows = []
     alive = len(results)
     for stage in STAGES:
@@ -295,6 +328,13 @@ def statistics_markdown(stats: dict[str, Any]) -> str:
         out += "\nDeterministic fixes applied: " + ", ".join(f"{k} ({v})" for k, v in stats["fixes"].items()) + "\n"
     if stats.get("manual"):
         out += "Manual stage verdicts: " + ", ".join(f"{k} ({v})" for k, v in stats["manual"].items()) + "\n"
+    if stats.get("families"):
+        out += ("\n| Task family | Input | Retained | Ret. | Primary Removal Reason | Episode / Step / Navigation |\n"
+                "|---|---:|---:|---:|---|---|\n")
+        for fam, r in stats["families"].items():
+            f = r["final"]
+            out += (f"| {fam or '(none)'} | {_k(r['input'])} | {_k(r['retained'])} | {r['retained_pct']:.1f}% | {r['main_reason']} "
+                    f"| {f['episode']} / {f['step']} / {f['nav']} |\n")
     return out
 
 

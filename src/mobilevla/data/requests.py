@@ -296,8 +296,16 @@ def nav_segments(t: Trajectory, max_cm: float, max_deg: float, targets_only: boo
 
 
 def nav_plan(t: Trajectory, max_cm: float = 1e9, max_deg: float = 1e9) -> str:
-    """The whole episode as merged nav commands joined by ``; `` (the episode answer)."""
-    cmds = [c.text() for _, c in nav_segments(t, max_cm, max_deg)]
+    """The whole episode as merged nav commands joined by ``; `` (the episode answer); a step
+    that ran a skill in place (grasp, lift, unload, ...) is named by the skill, once per run."""
+    cmds: list[str] = []
+    for i, c in nav_segments(t, max_cm, max_deg):
+        b = t.steps[i].action.behavior
+        if c.kind == "stop" and b not in ("locomotion", "stop"):
+            if b != "transport" and (not cmds or cmds[-1] != b):
+                cmds.append(b)
+            continue
+        cmds.append(c.text())
     if not cmds:  # no nav labels (e.g. a QUARD log): describe the behaviors instead
         seq: list[str] = []
         for s in t.steps:

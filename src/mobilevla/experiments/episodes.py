@@ -1,5 +1,6 @@
 """An experiment's episodes: the tiny VLN suite of its shape, and the expert's recordings of
-the training episodes (with DART noise, extra stop views and decoys as the experiment says)."""
+the training episodes of every task family (``data.simsource``: with DART noise, extra stop
+views and decoys on navigation as the experiment says)."""
 
 from __future__ import annotations
 
@@ -28,49 +29,61 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: ExperimentConfig, offse
                                   id_prefix=f"{suite}-")
 
 
+def train_episodes(p: ExperimentConfig) -> list[tuple[str, Any]]:
+    """``(suite, EvalEpisode)`` of the experiment's training episodes: its VLN suites
+    (``vln_train``), ``quard_train_per_task`` episodes of each QUARD task and
+    ``g1_train_per_task`` trials of each G1 scenario and task."""
+    out: list[tuple[str, Any]] = []
+    for suite, n in p.vln_train.items():
+        out += [(suite, ep) for ep in tiny_vln_episodes(suite, "train", n, p)]
+    for suite, n in (("quard", p.quard_train_per_task), ("g1", p.g1_train_per_task)):
+        if n:
+            from ..tasks.suites import build_episodes
+
+            out += [(suite, ep) for ep in build_episodes(suite, "train", n)]
+    return out
+
+
+def expert_options(p: ExperimentConfig):
+    """The experiment's ``data.simsource.ExpertOptions``."""
+    from ..data.simsource import ExpertOptions
+
+    return ExpertOptions(perturb=p.expert_perturb, visible_stop_m=p.expert_visible_stop_m, face_turn_frac=p.expert_face_turn_frac,
+                         stop_views=p.expert_stop_views, decoy_views=p.expert_decoy_views)
+
+
 def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool) -> dict[str, Any]:
-    """The expert's rollouts of the training episodes, one trajectory folder each under
-    ``folder`` (a folder already recorded is kept); returns the folders and their success count."""
-    from ..sim.expert import DecoyViews, Perturbation, StopViews, record_expert_trajectory
-    from ..tasks.suites import make_env
+    """The expert's demonstrations of the training episodes (``data.simsource.record_episode``),
+    one trajectory folder each under ``folder`` (a folder already recorded is kept); returns the
+    folders, their success count and steps, and per task family the episodes and successes."""
+    from ..data.simsource import EnvPool, record_episode
     from ..trajectory import Trajectory
 
-    specs: list[tuple[str, Any]] = []
-    for suite, n in p.vln_train.items():
-        for ep in tiny_vln_episodes(suite, "train", n, p):
-            specs.append((suite, ep.spec))
-    if p.quard_train_per_task:
-        from ..tasks.quard import quard_episode
-        from ..tasks.quard_rules import QUARD_TASKS
-
-        for task in QUARD_TASKS:
-            for i in range(p.quard_train_per_task):
-                specs.append(("quard", quard_episode(task, "train", i)))
-    env = None
+    items = train_episodes(p)
+    opts = expert_options(p)
+    pool = EnvPool(p.image_size)
     ok, steps, folders = 0, 0, []
+    families: dict[str, dict[str, int]] = {}
     try:
-        for k, (suite, spec) in enumerate(specs, 1):
-            d = folder / f"{suite}-{spec.episode_id}".replace("/", "_")
+        for k, (suite, ep) in enumerate(items, 1):
+            d = folder / f"{suite}-{ep.spec.episode_id}".replace("/", "_")
             if not (d / "trajectory.json").exists():
-                env = env or make_env("go2", p.image_size, render=True)
-                vln = suite != "quard"
-                perturb = Perturbation(rate=p.expert_perturb) if p.expert_perturb > 0 and vln else None
-                views = (StopViews(n=p.expert_stop_views, max_m=p.expert_visible_stop_m or 2.0)
-                         if p.expert_stop_views > 0 and vln else None)
-                decoys = (DecoyViews(n=p.expert_decoy_views, max_m=p.expert_visible_stop_m or 2.0)
-                          if p.expert_decoy_views > 0 and vln else None)
-                record_expert_trajectory(env, spec, d, suite=suite, perturb=perturb, visible_stop_m=p.expert_visible_stop_m,
-                                         face_turn_frac=p.expert_face_turn_frac, stop_views=views, decoy_views=decoys)
+                record_episode(pool, suite, ep, d, opts)
             t = Trajectory.load(d)
             ok += bool(t.success)
             steps += len(t.steps)
             folders.append(str(d))
-            if progress and (k % 10 == 0 or k == len(specs)):
-                print(f"  expert rollouts {k}/{len(specs)}", file=sys.stderr, flush=True)
+            fam = families.setdefault(suite, {"episodes": 0, "expert_success": 0})
+            fam["episodes"] += 1
+            fam["expert_success"] += bool(t.success)
+            if progress and (k % 10 == 0 or k == len(items)):
+                print(f"  expert rollouts {k}/{len(items)}", file=sys.stderr, flush=True)
     finally:
-        if env is not None:
-            env.close()
-    return {"trajectories": folders, "expert_success": ok, "steps": steps}
+        pool.close()
+    res: dict[str, Any] = {"trajectories": folders, "expert_success": ok, "steps": steps}
+    if set(families) - set(p.vln_train):
+        res["families"] = families
+    return res
 
 
-__all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories"]
+__all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories", "train_episodes", "expert_options"]

@@ -20,6 +20,7 @@ class ExperimentConfig:
     # episodes (train split) and the tiny VLN suite's shape
     vln_train: dict[str, int] = field(default_factory=lambda: {"r2r": 4})
     quard_train_per_task: int = 0
+    g1_train_per_task: int = 0  # G1 trials per scenario and task (tasks.manipulation; 12 pairs)
     # 2-3 rooms, goals 5-9 m away: the goal is usually in another room, so that the 3 m success
     # radius is not reached by chance (with 1-2 rooms and 3.5-6 m, forward-only scored SR 0.21 and
     # random 0.17 on 24 val_unseen episodes; with these settings 0.12 and 0.00)

@@ -1,0 +1,140 @@
+"""Expert demonstrations of every task family (data.simsource, data.plan_expert) and the data
+engine's records and per-family QC on them, on the real simulator."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from mobilevla.data.config import DataConfig
+from mobilevla.data.engine import generate, load_sources
+from mobilevla.data.simsource import QUARD_EXPERT_TASKS, EnvPool, family_episodes, folder_name, preset_items, record_episode
+from mobilevla.sim.robots import ROBOTS
+from mobilevla.tasks.manipulation import G1_TASKS
+from mobilevla.tasks.quard_rules import QUARD_TASKS
+from mobilevla.tasks.suites import build_episodes, make_env
+
+
+def test_every_quard_task_is_demonstrated_and_the_expert_succeeds_on_the_train_split():
+    from mobilevla.sim.expert import run_expert
+
+    assert sorted(QUARD_EXPERT_TASKS) == sorted(QUARD_TASKS)
+    env = make_env("go2", 32)
+    try:
+        for ep in build_episodes("quard", "train", 2):
+            res = run_expert(env, ep.spec)
+            assert res["success"], (ep.episode_id, res["steps"])
+            if ep.meta["task"] == "unload":
+                assert any(lab.action.behavior == "unload" for lab in res["labels"])
+                assert res["info"]["held_object"] is None  # the ball was released over the tray
+            if ep.meta["task"] == "crawl":
+                assert any(lab.action.behavior == "crawl" for lab in res["labels"])
+    finally:
+        env.close()
+
+
+def test_every_g1_scenario_and_task_is_demonstrated_by_its_plan_on_the_train_split(tmp_path):
+    """One trial of each of the 12 scenario-task pairs, without rendering: success is the
+    suite's G1 rule (Nav. and Manip.), and the labels carry the manipulation skills in order."""
+    eps = family_episodes("g1", 12)
+    assert sorted((e.meta["scenario"], e.meta["task"]) for e in eps) == sorted((s, t) for s, ts in G1_TASKS.items() for t in ts)
+    env = make_env("g1", 32)
+    try:
+        from mobilevla.data.plan_expert import record_plan_trajectory
+
+        for ep in eps:
+            t = record_plan_trajectory(env, ep, tmp_path / ep.episode_id)
+            g1 = t.extras["g1"]
+            assert t.success and g1["nav_success"] and g1["manip_success"] and g1["failure"] is None, (ep.episode_id, g1)
+            skills = [s.action.behavior for s in t.steps if s.action.behavior in ("reach", "grasp", "lift", "place")]
+            first = [b for i, b in enumerate(skills) if i == 0 or skills[i - 1] != b]
+            assert first[:3] == ["reach", "grasp", "lift"], first
+            assert (first[-1] == "place") == (ep.meta["task"] in ("pick_place", "long_horizon")), first
+            assert t.embodiment == "g1" and t.split == "train"
+            assert {s.action.behavior for s in t.steps} <= set(ROBOTS["g1"].skills)
+    finally:
+        env.close()
+
+
+def test_data_presets_cycle_every_task_of_every_family():
+    items = preset_items("quick")
+    fams = {s for s, _ in items}
+    assert fams == {"r2r", "rxr", "quard", "g1"}
+    quard = {e.spec.task.removeprefix("quard_") for s, e in items if s == "quard"}
+    assert quard == set(QUARD_TASKS)
+    g1 = {(e.meta["scenario"], e.meta["task"]) for s, e in items if s == "g1"}
+    assert g1 == {(s, t) for s, ts in G1_TASKS.items() for t in ts}
+    assert all(e.spec.split == "train" and e.spec.max_steps <= 200 for _, e in items)
+
+
+@pytest.fixture(scope="module")
+def engine_run(tmp_path_factory):
+    """One demonstration per family (QUARD: unload and distinguish; G1: a pick-and-place),
+    rendered at 32 px, annotated at the paper's mix by the data engine."""
+    root = tmp_path_factory.mktemp("mt")
+    quard = {e.spec.task: e for e in family_episodes("quard", 6)}
+    items = [("r2r", family_episodes("r2r", 1)[0]), ("rxr", family_episodes("rxr", 1)[0]),
+             ("quard", quard["quard_unload"]), ("quard", quard["quard_distinguish"]),
+             ("g1", next(e for e in family_episodes("g1", 3) if e.meta["task"] == "pick_place"))]
+    pool = EnvPool(32)
+    try:
+        for suite, ep in items:
+            t = record_episode(pool, suite, ep, root / "t" / folder_name(suite, ep.episode_id))
+            assert t.success, ep.episode_id
+    finally:
+        pool.close()
+    res = generate(load_sources([root / "t"]), root / "data", DataConfig(), progress=False)
+    recs = [json.loads(line) for line in res.dataset.read_text().splitlines()]
+    return root, res, recs
+
+
+def test_the_data_engine_writes_records_of_every_task_family(engine_run):
+    root, res, recs = engine_run
+    fams = {r["provenance"]["suite"] for r in recs}
+    assert fams == {"r2r", "rxr", "quard", "g1"}
+    for fam in fams:
+        assert {r["granularity"] for r in recs if r["provenance"]["suite"] == fam} >= {"episode", "step"}, fam
+    steps = [r for r in recs if r["granularity"] == "step"]
+    for emb in ("go2", "g1"):  # each embodiment only its own behaviors
+        got = {r["action"]["behavior"] for r in steps if r["embodiment"] == emb}
+        assert got and got <= set(ROBOTS[emb].skills), (emb, got)
+    assert {r["embodiment"] for r in recs if r["provenance"]["suite"] == "g1"} == {"g1"}
+    g1_beh = {r["action"]["behavior"] for r in steps if r["embodiment"] == "g1"}
+    assert g1_beh & {"reach", "grasp", "lift", "place"}
+    plans = {r["trajectory_id"]: r["output"] for r in recs if r["granularity"] == "episode"}
+    g1_plan = next(v for k, v in plans.items() if k.startswith("g1-"))
+    assert "grasp; lift" in g1_plan and "place" in g1_plan
+    assert "unload" in next(v for k, v in plans.items() if "unload" in k)
+
+
+def test_qc_statistics_per_task_family(engine_run):
+    root, res, recs = engine_run
+    stats = json.loads((root / "data" / "stats.json").read_text())
+    fam = stats["families"]
+    assert set(fam) == {"r2r", "rxr", "quard", "g1"}
+    assert sum(f["input"] for f in fam.values()) == stats["rows"][0]["input"]
+    assert sum(f["retained"] for f in fam.values()) == stats["final"]["total"] == len(recs)
+    for name, f in fam.items():
+        n = sum(1 for r in recs if r["provenance"]["suite"] == name)
+        assert f["retained"] == n == sum(f["final"][g] for g in ("episode", "step", "nav"))
+    md = (root / "data" / "stats.md").read_text()
+    assert md.startswith("| Filtering Stage |") and "| Task family |" in md
+    assert all(f"| {name} |" in md for name in fam)
+
+
+def test_qc_refuses_a_behavior_the_embodiment_does_not_have(engine_run):
+    from mobilevla.data.quality import check
+    from mobilevla.data.requests import plan_requests
+    from mobilevla.types import BehaviorVocab
+
+    root, _, _ = engine_run
+    plan = plan_requests(load_sources([root / "t"]), DataConfig())
+    vocab, qc = BehaviorVocab(), DataConfig().qc
+    for emb, foreign in (("go2", "grasp"), ("g1", "crawl")):
+        req = next(r for r in plan if r.granularity == "step" and r.embodiment == emb)
+        reply = f'<think>I go on.</think><answer>{{"velocity": [0.0, 0.0, 0.0], "behavior": "{foreign}"}}</answer>'
+        res = check(req, reply, {}, vocab=vocab, qc=qc)
+        assert (res.failed_stage, res.reason) == ("action", "behavior not available to the embodiment"), (res.reason, res.detail)
+        own = '<think>I go on.</think><answer>{"velocity": [0.0, 0.0, 0.0], "behavior": "stop"}</answer>'
+        assert check(req, own, {}, vocab=vocab, qc=qc).failed_stage != "action"

@@ -3,8 +3,10 @@
 Stages (each leaves ``<stage dir>/DONE.json`` and is skipped when run again; the training
 stages also resume from their own checkpoints)::
 
-    1 episodes   tiny R2R-style episodes (2-3 rooms, goals 5-9 m away; QUARD episodes too
-                 with ``quard_train_per_task``), train split; the simulator's expert rolls them out
+    1 episodes   tiny R2R-style episodes (2-3 rooms, goals 5-9 m away; RxR-style with
+                 ``vln_train["rxr"]``, QUARD with ``quard_train_per_task``, G1 with
+                 ``g1_train_per_task``), train split; the simulator's expert demonstrates them
+                 (``data.simsource.record_episode``)
     2 data       the CoT data engine (template teacher -> 4-stage QC) -> MobileVLA-CoT JSONL
     3 vision     vision pretraining of the tiny RGB / depth encoders on the expert's object
                  labels (train.vision_pretrain; ``vision_pretrain_steps=0`` skips it)
@@ -57,6 +59,8 @@ class Pipeline:
         p = self.p
         inputs = {"vln_train": p.vln_train, "quard": p.quard_train_per_task, "rooms": [p.min_rooms, p.max_rooms],
                   "geo": [p.min_geodesic_m, p.max_geodesic_m], "steps": p.vln_max_steps, "img": p.image_size}
+        if p.g1_train_per_task:
+            inputs["g1"] = p.g1_train_per_task
         if p.expert_perturb > 0:
             inputs["perturb"] = p.expert_perturb
         if p.expert_visible_stop_m is not None:

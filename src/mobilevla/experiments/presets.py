@@ -150,11 +150,28 @@ PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagg
 PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, sft_long_steps=120,
                             sft_action_steps=800, quard_per_task=0, g1_per_task=0, html_pages=0)
 
+# One policy for every task family and both embodiments: study's recipe on its 400 R2R-style
+# episodes plus 100 RxR-style ones, 25 episodes of each QUARD task and 10 trials of each G1
+# scenario and task (about twice study's step records, so twice its SFT stage-2 steps); the one
+# checkpoint is scored on R2R-style and RxR-style (200 test episodes each), QUARD (25 per task)
+# and G1 (10 trials per task) beside random, forward-only and the oracle on the same episodes
+PRESETS["multitask"] = replace(PRESETS["study"], name="multitask", vln_train={"r2r": 400, "rxr": 100}, quard_train_per_task=25,
+                               g1_train_per_task=10, sft_long_steps=400, sft_action_steps=4000, rxr_episodes=200,
+                               quard_per_task=25, quard_model=True, g1_per_task=10, g1_model=True)
+
+# multitask at test size: every task family in training and evaluation, a few episodes each
+PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", vln_train={"r2r": 2, "rxr": 1},
+                                     quard_train_per_task=1, g1_train_per_task=1, dagger_rounds=0, eval_episodes=1,
+                                     rxr_episodes=1, quard_per_task=1, quard_model=True, g1_per_task=1, g1_model=True,
+                                     html_pages=0)
+
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
     "study": "quick + one DAgger round, at most 2 h",
     "medium": "quick with 48 training episodes and 800 SFT-2 steps, for the ablation tables",
+    "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
+    "multitask-smoke": "multitask at test size",
 }
 
 

@@ -174,9 +174,6 @@ def folder_name(suite: str, episode_id: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in eid)
 
 
-_folder_name = folder_name
-
-
 class EnvPool:
     """One simulator per (robot, image size, step cap), reused across episodes."""
 

@@ -7,8 +7,9 @@ Subcommands:
 * ``mobilevla eval run --policy oracle|random|forward --suite r2r|rxr|quard|g1 --split S
   --episodes N --out DIR``: plays a baseline on a suite, writes ``DIR/episodes.jsonl`` and
   ``DIR/metrics.json``.
-* ``mobilevla eval compare RUN_A RUN_B``: exact McNemar on success and paired bootstrap on
-  SPL / NE of two runs on the same episodes; prints JSON, and the verdict on stderr.
+* ``mobilevla eval compare RUN_A RUN_B``: exact McNemar on success and (VLN runs) paired
+  bootstrap on SPL / NE of two runs on the same episodes (QUARD and G1 runs: the task's own
+  success); prints JSON, and the verdict on stderr.
 * ``mobilevla eval generate --suite r2r|rxr --split S --episodes N --out DIR``: writes the
   R2R-CE-format episode files of a generated suite.
 * ``mobilevla eval browse RUN_DIR [--out DIR]``: writes the episode browser of the evaluation
@@ -212,13 +213,13 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from .metrics import vln_rows_of_run
+    from .metrics import suite_rows_of_run
     from .stats import compare_rows, metric_intervals
 
     try:
         rows = []
         for arg in (args.a, args.b):
-            got = vln_rows_of_run(arg)
+            got = suite_rows_of_run(arg)
             if not got:
                 raise ValueError(f"{arg}: no episodes logged (a run folder or its episodes.jsonl)")
             rows.append(got)
@@ -229,7 +230,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     out = {"a": {k: [v.value, v.lo, v.hi] for k, v in metric_intervals(rows[0]).items()},
            "b": {k: [v.value, v.lo, v.hi] for k, v in metric_intervals(rows[1]).items()}, **cmp.to_dict()}
     print(json.dumps(out))
-    print(f"A {cmp.verdict} B: SR {cmp.sr_a:.1f} vs {cmp.sr_b:.1f} on {cmp.n} episodes, only A {cmp.only_a}, only B {cmp.only_b}, "
+    print(f"A {cmp.verdict} B: success {cmp.sr_a:.1f}% vs {cmp.sr_b:.1f}% on {cmp.n} episodes, only A {cmp.only_a}, only B {cmp.only_b}, "
           f"exact McNemar p = {cmp.p_mcnemar:.3g}", file=sys.stderr)
     return 0
 

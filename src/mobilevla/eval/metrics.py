@@ -215,17 +215,47 @@ def vln_metrics_from_logs(
     return mean_metrics(vln_per_episode(records, gt, dtw, success_distance, where))
 
 
-def vln_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
-    """``vln_per_episode`` of a run folder's ``episodes.jsonl`` (or of that file itself), without
-    nDTW; an empty list when the run has no log. Errors name FILE:LINE."""
+def _run_log(run: str | Path) -> list[tuple[str, Any]]:
+    """``(FILE:LINE, record)`` of a run folder's ``episodes.jsonl`` (or of that file itself)."""
     from ..io import read_jsonl
 
     p = Path(run)
     log = p / "episodes.jsonl" if p.is_dir() or not p.suffix else p
-    if not log.exists():
-        return []
-    recs = read_jsonl(log)
-    return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs])
+    return read_jsonl(log) if log.exists() else []
+
+
+def vln_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
+    """``vln_per_episode`` of a run folder's ``episodes.jsonl`` (or of that file itself), without
+    nDTW; an empty list when the run has no log. Errors name FILE:LINE."""
+    recs = _run_log(run)
+    return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]) if recs else []
+
+
+def suite_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
+    """The per-episode rows that intervals and paired tests read (``eval.stats``), by the log's
+    suite: VLN logs give ``vln_rows_of_run``'s rows; QUARD logs ``{"episode_id", "task", "SR"}``
+    with ``SR`` the task's own success (1.0 / 0.0); G1 logs also ``"scenario"``, ``"Nav"`` and
+    ``"Manip"``, with ``SR`` the full task (Nav. and Manip. in the same episode). An empty list
+    when the run has no log; errors name FILE:LINE and the field."""
+    recs = _run_log(run)
+    suites = {str(r.get("suite", "")) if isinstance(r, dict) else "" for _, r in recs}
+    if not suites & {"quard", "g1"}:
+        return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]) if recs else []
+    if len(suites) > 1:
+        raise ValueError(f"{recs[0][0].rpartition(':')[0]}: the log mixes suites {sorted(suites)}; evaluate one suite per log")
+    rows = []
+    for w, r in recs:
+        if not isinstance(r, dict):
+            raise ValueError(f"{w}: a log line must be a JSON object")
+        eid = _require(r, "episode_id", (str, int), w)
+        row: dict[str, Any] = {"episode_id": str(eid), "task": _require(r, "task", str, w)}
+        if suites == {"g1"}:
+            row["scenario"] = _require(r, "scenario", str, w)
+            row["Nav"] = float(_require(r, "nav_success", bool, w))
+            row["Manip"] = float(_require(r, "manip_success", bool, w))
+        row["SR"] = float(_require(r, "success", bool, w))
+        rows.append(row)
+    return rows
 
 
 def vln_per_episode(
@@ -413,6 +443,8 @@ __all__ = [
     "mean_metrics",
     "validate_log_record",
     "vln_metrics_from_logs",
+    "vln_rows_of_run",
+    "suite_rows_of_run",
     "quard_rates",
     "G1_FAILURES",
     "G1Outcome",

@@ -161,10 +161,12 @@ CLAIM_ALPHA = 0.01  # the significance level of the report's verdicts (exact McN
 
 
 def claim(ev: Path, runs: Mapping[str, Mapping[str, Any]], model: str = "model-decoder", suite: str = "r2r") -> dict[str, Any]:
-    """Does the model beat random and forward-only on SR? Paired on the same episodes (all
-    folds pooled): exact McNemar on success, paired bootstrap on SPL and NE
-    (``eval.stats.compare_rows``); the verdict is the test's at ``CLAIM_ALPHA``."""
-    from .metrics import vln_rows_of_run
+    """Does the model beat random and forward-only on success? Paired on the same episodes (all
+    folds pooled, matched by episode id): exact McNemar on success, and on VLN suites paired
+    bootstrap on SPL and NE (``eval.stats.compare_rows``); QUARD and G1 runs are compared on
+    the task's own success (``eval.metrics.suite_rows_of_run``). The verdict is the test's at
+    ``CLAIM_ALPHA``."""
+    from .metrics import suite_rows_of_run
     from .stats import compare_rows
 
     out: dict[str, Any] = {"model": model, "suite": suite, "alpha": CLAIM_ALPHA}
@@ -176,7 +178,7 @@ def claim(ev: Path, runs: Mapping[str, Mapping[str, Any]], model: str = "model-d
     def rows(policy: str) -> list[dict[str, Any]] | None:
         got: list[dict[str, Any]] = []
         for f in folds:
-            rows_f = vln_rows_of_run(ev / f"{policy}-{suite}-f{f}")
+            rows_f = suite_rows_of_run(ev / f"{policy}-{suite}-f{f}")
             if not rows_f:
                 return None
             got += rows_f
@@ -205,10 +207,12 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     pages = out / "episodes"
     tables: dict[str, str] = {}
     tables["vln"] = vln_table(runs)
+    paired = {s: {p: claim(ev, runs, model=p, suite=s) for p in {split_run_name(n)[0] for n in runs if split_run_name(n)[1] == s}
+                  if p.startswith("model")} for s in ("quard", "g1")}
     if any(split_run_name(n)[1] == "quard" for n in runs):
-        tables["quard"] = quard_table(runs)
+        tables["quard"] = quard_table(runs, paired=paired["quard"])
     if any(split_run_name(n)[1] == "g1" for n in runs):
-        tables["g1"] = g1_table(runs)
+        tables["g1"] = g1_table(runs, paired=paired["g1"])
         g1_runs = [(n, m) for n, m in runs.items() if split_run_name(n)[1] == "g1" and "G1" in m]
         tables["g1_failures"] = "\n\n".join(g1_failure_table(m, f"*{policy_label(split_run_name(n)[0])}*") for n, m in g1_runs)
     settings = []
@@ -254,8 +258,10 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
           "success = STOP within 3 m, unchanged). "
           "The paper's rows are its 8B model on the real benchmarks: they are the layout's reference, not comparable numbers. "
           "SR/OS/SPL/nDTW in percent; one evaluation set: `value [95% interval]` (Wilson for OS/SR, bootstrap over episodes "
-          "for NE/SPL/nDTW); several folds: `mean ± std` over them; `n/r`: not run. Verdicts: exact McNemar test on the same "
-          "episodes.", "",
+          "for NE/SPL/nDTW; QUARD and G1: Wilson per task or scenario, a bootstrap over episodes stratified by task for "
+          "the averages over tasks); several folds: `mean ± std` over them; `n/r`: not run. Verdicts: exact McNemar test on "
+          "the same episodes; the QUARD and G1 tables' last column: episodes solved by the model only : by the baseline only, "
+          "and the test's p.", "",
           "## VLN-CE (tab. vlnce layout)", "", tables["vln"], ""]
     if verdict.get("measured"):
         md.append("**Does the trained policy beat the baselines on SR?** " + _claim_text(verdict))
@@ -297,7 +303,7 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
     text = "\n".join(md)
     (out / "report.md").write_text(text, encoding="utf-8")
     metrics = {"preset": preset, "checkpoint": checkpoint, "date": date, "command": cmd, "runs": dict(runs),
-               "summary": summarize(runs), "claim": verdict, "tables": tables, "timings": dict(timings or {}),
+               "summary": summarize(runs), "claim": verdict, "paired": paired, "tables": tables, "timings": dict(timings or {}),
                "data_stats": data_stats or {}, "training": training or {}, "figures": figures + ([curves_rel] if curves_rel else []), "pages": page_links}
     tmp = out / ".metrics.json.tmp"
     tmp.write_text(json.dumps(metrics, indent=1, default=_json_default), encoding="utf-8")

@@ -7,7 +7,11 @@ Every reported metric gets a 95% interval, and two rows are compared on the same
 * ``seed_ci(values)``: Student-t interval of a mean over training seeds;
 * ``mcnemar_exact(a, b)``: exact (binomial) McNemar test of two paired success vectors;
 * ``paired_bootstrap(a, b)``: bootstrap interval and two-sided p of the mean paired difference;
-* ``compare_rows(a, b)``: all of the above for two per-episode logs, with a verdict.
+* ``compare_rows(a, b)``: all of the above for two per-episode logs, with a verdict;
+* ``stratified_bootstrap_ci(groups)``: bootstrap of a mean over tasks of success rates,
+  resampling episodes within each task;
+* ``quard_intervals(q)`` / ``g1_intervals(g)``: every cell of the QUARD and G1 tables (Wilson
+  per task or scenario, the stratified bootstrap for the averages over tasks / scenarios).
 
 Only numpy and the standard library; the bootstrap is seeded, so reports are reproducible.
 """
@@ -156,8 +160,8 @@ class Comparison:
     only_a: int
     only_b: int
     p_mcnemar: float
-    spl_diff: dict[str, float]
-    ne_diff: dict[str, float]
+    spl_diff: dict[str, float] | None  # None when the rows have no SPL (QUARD, G1)
+    ne_diff: dict[str, float] | None
     verdict: str
 
     def to_dict(self) -> dict[str, Any]:
@@ -166,7 +170,8 @@ class Comparison:
 
 def compare_rows(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]], alpha: float = 0.01) -> Comparison:
     """Paired comparison of two per-episode rows (matched by ``episode_id``): exact McNemar on
-    success, paired bootstrap on SPL and NE. The verdict is the McNemar test's at ``alpha``:
+    success (``SR``), paired bootstrap on SPL and NE where every row has them (VLN rows; QUARD
+    and G1 rows, ``eval.metrics.suite_rows_of_run``, carry the task's success only). The verdict is the McNemar test's at ``alpha``:
     "beats", "worse than" or "no difference detected"."""
     ib = {str(r["episode_id"]): r for r in b}
     ia = {str(r["episode_id"]): r for r in a}
@@ -178,8 +183,8 @@ def compare_rows(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]],
     sa = [bool(r["SR"]) for r in ra]
     sb = [bool(r["SR"]) for r in rb]
     mc = mcnemar_exact(sa, sb)
-    spl = paired_bootstrap(episode_values(ra, "SPL"), episode_values(rb, "SPL"))
-    ne = paired_bootstrap(episode_values(ra, "NE"), episode_values(rb, "NE"))
+    spl, ne = (paired_bootstrap(episode_values(ra, k), episode_values(rb, k)) if all(k in r for r in ra + rb) else None
+               for k in ("SPL", "NE"))
     if mc["p"] < alpha:
         verdict = "beats" if mc["only_a"] > mc["only_b"] else "worse than"
     else:
@@ -189,5 +194,71 @@ def compare_rows(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]],
                       spl, ne, verdict)
 
 
+# --------------------------------------------------------------------------------------
+# QUARD and G1 tables: intervals of the per-task rates and of their averages
+# --------------------------------------------------------------------------------------
+
+
+def stratified_bootstrap_ci(groups: Sequence[tuple[int, int]], n_boot: int = N_BOOT, seed: int = 0) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean over groups (tasks) of their success rates
+    ``k / n``, resampling the episodes of each group on their own (stratified by task). Group
+    ``(k, n)``'s resampled successes are Binomial(n, k / n): exactly the count of a resample with
+    replacement of its ``n`` episodes, ``k`` of which succeeded."""
+    groups = [(int(k), int(n)) for k, n in groups if n > 0]
+    if not groups:
+        return (float("nan"), float("nan"))
+    for k, n in groups:
+        if not 0 <= k <= n:
+            raise ValueError(f"successes must be in 0..{n}, got {k}")
+    rng = np.random.default_rng(seed)
+    ks = np.array([k for k, _ in groups], dtype=np.float64)
+    ns = np.array([n for _, n in groups], dtype=np.int64)
+    rates = rng.binomial(ns, ks / ns, size=(n_boot, len(groups))) / ns  # (n_boot, groups)
+    lo, hi = np.quantile(rates.mean(axis=1), [ALPHA / 2, 1 - ALPHA / 2])
+    return (float(lo), float(hi))
+
+
+def _count(rate: float, n: int) -> int:
+    return int(round(float(rate) * n))
+
+
+def quard_intervals(q: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
+    """95% intervals (0-1) of a ``QUARD`` metrics object (``eval.metrics.quard_rates``): Wilson
+    for each task's rate over its episodes; for ``Average`` (the mean over tasks) the bootstrap
+    over episodes stratified by task. Empty when the object has no per-task episode counts."""
+    counts = q.get("episodes")
+    if not isinstance(counts, Mapping):
+        return {}
+    out: dict[str, tuple[float, float]] = {}
+    groups = []
+    for task, n in counts.items():
+        k = _count(q[task], int(n))
+        out[task] = wilson_ci(k, int(n))
+        groups.append((k, int(n)))
+    out["Average"] = stratified_bootstrap_ci(groups)
+    return out
+
+
+def g1_intervals(g: Mapping[str, Any]) -> dict[str, Any]:
+    """95% intervals (0-1) of a ``G1`` metrics object (``eval.metrics.g1_rates``): per scenario
+    Wilson for Nav. (over its episodes), Manip. (over the episodes whose navigation succeeded) and
+    Full; for ``Full Avg`` (the mean over scenarios) the bootstrap stratified by scenario."""
+    out: dict[str, Any] = {}
+    groups = []
+    for s, d in g.items():
+        if not isinstance(d, Mapping) or "episodes" not in d:
+            continue
+        n = int(d["episodes"])
+        k_nav = _count(d["Nav"], n)
+        out[s] = {"Nav": wilson_ci(k_nav, n), "Full": wilson_ci(int(d["successful"]), n)}
+        if d.get("Manip") is not None and k_nav:
+            out[s]["Manip"] = wilson_ci(_count(d["Manip"], k_nav), k_nav)
+        groups.append((int(d["successful"]), n))
+    if groups:
+        out["Full Avg"] = stratified_bootstrap_ci(groups)
+    return out
+
+
 __all__ = ["wilson_ci", "bootstrap_ci", "seed_ci", "mcnemar_exact", "paired_bootstrap", "metric_intervals",
-           "compare_rows", "Comparison", "Interval", "episode_values"]
+           "compare_rows", "Comparison", "Interval", "episode_values", "stratified_bootstrap_ci", "quard_intervals",
+           "g1_intervals"]

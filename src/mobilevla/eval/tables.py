@@ -6,11 +6,14 @@ the paper's own row beside ours:
 * ``quard_table``: Tab. "Overall performance on QUARD" (six tasks + Average, 0-1);
 * ``g1_table`` / ``g1_failure_table``: Tab. "mobile manipulation on Unitree G1" (Nav. Manip.
   Full per scenario, Full Avg., percent) and its evaluation-scale / failure-breakdown table;
+  both with 95% intervals and, for the model's rows, the paired test against the baselines
+  (``paired_cell``);
 * ``deployment_table``: Tab. "Deployment statistics and failure analysis" (tasks, trials,
   episodes, latency mean +- std in ms, failure breakdown) from the runs' per-step timings;
 * ``ablation_table``: an ablation table, the paper's columns beside ours.
 
-A measured cell over several folds (seeds) is ``mean ± std``; a cell that was not measured is
+A measured cell of one evaluation set is ``value [95% interval]`` (``eval.stats``), one over
+several folds (seeds) is ``mean ± std``; a cell that was not measured is
 ``n/r`` (not run), one the paper does not report is ``-``. Runs are named
 ``<policy>-<suite>-f<fold>`` (``split_run_name``, ``group_runs``).
 """
@@ -161,41 +164,85 @@ def vln_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] |
     return md_table(head, rows)
 
 
-def quard_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] | None = None, paper: bool = True) -> str:
-    """Tab. exp_baseline layout: success rate per task (0-1) and the mean over the six tasks."""
+PAIRED_HEAD = "vs. Forward-only / Random"
+
+
+def paired_cell(c: Mapping[str, Any] | None) -> str:
+    """A model row's paired comparison with forward-only and random on the same episodes
+    (``eval.report.claim``): ``ours-only:theirs-only p=...`` per baseline (exact McNemar on
+    success); ``–`` when not measured."""
+    if not c or not c.get("measured"):
+        return "–"
+    parts = [f"{c[b]['only_a']}:{c[b]['only_b']} p={c[b]['p_mcnemar']:.2g}" if c.get(b) else "n/r" for b in ("forward", "random")]
+    return " / ".join(parts)
+
+
+def _ci_or_folds(values: Sequence[Any], ci: Sequence[float] | None, scale: float, digits: int) -> str:
+    """One fold with its interval: ``value [lo, hi]``; several folds: ``mean ± std``."""
+    if len(values) == 1 and ci is not None and values[0] is not None and not math.isnan(ci[0]):
+        return ci_cell(values[0], ci, scale, digits)
+    return cell(list(values), scale, digits)
+
+
+def _with_paired(head: list[str], rows: list[list[str]], paired: Mapping[str, Mapping[str, Any]] | None,
+                 policies: Sequence[str | None]) -> tuple[list[str], list[list[str]]]:
+    if not paired:
+        return head, rows
+    return head + [PAIRED_HEAD], [r + [paired_cell(paired.get(p)) if p else "–"] for r, p in zip(rows, policies)]
+
+
+def quard_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] | None = None, paper: bool = True,
+                paired: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """Tab. exp_baseline layout: success rate per task (0-1) and the mean over the six tasks.
+    One evaluation set: ``value [95% interval]`` (``eval.stats.quard_intervals``: Wilson per task,
+    a bootstrap over episodes stratified by task for the Average). ``paired``: ``{policy: claim}``
+    (``eval.report.claim``) adds the last column, the paired test against forward-only and random."""
+    from .stats import quard_intervals
+
     g = group_runs(runs)
     head = ["Method", *QUARD_HEAD, "Average"]
-    rows = []
+    rows, who = [], []
     if paper:
         for name, vals in PAPER_QUARD.items():
             rows.append([f"{name} (paper)", *(f"{v:.2f}" for v in vals)])
+            who.append(None)
     for p in _order(g):
         ms = [m["QUARD"] for m in g[p].get("quard", []) if "QUARD" in m]
         if not ms:
             continue
-        rows.append([policy_label(p, labels), *(cell([m.get(t) for m in ms], 1.0, 2) for t in QUARD_TASKS), cell([m.get("Average") for m in ms], 1.0, 2)])
-    return md_table(head, rows)
+        ci = quard_intervals(ms[0]) if len(ms) == 1 else {}
+        rows.append([policy_label(p, labels), *(_ci_or_folds([m.get(t) for m in ms], ci.get(t), 1.0, 2) for t in (*QUARD_TASKS, "Average"))])
+        who.append(p)
+    return md_table(*_with_paired(head, rows, paired, who))
 
 
-def g1_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] | None = None, paper: bool = True) -> str:
-    """Tab. g1_real layout: Nav. / Manip. (conditional on Nav.) / Full per scenario, Full Avg. (percent)."""
+def g1_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] | None = None, paper: bool = True,
+             paired: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """Tab. g1_real layout: Nav. / Manip. (conditional on Nav.) / Full per scenario, Full Avg. (percent).
+    One evaluation set: ``value [95% interval]`` (``eval.stats.g1_intervals``: Wilson per cell, a
+    bootstrap stratified by scenario for Full Avg.). ``paired``: as in ``quard_table`` (on Full)."""
+    from .stats import g1_intervals
+
     g = group_runs(runs)
     head = ["Method"] + [f"{s} {k}" for s in G1_HEAD for k in ("Nav.", "Manip.", "Full")] + ["Full Avg."]
-    rows = []
+    rows, who = [], []
     if paper:
         for name, vals in PAPER_G1.items():
             rows.append([f"{name} (paper, real G1)", *(f"{v:.1f}" for v in vals)])
+            who.append(None)
     for p in _order(g):
         ms = [m["G1"] for m in g[p].get("g1", []) if "G1" in m]
         if not ms:
             continue
+        ci = g1_intervals(ms[0]) if len(ms) == 1 else {}
         row = [policy_label(p, labels)]
         for s in G1_SCENARIOS:
             for k in ("Nav", "Manip", "Full"):
-                row.append(cell([m.get(s, {}).get(k) for m in ms], 100.0, 1))
-        row.append(cell([m.get("Full Avg") for m in ms], 100.0, 1))
+                row.append(_ci_or_folds([m.get(s, {}).get(k) for m in ms], ci.get(s, {}).get(k), 100.0, 1))
+        row.append(_ci_or_folds([m.get("Full Avg") for m in ms], ci.get("Full Avg"), 100.0, 1))
         rows.append(row)
-    return md_table(head, rows)
+        who.append(p)
+    return md_table(*_with_paired(head, rows, paired, who))
 
 
 def g1_failure_table(metrics: Mapping[str, Any], label: str = "") -> str:
@@ -285,7 +332,7 @@ def ablation_table(title: str, head: Sequence[str], rows: Sequence[Mapping[str, 
 
 __all__ = [
     "vln_table", "quard_table", "g1_table", "g1_failure_table", "deployment_table", "ablation_table", "vln_failure",
-    "latency_stats", "group_runs", "split_run_name", "policy_label", "cell", "ci_cell", "mean_std", "md_table",
+    "latency_stats", "group_runs", "split_run_name", "policy_label", "cell", "ci_cell", "paired_cell", "PAIRED_HEAD", "mean_std", "md_table",
     "PAPER_VLN", "PAPER_QUARD", "PAPER_G1", "PAPER_DEPLOY_MS", "POLICY_LABELS", "QUARD_TASKS", "QUARD_HEAD", "VLN_FAILURES",
     "G1_SCENARIOS", "G1_HEAD", "G1_FAIL_HEAD",
 ]

@@ -6,7 +6,7 @@ target's manipulation site, a precise approach to the stand point and heading, r
 lift (a second lift when the destination is higher), walk to the place site carrying the
 object so that it ends over the place point, and place. ``tasks.oracle.TaskOracle`` carries
 the plan out through ``env.step`` like any policy; ``PlanLabeller`` (an ``ExpertPolicy`` whose
-decisions are the oracle's) writes each step's ``StepLabel`` exactly as the expert labels its
+decisions are the oracle's, played by ``sim.expert.play_labelled``) writes each step's ``StepLabel`` exactly as the expert labels its
 own: objects in view, progress and geodesic distance to the site, the next turn, the free
 distance ahead, the room, the executed motion and skill outcome. The episode's success is the
 suite's G1 rule (``tasks.suites.score_episode``: Nav. and Manip. in the same episode), stored
@@ -19,11 +19,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ..sim.expert import ExpertPolicy, goal_description, save_step_frames, trajectory_extras
+from ..sim.expert import ExpertPolicy, goal_description, play_labelled, save_step_frames, trajectory_extras
 from ..tasks.oracle import TaskOracle
 from ..tasks.suites import after_reset, score_episode
 from ..trajectory import Trajectory
-from ..types import TaskAction, executed_nav_command
+from ..types import TaskAction
 
 
 class PlanLabeller(ExpertPolicy):
@@ -53,22 +53,13 @@ def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajecto
     oracle.reset(episode)
     labeller = PlanLabeller(env, oracle)
     labeller.reset()
-    infos, labels = [info], []
-    cfg = env.config
-    for _ in range(spec.max_steps):
-        action, label = labeller.act(info)
-        label.step_index = info["step"]
-        labels.append(label)
-        if cfg.render:
+
+    def save(obs, action, label):
+        if env.config.render:
             save_step_frames(out, label.step_index, obs)
-        before = env.pose
-        obs, _, term, trunc, info = env.step(action)
-        infos.append(info)
-        label.nav_action = executed_nav_command(before, env.pose, info["action"]["behavior"], cfg.forward_step_m, cfg.turn_step_deg).text()
-        if action.behavior != "locomotion":
-            label.skill = dict(info["skill"])
-        if term or trunc:
-            break
+
+    labels, infos = play_labelled(env, labeller, obs, info, spec.max_steps, on_step=save)
+    info = infos[-1]
     score = score_episode(episode, infos, env)
     (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
     traj = Trajectory(

@@ -2,7 +2,8 @@
 recording it.
 
 ``run_expert`` plays one episode with the expert (optionally with DART noise, ``Perturbation``),
-fills in every step label's executed motion, and scores it with the task's own rule (QUARD:
+fills in every step label's executed motion (``play_labelled``, the step loop, which takes the
+``ExpertPolicy`` that chooses each command), and scores it with the task's own rule (QUARD:
 ``quard_success`` over the visited states; pick / pick_place: the object).
 ``record_expert_trajectory`` runs one episode and writes the trajectory folder of
 ``mobilevla.trajectory`` (rgb png, depth npy, points npy per step), with the extra stop views
@@ -46,12 +47,30 @@ def run_expert(env, episode: EpisodeSpec, on_step=None, perturb: Perturbation | 
     obs, info = env.reset(options={"episode": episode})
     expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
     expert.reset()
-    labels = []
+    labels, infos = play_labelled(env, expert, obs, info, episode.max_steps, on_step, perturb, episode.episode_id)
+    info = infos[-1]
+    return {
+        "success": _task_success(env, episode, info, infos), "stopped": info["stopped"], "steps": info["step"],
+        "geodesic_distance_m": info["geodesic_distance_m"], "positions": list(env.positions), "labels": labels, "info": info,
+        "reference_path": expert.reference_path,
+    }
+
+
+def play_labelled(env, expert: ExpertPolicy, obs, info: dict[str, Any], max_steps: int, on_step=None,
+                  perturb: Perturbation | None = None, perturb_key: str = "") -> tuple[list[StepLabel], list[dict[str, Any]]]:
+    """Step ``env`` from the reset state ``(obs, info)`` with the commands ``expert`` chooses (the
+    simulator's expert, or an ``ExpertPolicy`` whose ``_decide`` is another policy's, as
+    ``data.plan_expert``'s), for at most ``max_steps`` steps or until the episode ends. Every
+    step's label gets its step index, the executed motion and the skill outcome;
+    ``on_step(obs, action, label)`` sees each decision before it is executed; ``perturb``
+    injects DART noise while the expert navigates, drawn from ``perturb.rng(perturb_key)``.
+    Returns ``(labels, infos)``: one label per step, the reset info then one info per step."""
+    labels: list[StepLabel] = []
     infos = [info]
     cfg = env.config
-    rng = perturb.rng(episode.episode_id) if perturb is not None else None
+    rng = perturb.rng(perturb_key) if perturb is not None else None
     noise: list[TaskAction] = []
-    for _ in range(episode.max_steps):
+    for _ in range(max_steps):
         action, label = expert.act(info)
         label.step_index = info["step"]
         if rng is not None:
@@ -76,11 +95,7 @@ def run_expert(env, episode: EpisodeSpec, on_step=None, perturb: Perturbation | 
             label.skill = dict(info["skill"])
         if term or trunc:
             break
-    return {
-        "success": _task_success(env, episode, info, infos), "stopped": info["stopped"], "steps": info["step"],
-        "geodesic_distance_m": info["geodesic_distance_m"], "positions": list(env.positions), "labels": labels, "info": info,
-        "reference_path": expert.reference_path,
-    }
+    return labels, infos
 
 
 def _task_success(env, ep: EpisodeSpec, info: dict[str, Any], infos: list[dict[str, Any]] | None = None) -> bool:
@@ -195,6 +210,6 @@ def record_expert_trajectory(env, episode: EpisodeSpec, out_dir, suite: str = "c
 
 
 __all__ = ["ExpertPolicy", "Perturbation", "StopViews", "record_stop_views", "stop_view_frames", "DecoyViews",
-           "record_decoy_views", "decoy_view_frames", "run_expert", "record_expert_trajectory", "save_step_frames",
+           "record_decoy_views", "decoy_view_frames", "run_expert", "play_labelled", "record_expert_trajectory", "save_step_frames",
            "goal_description", "trajectory_extras", "executed_nav_command", "QUARD_APPROACH_M",
            "STOP_VIEWS_DIR", "DECOY_VIEWS_DIR"]

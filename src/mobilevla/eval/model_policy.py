@@ -129,12 +129,15 @@ class CheckpointPolicy:
         self.history: list[dict[str, Any]] = []
         self.instruction = ""
         self.episode_id = ""
+        self.robot: str | None = None  # the episode's embodiment (reset)
         self.t = 0
         self.generator = None
 
     # ------------------------------------------------------------------ runner interface
     def reset(self, episode: Any) -> None:
         self.episode_id = str(getattr(episode, "episode_id", ""))
+        # the episode's robot: the model acts with that robot's behaviors only (MobileVLAPolicy.act_batch)
+        self.robot = getattr(episode, "robot", None) or getattr(getattr(episode, "spec", None), "robot", None)
         self.instruction = episode_instruction(episode)
         self.frames.clear()
         self.history = []
@@ -179,6 +182,7 @@ class CheckpointPolicy:
             depth=depth,
             points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
+            extras={"embodiment": self.robot} if self.robot else {},
         )
         pose = known_pose(observation, info)
         hist = prompt_history(self.history, self._pose, pose, self.history_steps, self.forward_step_m, self.turn_step_deg)

@@ -327,14 +327,44 @@ class MobileVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ acting
     @torch.inference_mode()
-    def act(self, observation: Observation, instruction: str, history: Any = None, sample: bool = False, granularity: str = "step", **gen_kwargs) -> PolicyOutput:
-        return self.act_batch([observation], [instruction], [history], sample=sample, granularity=granularity, **gen_kwargs)[0]
+    def act(self, observation: Observation, instruction: str, history: Any = None, sample: bool = False, granularity: str = "step",
+            embodiment: str | None = None, **gen_kwargs) -> PolicyOutput:
+        return self.act_batch([observation], [instruction], [history], sample=sample, granularity=granularity,
+                              embodiments=[embodiment], **gen_kwargs)[0]
+
+    def behavior_mask(self, embodiments: Sequence[str | None]) -> torch.Tensor:
+        """(B, K) bool: True where behavior k of the vocabulary is available to row b's embodiment
+        (``sim.robots``: the robot's skills; the Go2 crawls, the G1 reaches, grasps, lifts,
+        transports and places); a row without an embodiment (None) allows every behavior."""
+        from ..sim.robots import ROBOTS
+
+        mask = torch.ones(len(embodiments), len(self.vocab), dtype=torch.bool)
+        for b, e in enumerate(embodiments):
+            if e is None:
+                continue
+            if e not in ROBOTS:
+                raise ValueError(f"act_batch: embodiment {e!r} of row {b} is not a robot (expected one of {sorted(ROBOTS)})")
+            mask[b] = torch.tensor([n in ROBOTS[e].skills for n in self.vocab.names])
+            if not mask[b].any():
+                raise ValueError(f"act_batch: none of the behaviors {list(self.vocab.names)} is available to {e!r}")
+        return mask
 
     @torch.inference_mode()
-    def act_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[Any] | None = None, sample: bool = False, granularity: str = "step", **gen_kwargs) -> list[PolicyOutput]:
+    def act_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[Any] | None = None, sample: bool = False, granularity: str = "step",
+                  embodiments: Sequence[str | None] | None = None, **gen_kwargs) -> list[PolicyOutput]:
+        """One decision per row. ``embodiments``: each row's robot (``sim.robots`` name), else the
+        observation's ``extras["embodiment"]``; the action's behavior is then one that robot has
+        (the decoder's logits of the others are masked out; the parsing interface reads another
+        robot's behavior as an unknown one, ``model.parsing``: stop unless the answer holds a
+        navigation command); None: unrestricted."""
         if len(observations) != len(instructions):
             raise ValueError(f"act_batch: {len(observations)} observations but {len(instructions)} instructions")
+        if embodiments is not None and len(embodiments) != len(observations):
+            raise ValueError(f"act_batch: {len(observations)} observations but {len(embodiments)} embodiments")
         histories = list(histories) if histories is not None else [None] * len(observations)
+        robots = [e if e is not None else (o.extras or {}).get("embodiment")
+                  for e, o in zip(embodiments if embodiments is not None else [None] * len(observations), observations)]
+        allowed = self.behavior_mask(robots)  # (B, K)
         t0 = time.perf_counter()
         was_training = self.training
         self.eval()
@@ -366,7 +396,9 @@ class MobileVLAPolicy(nn.Module):
             td = time.perf_counter()
             if use_decoder:
                 dec = self.decode_actions(g, width if L is not None else None)
-                p_rows, v_rows = dec.behavior_probs().cpu(), dec.velocity.float().cpu()
+                logits = dec.behavior_logits.float().cpu()  # (rows, K); the embodiment's behaviors only
+                logits[: len(idx)] = logits[: len(idx)].masked_fill(~allowed[idx], float("-inf"))
+                p_rows, v_rows = logits.softmax(-1), dec.velocity.float().cpu()
             t_dec += time.perf_counter() - td
             for j, i in enumerate(idx):
                 texts[i] = g.texts[j]
@@ -382,7 +414,8 @@ class MobileVLAPolicy(nn.Module):
                 action = TaskAction(float(vel[b, 0]), float(vel[b, 1]), float(vel[b, 2]), self.vocab.name(k))
                 bp = {n: float(probs[b, i]) for i, n in enumerate(self.vocab.names)}
             else:
-                action = parse_action(answer if ok else raw, self.vocab, self.cfg.model.nav_period_s).action
+                vocab = self.vocab if bool(allowed[b].all()) else BehaviorVocab(n for n, a in zip(self.vocab.names, allowed[b]) if a)
+                action = parse_action(answer if ok else raw, vocab, self.cfg.model.nav_period_s).action
                 bp = {}
             outs.append(PolicyOutput(reasoning=reasoning, answer=answer, action=action, raw=raw, behavior_probs=bp, timing_ms=dict(timing), well_formed=ok))
         self.train(was_training)

@@ -8,7 +8,6 @@ import json
 import math
 import shutil
 
-import numpy as np
 import pytest
 
 from mobilevla.eval import report as R
@@ -61,23 +60,24 @@ def test_bad_success_row_names_the_line_and_field(tmp_path):
         suite_rows_of_run(run)
 
 
-def test_stratified_bootstrap_resamples_each_task_on_its_own():
-    assert S.stratified_bootstrap_ci([(0, 5), (0, 5)]) == (0.0, 0.0)
-    assert S.stratified_bootstrap_ci([(5, 5), (3, 3)]) == (1.0, 1.0)
-    # against resampling each task's episodes by hand
-    groups = [(2, 10), (9, 10), (5, 20)]
-    rng = np.random.default_rng(7)
-    outcomes = [np.array([1.0] * k + [0.0] * (n - k)) for k, n in groups]
-    means = [np.mean([o[rng.integers(0, o.size, o.size)].mean() for o in outcomes]) for _ in range(4000)]
-    want = np.quantile(means, [0.025, 0.975])
-    lo, hi = S.stratified_bootstrap_ci(groups, n_boot=4000)
-    assert lo == pytest.approx(want[0], abs=0.03) and hi == pytest.approx(want[1], abs=0.03)
-    assert lo < np.mean([0.2, 0.9, 0.25]) < hi
-    # narrower than Wilson on one task of the same size: the average pools three tasks' episodes
-    w = S.wilson_ci(2, 10)
-    assert hi - lo < w[1] - w[0]
+def test_the_interval_of_an_average_over_tasks_is_wilson_on_the_pooled_episodes():
+    # as many episodes per task: exactly Wilson on the pooled episodes
+    assert S.mean_rate_ci([(2, 10), (9, 10), (5, 10)]) == pytest.approx(S.wilson_ci(16, 30))
+    # no task solved is not "0 for sure", every task solved is not "1 for sure"
+    lo, hi = S.mean_rate_ci([(0, 1)] * 6)
+    assert lo == 0.0 and hi == pytest.approx(S.wilson_ci(0, 6)[1]) and hi > 0.3
+    assert S.mean_rate_ci([(4, 4)] * 3)[0] == pytest.approx(S.wilson_ci(12, 12)[0]) and S.wilson_ci(12, 12)[0] < 0.8
+    # unequal counts: Wilson around the mean of the rates on n_eff = T^2 / sum(1/n_t)
+    groups = [(1, 2), (18, 20)]
+    mean, n_eff = (0.5 + 0.9) / 2, 4 / (1 / 2 + 1 / 20)
+    z = S.Z95
+    mid = (mean + z * z / (2 * n_eff)) / (1 + z * z / n_eff)
+    lo, hi = S.mean_rate_ci(groups)
+    assert (lo + hi) / 2 == pytest.approx(mid) and lo < mean < hi
+    assert hi - lo > S.wilson_ci(19, 22)[1] - S.wilson_ci(19, 22)[0]  # the 2-episode task counts for half
+    assert math.isnan(S.mean_rate_ci([])[0])
     with pytest.raises(ValueError):
-        S.stratified_bootstrap_ci([(4, 3)])
+        S.mean_rate_ci([(4, 3)])
 
 
 def test_quard_and_g1_intervals_of_real_runs(ev):

@@ -74,9 +74,9 @@ def test_g1_tables():
     assert t.splitlines()[0].startswith("| Method | Tabletop Nav. | Tabletop Manip. | Tabletop Full | Shelf/Cabinet Nav.")
     assert "| MobileVLA-R1 2.0 (paper, real G1) | 85.0 | 79.4 | 67.5 |" in t
     # one evaluation set: Wilson per cell (Nav. 4/8, Manip. 2 of the 4 that navigated, Full 2/8),
-    # Full Avg. by the bootstrap over episodes stratified by scenario
+    # Full Avg.: Wilson on the pooled episodes (6 of 24)
     assert "| Oracle (expert, privileged) | 50.0 [21.5, 78.5] | 50.0 [15.0, 85.0] | 25.0 [7.1, 59.1] |" in t
-    assert t.splitlines()[-1].endswith("| 25.0 [8.3, 41.7] |")
+    assert t.splitlines()[-1].endswith("| 25.0 [12.0, 44.9] |")
     assert "| Oracle (expert, privileged) | 50.0 ± 0.0 | 50.0 ± 0.0 | 25.0 ± 0.0 |" in R.g1_table({"oracle-g1-f0": runs["oracle-g1-f0"], "oracle-g1-f1": runs["oracle-g1-f0"]})
     f = R.g1_failure_table(runs["oracle-g1-f0"])
     assert "| Tabletop | 4 | 2 | 8 | 2 | Ground. 1 / Nav. 4 / Grasp 1 |" in f

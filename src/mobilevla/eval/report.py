@@ -258,8 +258,8 @@ def build_demo_report(out: str | os.PathLike, runs: Mapping[str, Mapping[str, An
           "success = STOP within 3 m, unchanged). "
           "The paper's rows are its 8B model on the real benchmarks: they are the layout's reference, not comparable numbers. "
           "SR/OS/SPL/nDTW in percent; one evaluation set: `value [95% interval]` (Wilson for OS/SR, bootstrap over episodes "
-          "for NE/SPL/nDTW; QUARD and G1: Wilson per task or scenario, a bootstrap over episodes stratified by task for "
-          "the averages over tasks); several folds: `mean ± std` over them; `n/r`: not run. Verdicts: exact McNemar test on "
+          "for NE/SPL/nDTW; QUARD and G1: Wilson per task or scenario, and for the averages over tasks Wilson on the "
+          "pooled episodes); several folds: `mean ± std` over them; `n/r`: not run. Verdicts: exact McNemar test on "
           "the same episodes; the QUARD and G1 tables' last column: episodes solved by the model only : by the baseline only, "
           "and the test's p.", "",
           "## VLN-CE (tab. vlnce layout)", "", tables["vln"], ""]

@@ -8,10 +8,10 @@ Every reported metric gets a 95% interval, and two rows are compared on the same
 * ``mcnemar_exact(a, b)``: exact (binomial) McNemar test of two paired success vectors;
 * ``paired_bootstrap(a, b)``: bootstrap interval and two-sided p of the mean paired difference;
 * ``compare_rows(a, b)``: all of the above for two per-episode logs, with a verdict;
-* ``stratified_bootstrap_ci(groups)``: bootstrap of a mean over tasks of success rates,
-  resampling episodes within each task;
+* ``mean_rate_ci(groups)``: Wilson interval of a mean over tasks of success rates, on the
+  effective number of episodes (Wilson on the pooled episodes when every task has as many);
 * ``quard_intervals(q)`` / ``g1_intervals(g)``: every cell of the QUARD and G1 tables (Wilson
-  per task or scenario, the stratified bootstrap for the averages over tasks / scenarios).
+  per task or scenario, ``mean_rate_ci`` for the averages over tasks / scenarios).
 
 Only numpy and the standard library; the bootstrap is seeded, so reports are reproducible.
 """
@@ -35,11 +35,16 @@ def wilson_ci(k: int, n: int, z: float = Z95) -> tuple[float, float]:
         return (float("nan"), float("nan"))
     if not 0 <= k <= n:
         raise ValueError(f"successes must be in 0..{n}, got {k}")
-    p = k / n
+    return _wilson(k / n, n, z)
+
+
+def _wilson(p: float, n: float, z: float = Z95) -> tuple[float, float]:
+    """Wilson's interval of a rate ``p`` observed on ``n`` (possibly effective, fractional) trials."""
     den = 1.0 + z * z / n
     mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, mid - half), min(1.0, mid + half))
+    half = z * math.sqrt(max(0.0, p * (1 - p)) / n + z * z / (4 * n * n)) / den
+    # exact ends at p = 0 and p = 1 (the closed form leaves a rounding error there)
+    return (0.0 if p <= 0.0 else max(0.0, mid - half), 1.0 if p >= 1.0 else min(1.0, mid + half))
 
 
 def bootstrap_ci(values: Sequence[float], n_boot: int = N_BOOT, seed: int = 0) -> tuple[float, float]:
@@ -199,23 +204,22 @@ def compare_rows(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]],
 # --------------------------------------------------------------------------------------
 
 
-def stratified_bootstrap_ci(groups: Sequence[tuple[int, int]], n_boot: int = N_BOOT, seed: int = 0) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean over groups (tasks) of their success rates
-    ``k / n``, resampling the episodes of each group on their own (stratified by task). Group
-    ``(k, n)``'s resampled successes are Binomial(n, k / n): exactly the count of a resample with
-    replacement of its ``n`` episodes, ``k`` of which succeeded."""
+def mean_rate_ci(groups: Sequence[tuple[int, int]], z: float = Z95) -> tuple[float, float]:
+    """95% interval of the mean over groups (tasks) of their success rates ``k / n``: Wilson's
+    interval of that mean on the effective number of episodes ``n_eff = T^2 / sum(1 / n_t)``
+    (the count whose binomial variance equals the mean's, ``p(1-p) sum(1/n_t) / T^2``). With the
+    same count per task, as the suites run, this is exactly Wilson on the pooled episodes; unlike
+    a bootstrap it does not collapse to a point when every task is at 0 or at 1."""
     groups = [(int(k), int(n)) for k, n in groups if n > 0]
     if not groups:
         return (float("nan"), float("nan"))
     for k, n in groups:
         if not 0 <= k <= n:
             raise ValueError(f"successes must be in 0..{n}, got {k}")
-    rng = np.random.default_rng(seed)
-    ks = np.array([k for k, _ in groups], dtype=np.float64)
-    ns = np.array([n for _, n in groups], dtype=np.int64)
-    rates = rng.binomial(ns, ks / ns, size=(n_boot, len(groups))) / ns  # (n_boot, groups)
-    lo, hi = np.quantile(rates.mean(axis=1), [ALPHA / 2, 1 - ALPHA / 2])
-    return (float(lo), float(hi))
+    t = len(groups)
+    mean = sum(k / n for k, n in groups) / t
+    n_eff = t * t / sum(1.0 / n for _, n in groups)
+    return _wilson(mean, n_eff, z)
 
 
 def _count(rate: float, n: int) -> int:
@@ -224,8 +228,8 @@ def _count(rate: float, n: int) -> int:
 
 def quard_intervals(q: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
     """95% intervals (0-1) of a ``QUARD`` metrics object (``eval.metrics.quard_rates``): Wilson
-    for each task's rate over its episodes; for ``Average`` (the mean over tasks) the bootstrap
-    over episodes stratified by task. Empty when the object has no per-task episode counts."""
+    for each task's rate over its episodes; for ``Average`` (the mean over tasks) ``mean_rate_ci``
+    (Wilson on the pooled episodes when the tasks have as many each). Empty when the object has no per-task episode counts."""
     counts = q.get("episodes")
     if not isinstance(counts, Mapping):
         return {}
@@ -235,14 +239,14 @@ def quard_intervals(q: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
         k = _count(q[task], int(n))
         out[task] = wilson_ci(k, int(n))
         groups.append((k, int(n)))
-    out["Average"] = stratified_bootstrap_ci(groups)
+    out["Average"] = mean_rate_ci(groups)
     return out
 
 
 def g1_intervals(g: Mapping[str, Any]) -> dict[str, Any]:
     """95% intervals (0-1) of a ``G1`` metrics object (``eval.metrics.g1_rates``): per scenario
     Wilson for Nav. (over its episodes), Manip. (over the episodes whose navigation succeeded) and
-    Full; for ``Full Avg`` (the mean over scenarios) the bootstrap stratified by scenario."""
+    Full; for ``Full Avg`` (the mean over scenarios) ``mean_rate_ci`` over the scenarios."""
     out: dict[str, Any] = {}
     groups = []
     for s, d in g.items():
@@ -255,10 +259,10 @@ def g1_intervals(g: Mapping[str, Any]) -> dict[str, Any]:
             out[s]["Manip"] = wilson_ci(_count(d["Manip"], k_nav), k_nav)
         groups.append((int(d["successful"]), n))
     if groups:
-        out["Full Avg"] = stratified_bootstrap_ci(groups)
+        out["Full Avg"] = mean_rate_ci(groups)
     return out
 
 
 __all__ = ["wilson_ci", "bootstrap_ci", "seed_ci", "mcnemar_exact", "paired_bootstrap", "metric_intervals",
-           "compare_rows", "Comparison", "Interval", "episode_values", "stratified_bootstrap_ci", "quard_intervals",
+           "compare_rows", "Comparison", "Interval", "episode_values", "mean_rate_ci", "quard_intervals",
            "g1_intervals"]

@@ -195,7 +195,7 @@ def quard_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]
                 paired: Mapping[str, Mapping[str, Any]] | None = None) -> str:
     """Tab. exp_baseline layout: success rate per task (0-1) and the mean over the six tasks.
     One evaluation set: ``value [95% interval]`` (``eval.stats.quard_intervals``: Wilson per task,
-    a bootstrap over episodes stratified by task for the Average). ``paired``: ``{policy: claim}``
+    ``mean_rate_ci`` for the Average: Wilson on the pooled episodes when each task has as many). ``paired``: ``{policy: claim}``
     (``eval.report.claim``) adds the last column, the paired test against forward-only and random."""
     from .stats import quard_intervals
 
@@ -219,8 +219,8 @@ def quard_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str]
 def g1_table(runs: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str] | None = None, paper: bool = True,
              paired: Mapping[str, Mapping[str, Any]] | None = None) -> str:
     """Tab. g1_real layout: Nav. / Manip. (conditional on Nav.) / Full per scenario, Full Avg. (percent).
-    One evaluation set: ``value [95% interval]`` (``eval.stats.g1_intervals``: Wilson per cell, a
-    bootstrap stratified by scenario for Full Avg.). ``paired``: as in ``quard_table`` (on Full)."""
+    One evaluation set: ``value [95% interval]`` (``eval.stats.g1_intervals``: Wilson per cell,
+    ``mean_rate_ci`` over the scenarios for Full Avg.). ``paired``: as in ``quard_table`` (on Full)."""
     from .stats import g1_intervals
 
     g = group_runs(runs)

@@ -119,6 +119,7 @@ def _hostile_frames(meta, rng, n):
         "history": ["a", 5, {"a": 1}, [1], [None], ["x"], [{"step": 1}] * 33, [{"blob": "z" * 5000}], np.array([1.0]),
                     [msgpack.ExtType(1, b"")], True],
         "observation": [None, [], "x", {}, 5, {"rgb": None}, np.zeros(3, np.uint8)],
+        "robot": [x for x in bad_values if x is not None] + ["spot", "GO2", "go2 ", "g1\0"],
     }
     obs_bad = {
         "rgb": [good["rgb"].astype(np.float32), good["rgb"][:, :5], good["rgb"][0], "img", [1, 2], np.array(5, np.uint8), None],
@@ -157,6 +158,8 @@ def _hostile_frames(meta, rng, n):
         {"observation/image": good["rgb"][0], "observation/points": np.full((8, 3), 3e38, np.float32), "prompt": "go"},
         {"images": {"cam": "x"}, "prompt": "go"}, {"images": [], "prompt": "go"},
         {"observation/image": good["rgb"][0], "prompt": "go", "history": "h" * 10},
+        {"observation/image": good["rgb"][0], "prompt": "go", "robot": "spot"},
+        {"observation/image": good["rgb"][0], "prompt": "go", "robot": 2},
     ]
 
     def frame_for(kind):

@@ -1,6 +1,6 @@
 """The robot-side runtime against a real server on loopback: the real tiny model driving the
-MuJoCo simulator (in-process and through ``mobilevla robot run --robot sim``), safety on
-scripted commands, the server killed mid-episode (the watchdog stops the robot) and
+MuJoCo simulator (in-process and through ``mobilevla robot run --robot sim``), every request
+naming the simulated robot (a Go2 never gets the G1's grasp back), safety on scripted commands, the server killed mid-episode (the watchdog stops the robot) and
 reconnection with backoff."""
 
 import json
@@ -197,11 +197,12 @@ def test_unreachable_server_gives_up_after_the_deadline():
 
 
 class _HistoryLog(ScriptedBackend):
-    """A scripted backend that keeps the history each request carried."""
+    """A scripted backend that keeps the history and the robot each request carried."""
 
-    def infer_batch(self, observations, instructions, histories):
+    def infer_batch(self, observations, instructions, histories, robots=None):
         self.histories = getattr(self, "histories", []) + [h for h in histories]
-        return super().infer_batch(observations, instructions, histories)
+        self.robots = getattr(self, "robots", []) + list(robots)
+        return super().infer_batch(observations, instructions, histories, robots)
 
 
 def test_requests_carry_the_history_in_the_training_data_form():
@@ -294,3 +295,36 @@ def test_api_key_sources(tmp_path):
         resolve_api_key(None, str(tmp_path / "empty"), {})
     with pytest.raises(ValueError, match="cannot read"):
         resolve_api_key(None, str(tmp_path / "missing"), {})
+
+
+def test_requests_name_the_robot_and_the_policy_answers_with_its_behaviors(tiny_ckpt):
+    """The sim Go2 and the sim G1 name themselves in every request; with the model's behavior
+    head biased far toward grasp (a G1-only behavior) the server never sends the Go2 a grasp,
+    and the G1 gets it."""
+    import torch
+
+    from mobilevla.sim.robots import ROBOTS
+
+    log = _HistoryLog([TaskAction(0.2, 0.0, 0.0)])
+    with run_server_in_thread(log, ServerConfig(port=0)) as h:
+        for robot in ("go2", "g1"):
+            rt = RobotRuntime(make_controller("sim", robot=robot, end_on_stop=False), PolicyClient(h.url), "go",
+                              RuntimeConfig(control_rate_hz=0, max_steps=2))
+            rt.run()
+            assert rt.request_robot == robot
+        with pytest.raises(ValueError, match=r"serves the robots \['g1', 'go2'\], not 'spot'"):
+            RobotRuntime(make_controller("sim", robot="go2"), PolicyClient(h.url), "go", RuntimeConfig(max_steps=1),
+                         robot="spot").run()
+    assert log.robots == ["go2", "go2", "g1", "g1"]
+
+    backend = MobileVLABackend.from_checkpoint(tiny_ckpt)
+    with torch.no_grad():
+        backend.policy.decoder.beh_head[-1].bias[backend.policy.vocab.index("grasp")] += 50.0
+    raw = {}
+    with run_server_in_thread(backend, ServerConfig(port=0)) as h:
+        for robot in ("go2", "g1"):
+            ctl = make_controller("sim", robot=robot, end_on_stop=False)
+            res = RobotRuntime(ctl, PolicyClient(h.url), "pick up the ball", RuntimeConfig(control_rate_hz=0, max_steps=3)).run()
+            raw[robot] = [r.raw.behavior for r in res.records]
+    assert len(raw["go2"]) == 3 and set(raw["go2"]) <= set(ROBOTS["go2"].skills)  # what the server sent
+    assert "grasp" in raw["g1"]

@@ -1,6 +1,8 @@
 """The policy server on loopback with the real tiny MobileVLAPolicy: handshake, /healthz,
-API key, batching across robots, and faults (bad, oversized and truncated frames, a slow
-client) that must never take the server down or affect another robot."""
+API key, batching across robots, each request's robot restricting the behaviors (also for
+robots of different kinds in one batch), and faults (bad, oversized and truncated frames,
+an unknown robot, a slow client) that must never take the server down or affect another
+robot."""
 
 import socket
 import threading
@@ -11,10 +13,12 @@ import numpy as np
 import pytest
 
 from mobilevla.deploy import protocol as P
+from mobilevla.deploy.backends import MobileVLABackend
 from mobilevla.deploy.client import AuthError, PolicyClient, ServerError
 from mobilevla.deploy.config import ServerConfig
 from mobilevla.deploy.server import run_server_in_thread
-from mobilevla.deploy.testing import observation_for
+from mobilevla.deploy.testing import build_tiny_checkpoint, observation_for
+from mobilevla.sim.robots import ROBOTS
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +48,7 @@ def test_metadata_handshake(server, backend):
     assert m["observation_spec"]["points"]["shape"] == [cfg.model.num_points, cfg.model.point_channels]
     assert set(m["action_limits"]) == {"vx", "vy", "omega"} and m["control_rate_hz"] == 4.0
     assert m["model_id"] == "tiny" and m["max_frame_bytes"] == 2 * 1024 * 1024
+    assert m["robots"] == ["g1", "go2"]  # the values a request's robot may take
     c.close()
 
 
@@ -187,3 +192,77 @@ def test_api_key(backend):
         meta = ok.connect()
         assert ok.infer(observation_for(meta), "go").action is not None
         ok.close()
+
+
+# ------------------------------------------------------------------ the request's robot
+G1_ONLY = set(ROBOTS["g1"].skills) - set(ROBOTS["go2"].skills)  # reach, grasp, lift, transport, place
+
+
+@pytest.fixture(scope="module")
+def grasping(tmp_path_factory):
+    """The tiny model with its behavior head's bias pushed far toward grasp (a G1-only
+    behavior): unrestricted, it grasps on every observation."""
+    import torch
+
+    b = MobileVLABackend.from_checkpoint(str(build_tiny_checkpoint(tmp_path_factory.mktemp("grasping") / "tiny")))
+    with torch.no_grad():
+        b.policy.decoder.beh_head[-1].bias[b.policy.vocab.index("grasp")] += 50.0
+    return b
+
+
+def test_a_go2_request_never_gets_a_g1_behavior_and_a_g1_request_can(grasping):
+    assert "grasp" in G1_ONLY
+    with run_server_in_thread(grasping, ServerConfig(port=0)) as h:
+        c = _client(h)
+        for seed in range(4):
+            obs = observation_for(c.metadata, seed=seed)
+            assert c.infer(obs, "pick up the ball").action.behavior == "grasp"  # no robot: unrestricted
+            assert c.infer(obs, "pick up the ball", robot="g1").action.behavior == "grasp"
+            go2 = c.infer(obs, "pick up the ball", robot="go2")
+            assert go2.action.behavior in ROBOTS["go2"].skills
+            assert all(go2.behavior_probs[b] == 0.0 for b in G1_ONLY)
+            assert sum(go2.behavior_probs.values()) == pytest.approx(1.0, abs=1e-5)
+        # the reply names the robot it was answered for
+        assert c.send_raw(P.packb(P.make_infer(5, obs, "go", robot="go2")))["robot"] == "go2"
+        assert c.send_raw(P.packb(P.make_infer(6, obs, "go")))["robot"] is None
+        # an openpi request: unrestricted without a robot, restricted with one
+        openpi_obs = {"observation/image": obs["rgb"][-1], "prompt": "pick up the ball"}
+        assert c.send_raw(P.packb(openpi_obs))["behavior"] == "grasp"
+        assert c.send_raw(P.packb({**openpi_obs, "robot": "go2"}))["behavior"] in ROBOTS["go2"].skills
+        c.close()
+
+
+def test_an_unknown_robot_gets_an_error_naming_the_field_and_the_connection_serves_on(grasping):
+    with run_server_in_thread(grasping, ServerConfig(port=0)) as h:
+        c = _client(h)
+        obs = observation_for(c.metadata)
+        before = h.server.stats["requests"]
+        with pytest.raises(ServerError) as e:
+            c.infer(obs, "go", robot="spot")
+        assert e.value.code == P.ERR_BAD_REQUEST and "'robot'" in e.value.message and "'spot'" in e.value.message
+        assert "['g1', 'go2']" in e.value.message
+        for bad in (5, b"go2", ["go2"], "GO2", ""):
+            reply = c.send_raw(P.packb({**P.make_infer(8, obs, "go"), "robot": bad}))
+            assert reply["type"] == "error" and reply["code"] == P.ERR_BAD_REQUEST and "'robot'" in reply["message"], bad
+        assert h.server.stats["requests"] == before  # refused before it was queued
+        assert c.infer(obs, "go", robot="go2").action.behavior in ROBOTS["go2"].skills  # the same connection answers
+        c.close()
+
+
+def test_robots_of_different_kinds_in_one_batch_each_get_their_own_behaviors(grasping):
+    # a long window: the batcher waits until both connected robots have a request in
+    with run_server_in_thread(grasping, ServerConfig(port=0, batch_window_ms=5000)) as h:
+        go2, g1 = _client(h), _client(h)
+        obs = observation_for(go2.metadata, seed=2)
+        before = h.server.stats["batches"]
+        go2._ws.send(P.packb(P.make_infer(1, obs, "pick up the ball", robot="go2")))
+        g1._ws.send(P.packb(P.make_infer(2, obs, "pick up the ball", robot="g1")))
+        r_go2, r_g1 = (P.unpackb(c._ws.recv(timeout=60)) for c in (go2, g1))
+        assert h.server.stats["batches"] - before == 1  # one act_batch call answered both
+        assert r_go2["timing_ms"]["batch_size"] == r_g1["timing_ms"]["batch_size"] == 2
+        assert (r_go2["robot"], r_g1["robot"]) == ("go2", "g1")
+        assert r_go2["action"]["behavior"] in ROBOTS["go2"].skills
+        assert all(r_go2["behavior_probs"][b] == 0.0 for b in G1_ONLY)
+        assert r_g1["action"]["behavior"] == "grasp"
+        go2.close()
+        g1.close()

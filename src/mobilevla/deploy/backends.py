@@ -4,6 +4,10 @@
 * ``ScriptedBackend``: a fixed sequence of task-level commands, no model (``serve --scripted``),
   for robot bring-up: check the network, the safety limits and the controller with commands
   you know before a model drives the robot.
+
+``infer_batch`` takes each row's robot (the request's ``robot`` field, ``docs/protocol.md``):
+the model chooses among that embodiment's behaviors; the scripted commands are sent as
+written (the robot's safety filter stops a behavior it lacks).
 """
 
 from __future__ import annotations
@@ -62,7 +66,8 @@ class ScriptedBackend:
             "observation_spec": observation_spec(self.rgb_frames, self.image_size, self.num_points),
         }
 
-    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories) -> list[PolicyOutput]:
+    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories,
+                    robots: Sequence[str | None] | None = None) -> list[PolicyOutput]:
         self.calls.append(len(observations))
         if self.delay_s:
             time.sleep(self.delay_s)
@@ -82,7 +87,8 @@ class MobileVLABackend:
                  robot: str | None = None):
         self.policy = policy
         # the embodiment the policy was trained for (its action limits go in the metadata);
-        # None: the policy's own config's sim.robot, if it has one
+        # None: the policy's own config's sim.robot, if it has one. It does not restrict the
+        # behaviors: a request that names no robot chooses among all of them
         self.robot = robot
         self.model_id = model_id
         self.control_rate_hz = control_rate_hz
@@ -141,7 +147,10 @@ class MobileVLABackend:
             "control_rate_hz": self.control_rate_hz,
         }
 
-    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories) -> list[PolicyOutput]:
+    def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories,
+                    robots: Sequence[str | None] | None = None) -> list[PolicyOutput]:
+        """One ``act_batch`` call; ``robots``: each row's embodiment, whose behaviors alone the
+        policy may choose (``MobileVLAPolicy.behavior_mask``); None or a None row: all of them."""
         import torch
 
         # bounded before tokenising: the head of each instruction, the newest history entries
@@ -150,5 +159,7 @@ class MobileVLABackend:
         instructions, histories = [b[0] for b in bounded], [b[1] for b in bounded]
         with torch.inference_mode():
             if hasattr(self.policy, "act_batch"):
-                return list(self.policy.act_batch(list(observations), list(instructions), list(histories)))
-            return [self.policy.act(o, i, h) for o, i, h in zip(observations, instructions, histories)]
+                return list(self.policy.act_batch(list(observations), list(instructions), list(histories),
+                                                  embodiments=list(robots) if robots is not None else None))
+            rows = robots if robots is not None else [None] * len(observations)
+            return [self.policy.act(o, i, h, embodiment=r) for o, i, h, r in zip(observations, instructions, histories, rows)]

@@ -2,7 +2,7 @@
 
     client = PolicyClient("ws://gpu-box:8765", api_key="...")
     meta = client.connect()            # the server's metadata handshake
-    reply = client.infer(obs, "go to the kitchen")
+    reply = client.infer(obs, "go to the kitchen", robot="go2")  # robot: the embodiment that acts
     reply.action, reply.reasoning, reply.timing_ms
 
 Raises ``ServerError`` for an error reply (the connection stays usable) and
@@ -139,11 +139,14 @@ class PolicyClient:
         t3 = time.perf_counter()
         return reply, (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
 
-    def infer(self, observation: Any, instruction: str, history: list | None = None, episode_id: str | None = None) -> InferReply:
+    def infer(self, observation: Any, instruction: str, history: list | None = None, episode_id: str | None = None,
+              robot: str | None = None) -> InferReply:
+        """``robot``: the embodiment that acts (one of the metadata's ``robots``); the policy then
+        answers with that robot's behaviors only. None: no restriction."""
         rid = self._next_id
         self._next_id += 1
         t0 = time.perf_counter()
-        msg = P.make_infer(rid, P.observation_to_wire(observation), instruction, history, episode_id)
+        msg = P.make_infer(rid, P.observation_to_wire(observation), instruction, history, episode_id, robot)
         build_ms = (time.perf_counter() - t0) * 1e3
         reply, pack_ms, rtt_ms, unpack_ms = self._roundtrip(msg)
         if reply.get("type") == P.MSG_ERROR:

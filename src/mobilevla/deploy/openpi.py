@@ -13,7 +13,10 @@ Observation keys (the first present wins):
   ``[T, H, W, 3]`` (the newest frame is used);
 * depth (optional): ``observation/depth``, ``depth``; metres, ``[H, W]`` or ``[T, H, W]``;
 * points (optional): ``observation/points``, ``points``; ``[N, 3 + C]`` in the robot frame;
-* the instruction: ``prompt`` (the same limits as ``instruction``).
+* the instruction: ``prompt`` (the same limits as ``instruction``);
+* the robot (optional): ``robot``, as in an ``infer`` request (one of the metadata's
+  ``robots``). openpi's client sends none unless the observation map holds it; without it
+  the policy chooses among all its behaviors, as for an ``infer`` request without one.
 
 Everything else (``observation/state``, wrist images, ...) is ignored. numpy and msgpack only.
 """

@@ -211,7 +211,10 @@ def make_infer(
     instruction: str,
     history: list[Any] | None = None,
     episode_id: str | None = None,
+    robot: str | None = None,
 ) -> dict[str, Any]:
+    """An ``infer`` message; ``robot``: the embodiment that acts (one of the metadata's
+    ``robots``), whose behaviors the policy chooses among; None: no restriction."""
     msg: dict[str, Any] = {
         "type": MSG_INFER,
         "v": PROTOCOL_VERSION,
@@ -223,7 +226,22 @@ def make_infer(
         msg["history"] = list(history)
     if episode_id is not None:
         msg["episode_id"] = str(episode_id)
+    if robot is not None:
+        msg[ROBOT_KEY] = str(robot)
     return msg
+
+
+ROBOT_KEY = "robot"  # the optional embodiment field of an infer (and an openpi) request
+
+
+def check_robot(value: Any, served: Any) -> str | None:
+    """The request's ``robot`` field: None (absent or nil: no restriction) or one of ``served``
+    (the metadata's ``robots``); anything else is ``ProtocolError(ERR_BAD_REQUEST)`` naming the field."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or value not in served:
+        raise ProtocolError(ERR_BAD_REQUEST, f"'{ROBOT_KEY}' must be one of {sorted(served)} or absent, got {_short(value)}")
+    return value
 
 
 def make_error(code: str, message: str, request_id: int | None = None) -> dict[str, Any]:
@@ -373,6 +391,8 @@ __all__ = [
     "make_infer",
     "make_error",
     "check_message",
+    "check_robot",
+    "ROBOT_KEY",
     "check_observation",
     "observation_to_wire",
     "wire_to_observation",

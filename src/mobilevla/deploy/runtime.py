@@ -8,7 +8,9 @@
 Safety holds whatever the network does: every command goes through ``SafetyFilter``; the
 ``Watchdog`` thread calls ``controller.stop()`` when no fresh command reached the controller
 within ``watchdog_s``; an error reply or a lost connection stops the robot at once, and the
-runtime reconnects with exponential backoff. numpy, msgpack and websockets only.
+runtime reconnects with exponential backoff. Every request names the robot that acts
+(``robot``: go2 or g1; for the simulator, the simulated one), so the policy answers with
+that robot's behaviors only. numpy, msgpack and websockets only.
 """
 
 from __future__ import annotations
@@ -65,8 +67,13 @@ class RobotRuntime:
         config: RuntimeConfig | None = None,
         on_step: Callable[[StepRecord], None] | None = None,
         keep_records: int = 10_000,
+        robot: str | None = None,
     ):
         self.controller = controller
+        # the embodiment each request names (one of the server's metadata robots); None: the
+        # controller's own (SimController.robot, else the controller's name: go2 / g1)
+        self.robot = robot
+        self.request_robot: str | None = None  # what the requests carry (set at connect time)
         self.client = client
         self.instruction = instruction
         self.config = config or RuntimeConfig()
@@ -94,10 +101,24 @@ class RobotRuntime:
             server = frozenset(str(b) for b in meta["behaviors"])
             behaviors = behaviors & server if behaviors is not None else server
         self.safety = SafetyFilter(limits, behaviors, self.safety.counts if self.safety else {})
+        self.request_robot = self._request_robot(meta)
         if self.preprocessor is None:
             self.preprocessor = Preprocessor(
                 meta.get("observation_spec", {}), self.controller.robot_T_camera, self.config.seed, self.config.num_points
             )
+
+    def _request_robot(self, meta: dict) -> str | None:
+        """The robot each request names: the one asked for (``ValueError`` when the server does
+        not serve it), else the controller's when the server serves it, else none (unrestricted)."""
+        served = meta.get("robots")
+        if self.robot is not None:
+            if served is not None and self.robot not in served:
+                raise ValueError(f"{getattr(self.client, 'url', 'server')}: the server serves the robots {list(served)}, "
+                                 f"not {self.robot!r}")
+            return self.robot
+        own = getattr(self.controller, "robot", None)
+        own = own if isinstance(own, str) else self.controller.name
+        return own if own in (served or ()) else None
 
     def _connect(self, result: RunResult, deadline: float) -> bool:
         """Connect with backoff until it works, the run is stopped, or the give-up time passes."""
@@ -168,7 +189,7 @@ class RobotRuntime:
                     pose = known_pose(obs)
                     sent = prompt_history(history, last_pose, pose, cfg.history_steps)  # the last command as the motion it produced
                     last_pose = pose
-                    reply: InferReply = self.client.infer(wire, self.instruction, sent)
+                    reply: InferReply = self.client.infer(wire, self.instruction, sent, robot=self.request_robot)
                 except ServerError as e:
                     self.controller.stop()
                     result.server_errors.append(str(e))

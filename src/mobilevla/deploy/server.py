@@ -8,7 +8,10 @@ with an error message on that connection only (whatever is wrong with it: every 
 while reading a frame is that frame's fault, never the server's); a batch that raises is
 retried request by request so that one robot's bad observation never fails another's.
 Requests are bounded before they are queued (``deploy.limits``). A map without our
-envelope is an openpi request (``deploy.openpi``), answered in openpi's layout.
+envelope is an openpi request (``deploy.openpi``), answered in openpi's layout. A request
+may name its robot (``robot``, one of the metadata's ``robots``); each row of a batch goes
+to ``infer_batch`` with its own robot, so robots of different kinds share a batch and each
+gets its own embodiment's behaviors.
 
     backend = MobileVLABackend.from_checkpoint("ckpt/")
     with run_server_in_thread(backend, ServerConfig(port=0)) as handle:
@@ -27,6 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, Sequence
 
+from ..sim.robots import ROBOTS
 from ..types import Observation, PolicyOutput
 from . import openpi
 from . import protocol as P
@@ -40,12 +44,14 @@ class PolicyBackend(Protocol):
     """What the server needs from a policy."""
 
     def metadata(self) -> dict[str, Any]:
-        """model_id, behaviors, action_limits, observation_spec, control_rate_hz (docs/protocol.md)."""
+        """model_id, behaviors, action_limits, observation_spec, control_rate_hz (docs/protocol.md);
+        optionally robots (the embodiments a request may name; default: ``sim.robots``)."""
 
     def infer_batch(
-        self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[list | None]
+        self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[list | None],
+        robots: Sequence[str | None] | None = None,
     ) -> list[PolicyOutput]:
-        ...
+        """One output per row; ``robots``: each row's embodiment (None: unrestricted)."""
 
 
 @dataclass
@@ -55,6 +61,7 @@ class _Pending:
     observation: Observation
     instruction: str
     history: list | None
+    robot: str | None  # the embodiment the request named (None: unrestricted)
     t_enqueued: float
     decode_ms: float
     future: asyncio.Future = field(repr=False)
@@ -78,6 +85,9 @@ class PolicyServer:
         self.api_key = api_key or None
         meta = dict(backend.metadata())
         self._spec = meta.get("observation_spec", {})
+        # the embodiments a request may name (protocol.check_robot)
+        meta["robots"] = sorted(str(r) for r in (meta.get("robots") or ROBOTS))
+        self._robots = frozenset(meta["robots"])
         self._metadata = {
             "type": P.MSG_METADATA,
             "v": P.PROTOCOL_VERSION,
@@ -146,6 +156,7 @@ class PolicyServer:
             openpi_mode = self.config.openpi and openpi.is_openpi_request(msg)
             if openpi_mode:
                 instruction, history = self._check_text(msg, openpi.PROMPT_KEY)
+                robot = P.check_robot(msg.get(P.ROBOT_KEY), self._robots)
                 wire = P.check_observation(openpi.openpi_to_wire(msg, self._spec), self._spec)
             else:
                 msg = P.check_message(msg)
@@ -158,6 +169,7 @@ class PolicyServer:
                 if mtype != P.MSG_INFER:
                     raise P.ProtocolError(P.ERR_BAD_REQUEST, f"unknown message type {mtype!r} (infer, ping, reset)")
                 instruction, history = self._check_text(msg, "instruction")
+                robot = P.check_robot(msg.get(P.ROBOT_KEY), self._robots)
                 wire = P.check_observation(msg.get("observation"), self._spec)
             obs = P.wire_to_observation(wire)
         except P.ProtocolError as e:
@@ -168,7 +180,7 @@ class PolicyServer:
         decode_ms = (time.perf_counter() - t0) * 1e3
         fut = asyncio.get_running_loop().create_future()
         assert self._queue is not None
-        self._queue.put_nowait(_Pending(conn_id, rid, obs, instruction, history, time.perf_counter(), decode_ms, fut))
+        self._queue.put_nowait(_Pending(conn_id, rid, obs, instruction, history, robot, time.perf_counter(), decode_ms, fut))
         reply = await fut
         return openpi.openpi_reply(reply) if openpi_mode else reply
 
@@ -216,7 +228,8 @@ class PolicyServer:
         self.stats["max_batch_seen"] = max(self.stats["max_batch_seen"], n)
         try:
             outs: list[PolicyOutput | Exception] = list(
-                self.backend.infer_batch([p.observation for p in batch], [p.instruction for p in batch], [p.history for p in batch])
+                self.backend.infer_batch([p.observation for p in batch], [p.instruction for p in batch], [p.history for p in batch],
+                                         robots=[p.robot for p in batch])
             )
             if len(outs) != n:
                 raise RuntimeError(f"backend returned {len(outs)} outputs for {n} requests")
@@ -228,7 +241,7 @@ class PolicyServer:
                 outs = []
                 for p in batch:
                     try:
-                        outs.append(self.backend.infer_batch([p.observation], [p.instruction], [p.history])[0])
+                        outs.append(self.backend.infer_batch([p.observation], [p.instruction], [p.history], robots=[p.robot])[0])
                     except Exception as e1:
                         outs.append(e1)
         infer_ms = (time.perf_counter() - t0) * 1e3
@@ -254,6 +267,7 @@ class PolicyServer:
                     "type": P.MSG_ACTION,
                     "v": P.PROTOCOL_VERSION,
                     "id": p.request_id,
+                    "robot": p.robot,  # the embodiment whose behaviors were chosen among (None: all)
                     "action": out.action.to_dict(),
                     "reasoning": out.reasoning,
                     "answer": out.answer,

@@ -140,10 +140,13 @@ PRESETS: dict[str, ExperimentConfig] = {
     ),
 }
 
-# The longer recipe (at most 2 hours on 2 cores, stage times summed): quick plus one round of
-# DAgger on its training episodes (eval.rollouts; docs/training.md)
-PRESETS["study"] = replace(PRESETS["quick"], name="study", dagger_rounds=1, dagger_episodes=100, dagger_beta=0.5,
-                           dagger_steps=500)
+# The longer recipe (at most 2 hours on 2 cores, stage times summed): quick with the tiny
+# encoders' vision pretraining three times longer (2400 steps instead of 800). Chosen on
+# val_unseen over three training seeds: seed-mean SR 26.8 against quick's 17.8 on the same 200
+# episodes, exact McNemar on the 600 (seed, episode) pairs p = 1e-5
+# (docs/experiments/2026-12-17-longer-vision-pretraining.md). DAgger (dagger_rounds) stays
+# available; one round on one seed showed no difference (docs/experiments/2026-12-17-dagger-one-round.md).
+PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),
 # without the QUARD / G1 baselines and the HTML pages: the ablation tables' middle size
@@ -168,7 +171,7 @@ PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", v
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
-    "study": "quick + one DAgger round, at most 2 h",
+    "study": "quick with 2400 vision pretraining steps instead of 800, at most 2 h",
     "medium": "quick with 48 training episodes and 800 SFT-2 steps, for the ablation tables",
     "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
     "multitask-smoke": "multitask at test size",

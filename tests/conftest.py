@@ -27,3 +27,18 @@ def lockstep_ckpt(tmp_path_factory):
     corpus = ["<think>the goal is not in view yet, so I walk on</think><answer>move forward 25 cm</answer>",
               "<think>I have reached the goal, so I stop.</think><answer>stop</answer>"] * 20
     return MobileVLAPolicy.build(cfg, corpus=corpus).save_pretrained(tmp_path_factory.mktemp("ck") / "final")
+
+
+def overfit(pol, batch, steps: int, lr: float = 1e-2) -> None:
+    """``steps`` AdamW steps of the full SFT loss (L_CoT + L_loc + L_beh) on one collated batch:
+    the tests' way to make a small policy reproduce a record."""
+    import torch
+
+    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=lr)
+    pol.train()
+    for _ in range(steps):
+        out = pol(batch)
+        loss = out["loss_cot"] + out["loss_loc"] + out["loss_beh"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()

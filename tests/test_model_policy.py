@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import overfit
 from mobilevla.config import load_config
 from mobilevla.model import MobileVLAPolicy
 from mobilevla.model.generation import generate as gen_fn
@@ -38,14 +39,7 @@ def trained():
     pol = MobileVLAPolicy.build(cfg, corpus=[TARGET, INSTR])
     ex = pol.processor.encode(_obs(), INSTR, target=TARGET, action=ACTION)
     batch = pol.processor.collate([ex])
-    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-2)
-    pol.train()
-    for _ in range(60):
-        out = pol(batch)
-        loss = out["loss_cot"] + out["loss_loc"] + out["loss_beh"]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    overfit(pol, batch, 60)
     pol.eval()
     yield pol, batch
     torch.set_num_threads(threads)

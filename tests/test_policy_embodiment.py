@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import overfit
 from mobilevla.config import load_config
 from mobilevla.experiments.presets import DEMO_MODEL
 from mobilevla.model import MobileVLAPolicy
@@ -92,14 +93,7 @@ def test_the_parsing_interface_refuses_another_robots_behavior():
         obs = Observation(rgb=r.integers(0, 255, (3, 80, 80, 3), dtype=np.uint8), depth=(r.random((3, 80, 80)) * 5).astype(np.float32),
                           points=r.normal(size=(700, 3)).astype(np.float32))
         batch = pol.processor.collate([pol.processor.encode(obs, instr, target=target, action=TaskAction(0.2, 0.0, 0.1, "grasp"))])
-        opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-2)
-        pol.train()
-        for _ in range(80):
-            out = pol(batch)
-            loss = out["loss_cot"] + out["loss_loc"] + out["loss_beh"]
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+        overfit(pol, batch, 80)
         pol.action_interface = "parsing"
         free = pol.act(obs, instr)
         assert free.answer == '{"velocity":[0.2,0.0,0.1],"behavior":"grasp"}' and free.action == TaskAction(0.2, 0.0, 0.1, "grasp")

@@ -30,6 +30,9 @@ class TeacherConfig:
     max_tokens: int = 512
     max_images: int = 4  # frames sent per request (the latest ones)
     cache: str = ""  # sqlite file; "" = <out>/work/teacher_cache.sqlite, "off" = no cache
+    # template teacher: the goal-check layout (data.template_teacher.GOAL_CHECK_VERSION): name the
+    # goal with its colour, list the objects in view, then say whether the goal is among them
+    goal_check: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in ("template", "openai"):

@@ -26,6 +26,13 @@ from ..schema import format_output
 from .teacher_base import TeacherReply
 
 TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view; v3: one decision token (module doc)
+# The goal-check layout (``TeacherConfig.goal_check``): a step / nav rationale names the goal with
+# its colour ("... get to the beige chair ..."), lists the objects in view (the goal among them
+# whenever it is in view), and only then says whether the goal is in view. The claim then follows
+# from two earlier sentences of the same text (the named goal, the listed objects) instead of being
+# read off the image before anything else is said: without it, 53 of a policy's 103 stops far from
+# the goal claimed an object of the goal's category in another colour.
+GOAL_CHECK_VERSION = TEMPLATE_VERSION + "-goal-check"
 
 
 def _rng(key: str) -> random.Random:
@@ -49,9 +56,19 @@ def _obj(o: dict[str, Any]) -> str:
     return f"the {color}{o['category']} {o['distance_m']:g} m {_direction(o['bearing_deg'])}"
 
 
-def _goal_sentence(rng: random.Random, targets: list[str], instruction: str) -> str:
+def _goal_name(f: dict[str, Any]) -> str:
+    """The goal object's colour and category ("beige chair") from ``facts["goal"]`` ("the beige
+    chair in the living room"); "" when the trajectory has no goal object."""
+    return _norm(f.get("goal") or "").removeprefix("the ").split(" in the ")[0]
+
+
+def _goal_sentence(rng: random.Random, targets: list[str], instruction: str, goal: str = "") -> str:
+    """``goal``: the goal's colour and category, said instead of the last target's bare category
+    when that category is the goal's (the goal-check layout)."""
     if targets:
         t = targets[-1] if len(targets) > 1 else targets[0]
+        if goal and _norm(goal).endswith(_norm(t)):
+            t = goal
         via = f" by way of the {targets[0]}" if len(targets) > 1 and targets[0] != t else ""
         return rng.choice([
             f"The instruction asks me to get to the {t}{via}.",
@@ -70,14 +87,11 @@ def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> 
     """Whether the goal object is among the objects in view: the trajectory's goal object
     (``facts["goal"]``, e.g. "the green stool in the office") or else the instruction's last
     named landmark."""
-    objects = f.get("objects", [])
-    desc = _norm(f.get("goal") or "")
-    if desc:
-        name = desc.removeprefix("the ").split(" in the ")[0]
-        seen = [o for o in objects if _norm(f"{o.get('color') or ''} {o['category']}") == name or _norm(o["category"]) == name]
+    if _goal_name(f):
+        seen = _goal_objects(f)
     elif targets:
         name = _norm(targets[-1])
-        seen = [o for o in objects if _norm(o["category"]) == name]
+        seen = [o for o in f.get("objects", []) if _norm(o["category"]) == name]
     else:
         return ""
     if not seen:
@@ -87,6 +101,24 @@ def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> 
     where = f"{o['distance_m']:g} m {_direction(o['bearing_deg'])}"
     cat = _norm(o["category"])
     return rng.choice([f"The goal is in view: the {color}{cat}, {where}.", f"The goal is in sight: the {color}{cat}, {where}."])
+
+
+def _goal_objects(f: dict[str, Any]) -> list[dict[str, Any]]:
+    """The objects in view that are the goal object (``facts["goal"]``), nearest first."""
+    name = _goal_name(f)
+    if not name:
+        return []
+    return [o for o in f.get("objects", []) if _norm(f"{o.get('color') or ''} {o['category']}") == name or _norm(o["category"]) == name]
+
+
+def _listed_objects(f: dict[str, Any], n: int = 3) -> list[dict[str, Any]]:
+    """The ``n`` nearest objects in view, the nearest goal object among them when one is in view."""
+    objects = list(f.get("objects", []))
+    shown = objects[:n]
+    goal = _goal_objects(f)
+    if goal and not any(o is goal[0] for o in shown):
+        shown = [*shown[: n - 1], goal[0]]
+    return shown
 
 
 def _where(rng: random.Random, f: dict[str, Any]) -> str:
@@ -163,8 +195,11 @@ class TemplateTeacher:
     """Offline teacher; deterministic; grounded only in the request's labelled facts."""
 
     name = "template"
-    version = TEMPLATE_VERSION
     concurrency = 1
+
+    def __init__(self, goal_check: bool = False):
+        self.goal_check = goal_check  # the goal-check layout (GOAL_CHECK_VERSION)
+        self.version = GOAL_CHECK_VERSION if goal_check else TEMPLATE_VERSION
 
     def annotate(self, request) -> TeacherReply:
         rng = _rng(request.id)
@@ -172,9 +207,13 @@ class TemplateTeacher:
         g = request.granularity
         if g == "episode":
             reasoning = self._episode(rng, request)
+        elif self.goal_check:
+            parts = [_goal_sentence(rng, request.targets, request.instruction, _goal_name(f)), _where(rng, f),
+                     _seen(rng, _listed_objects(f)), _goal_in_view(rng, request.targets, f), _clearance(rng, f)]
         else:
             parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f),
                      _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
+        if g != "episode":
             if g == "step":
                 parts.append(_decision(rng, f["action"]))
             else:

@@ -74,24 +74,31 @@ class Pipeline:
         folder = self.shared / "trajectories"
         return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
 
+    def _data_config(self, mix: dict[str, float], seed: int):
+        """The data engine's config of this experiment (its rationale facts and teacher layout)."""
+        from ..data.config import DataConfig, TeacherConfig
+
+        return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check))
+
     def data(self, traj: dict[str, Any]) -> Path:
-        from ..data.config import DataConfig
 
         p = self.p
-        base = self.shared / ("data" if p.step_facts == "observable" else f"data-{p.step_facts}")
+        base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
+                              + ("-goal-check" if p.goal_check else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
 
-            dcfg = DataConfig(mix=dict(p.mix), seed=p.seed, step_facts=p.step_facts)
+            dcfg = self._data_config(mix=dict(p.mix), seed=p.seed)
             res = generate(load_sources(traj["trajectories"]), d, dcfg, progress=self.progress)
             return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
 
-        from ..data.template_teacher import TEMPLATE_VERSION
+        from ..data.template_teacher import GOAL_CHECK_VERSION, TEMPLATE_VERSION
 
         # the teacher's version too: a folder written by an older template is refused, not reused
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen,
-                               {"mix": p.mix, "step_facts": p.step_facts, "teacher": TEMPLATE_VERSION})
+                               {"mix": p.mix, "step_facts": p.step_facts,
+                                "teacher": GOAL_CHECK_VERSION if p.goal_check else TEMPLATE_VERSION})
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:
             return ds
@@ -163,7 +170,6 @@ class Pipeline:
         p = self.p
         if p.dagger_rounds <= 0:
             return init
-        from ..data.config import DataConfig
         from ..train.sft import train_sft
 
         ckpt, extra = init, []
@@ -181,7 +187,7 @@ class Pipeline:
                                                  image_size=p.image_size, visible_stop_m=p.expert_visible_stop_m,
                                                  face_turn_frac=p.expert_face_turn_frac, max_steps=p.model_max_steps,
                                                  progress=self.progress, executor=self.executor, workers=p.workers)
-                res = generate(load_sources(folders), d / "data", DataConfig(mix={"step": 1.0}, seed=p.seed + r, step_facts=p.step_facts),
+                res = generate(load_sources(folders), d / "data", self._data_config(mix={"step": 1.0}, seed=p.seed + r),
                                progress=self.progress)
                 from ..trajectory import Trajectory
 

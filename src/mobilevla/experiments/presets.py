@@ -46,6 +46,8 @@ class ExperimentConfig:
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
     # what step / nav rationales may state (data.step_facts): observable | privileged
     step_facts: str = "observable"
+    # the template teacher's goal-check layout (data.TeacherConfig.goal_check)
+    goal_check: bool = False
     # training
     # vision pretraining of the tiny encoders before SFT (train.vision_pretrain; 0: off, the
     # encoders then start from random weights and learn through the language loss only)

@@ -177,6 +177,38 @@ def test_template_teacher_says_whether_the_goal_object_is_in_view():
     assert _goal_in_view(random.Random(0), [], {"objects": [chair]}) == ""
 
 
+def test_goal_check_layout_names_the_goal_lists_it_then_claims_it():
+    from types import SimpleNamespace
+
+    from mobilevla.data.template_teacher import GOAL_CHECK_VERSION, TEMPLATE_VERSION, TemplateTeacher
+
+    near = [{"category": c, "color": "black", "bearing_deg": 0, "distance_m": d} for c, d in (("table", 0.9), ("tv", 1.0), ("lamp", 1.2))]
+    goal = {"category": "chair", "color": "beige", "bearing_deg": 40, "distance_m": 2.5}
+    other = {"category": "chair", "color": "black", "bearing_deg": 0, "distance_m": 1.1}
+    action = {"vx": 0.8, "vy": 0.0, "omega": 0.5, "behavior": "locomotion"}
+
+    def request(objects):
+        facts = {"goal": "the beige chair in the living_room", "room": "living_room", "objects": objects,
+                 "obstacle_ahead_m": 2.0, "action": action}
+        return SimpleNamespace(id="ep-step-0003", granularity="step", facts=facts, targets=["sofa", "chair"],
+                               instruction="Turn left at the gray sofa. Stop next to the beige chair.",
+                               expert_answer='{"velocity":[0.8,0.0,0.5],"behavior":"locomotion"}')
+
+    assert TemplateTeacher().version == TEMPLATE_VERSION and TemplateTeacher(goal_check=True).version == GOAL_CHECK_VERSION
+    # the goal is the fifth-nearest object in view: it is still listed, and the claim comes after the list
+    text = TemplateTeacher(goal_check=True).annotate(request([*near, other, goal])).text
+    assert "beige chair by way of the sofa" in text
+    listed, claim = text.index("the beige chair 2.5 m"), text.index("The goal is in")
+    assert listed < claim and "the goal is in view: the beige chair" in text.lower().replace("in sight", "in view")
+    # a chair of another colour is listed but is not the goal
+    text = TemplateTeacher(goal_check=True).annotate(request([*near[:2], other])).text
+    assert "black chair 1.1 m" in text and ("The goal is not in view" in text or "The goal is not in sight" in text)
+    # the default layout is unchanged: the claim first, the goal by its category
+    text = TemplateTeacher().annotate(request([*near, other, goal])).text
+    assert "to the chair by way" in text or "for the chair by way" in text or "is the chair by way" in text
+    assert text.index("The goal is in") < text.index("the black table")
+
+
 def test_perturbed_steps_are_history_but_never_targets(tmp_path):
     """A DART-perturbed step (``StepLabel.perturbed``) gets no step or nav sample, ends a merged
     nav run, and still appears in the history of the steps after it."""

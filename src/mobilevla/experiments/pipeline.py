@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -49,6 +49,8 @@ class Pipeline:
         self.p = preset
         self.executor = executor  # mobilevla.executor.ExecutorConfig for the evaluation and the rollouts (None: local)
         self.v = variant or Variant()
+        if self.v.rationale is None and preset.cot_granularities is not None:
+            self.v = replace(self.v, rationale=tuple(preset.cot_granularities))
         self.out = Path(out)
         self.shared = Path(shared) if shared else self.out
         self.progress = progress

@@ -48,6 +48,9 @@ class ExperimentConfig:
     step_facts: str = "observable"
     # the template teacher's goal-check layout (data.TeacherConfig.goal_check)
     goal_check: bool = False
+    # granularities whose rationale the training data keeps (None: all; []: the paper's No-CoT,
+    # every rationale replaced by one constant sentence, answers and action targets unchanged)
+    cot_granularities: list[str] | None = None
     # training
     # vision pretraining of the tiny encoders before SFT (train.vision_pretrain; 0: off, the
     # encoders then start from random weights and learn through the language loss only)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -84,3 +85,16 @@ def test_a_demo_set_of_an_unknown_field_names_the_closest():
 
     with pytest.raises(SystemExit, match="unknown experiment field 'dagger_step'; did you mean 'dagger_steps'"):
         override_experiment(PRESETS["quick"], ["dagger_step=3"])
+
+
+def test_experiment_fields_choose_the_rationale_variant_and_the_teacher_layout():
+    from mobilevla.experiments.pipeline import Pipeline
+    from mobilevla.experiments.presets import PRESETS, override_experiment
+
+    p = override_experiment(PRESETS["study"], ["cot_granularities=[]", "goal_check=true"])
+    pipe = Pipeline(p, Path("/nonexistent"))
+    assert pipe.v.rationale == () and p.goal_check is True
+    cfg = pipe._data_config(mix={"step": 1.0}, seed=3)
+    assert cfg.teacher.goal_check is True and cfg.seed == 3
+    assert Pipeline(PRESETS["study"], Path("/nonexistent")).v.rationale is None
+    assert Pipeline(override_experiment(PRESETS["study"], ['cot_granularities=["episode"]']), Path("/x")).v.rationale == ("episode",)

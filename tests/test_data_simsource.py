@@ -185,7 +185,8 @@ def test_the_rationale_names_the_instructions_last_mentioned_object_as_the_targe
         assert m and canonical(m.group(1)) == goal[r["episode_id"]], (r["instruction"], r["output"][:120])
 
 
-def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings(smoke):
+@pytest.mark.parametrize("goal_check", [False, True], ids=["default", "goal-check"])
+def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings(smoke, goal_check):
     """template-v3: the goal's visibility is "The goal is" + "not" / "in" and the step's decision
     opens with "I" (the stop) or "So" (a move), whatever phrasing the sample's generator picks,
     so that greedy decoding is not pulled to the one answer with fewer surface forms (v2 wrote
@@ -199,7 +200,7 @@ def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings
     assert len(steps) > 20
     seen_states, decisions = set(), set()
     for q in steps:
-        think = TemplateTeacher().annotate(q).text.split("<think>")[1].split("</think>")[0]
+        think = TemplateTeacher(goal_check=goal_check).annotate(q).text.split("<think>")[1].split("</think>")[0]
         goal = q.facts["goal"].removeprefix("the ").split(" in the ")[0].replace("_", " ")
         in_view = any(f"{o.get('color') or ''} {o['category']}".strip().replace("_", " ") == goal for o in q.facts["objects"])
         sentence = next(s for s in think.split(". ") if s.startswith("The goal is"))
@@ -207,6 +208,9 @@ def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings
         stop = json.loads(q.expert_answer)["behavior"] == "stop"
         last = think.rsplit(". ", 1)[-1]
         assert last.startswith("I " if stop else "So I "), (q.expert_answer, think)
+        if goal_check and in_view:  # the goal is listed before it is claimed, with its colour
+            listed = think.find(goal, think.index(". ") + 2)  # after the goal sentence
+            assert 0 <= listed < think.index(sentence), think
         seen_states.add(in_view)
         decisions.add(stop)
     assert seen_states == {True, False} and decisions == {True, False}

@@ -30,8 +30,8 @@ TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view;
 # its colour ("... get to the beige chair ..."), lists the objects in view (the goal among them
 # whenever it is in view), and only then says whether the goal is in view. The claim then follows
 # from two earlier sentences of the same text (the named goal, the listed objects) instead of being
-# read off the image before anything else is said: without it, 53 of a policy's 103 stops far from
-# the goal claimed an object of the goal's category in another colour.
+# read off the image before anything else is said: without it, 54 of a policy's 103 stops far from
+# the goal claimed an object of the goal's category in another colour (tools/stop_claims.py).
 GOAL_CHECK_VERSION = TEMPLATE_VERSION + "-goal-check"
 
 
@@ -113,8 +113,7 @@ def _goal_objects(f: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _listed_objects(f: dict[str, Any], n: int = 3) -> list[dict[str, Any]]:
     """The ``n`` nearest objects in view, the nearest goal object among them when one is in view."""
-    objects = list(f.get("objects", []))
-    shown = objects[:n]
+    shown = f.get("objects", [])[:n]
     goal = _goal_objects(f)
     if goal and not any(o is goal[0] for o in shown):
         shown = [*shown[: n - 1], goal[0]]

@@ -95,12 +95,11 @@ class Pipeline:
             res = generate(load_sources(traj["trajectories"]), d, dcfg, progress=self.progress)
             return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
 
-        from ..data.template_teacher import GOAL_CHECK_VERSION, TEMPLATE_VERSION
+        from ..data.template_teacher import TemplateTeacher
 
         # the teacher's version too: a folder written by an older template is refused, not reused
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen,
-                               {"mix": p.mix, "step_facts": p.step_facts,
-                                "teacher": GOAL_CHECK_VERSION if p.goal_check else TEMPLATE_VERSION})
+                               {"mix": p.mix, "step_facts": p.step_facts, "teacher": TemplateTeacher(goal_check=p.goal_check).version})
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:
             return ds

@@ -59,6 +59,21 @@ def test_episode_terms_by_hand():
     assert episode_terms(_infos([5.0], [(0, 0)])) == {"success": 0.0, "progress": 0.0, "spl": 0.0, "collision": 0.0}
 
 
+def test_progress_needs_stop_pays_progress_only_to_rollouts_that_stop():
+    from mobilevla.train.closed_loop import episode_terms
+
+    walk = ([6.0, 4.0, 2.5], [(0, 0), (3, 0), (3, 4)], [False, False])
+    # stopped: the same progress either way
+    assert episode_terms(_infos(*walk, stopped=True), progress_needs_stop=True)["progress"] == pytest.approx(3.5 / 6.0)
+    # never stopped: no credit for walking on ...
+    assert episode_terms(_infos(*walk), progress_needs_stop=True)["progress"] == 0.0
+    assert episode_terms(_infos(*walk))["progress"] == pytest.approx(3.5 / 6.0)
+    # ... but walking away still costs, stopped or not
+    away = ([4.0, 5.0, 6.0], [(0, 0), (1, 0), (2, 0)], [False, False])
+    assert episode_terms(_infos(*away), progress_needs_stop=True)["progress"] == pytest.approx(-0.5)
+    assert episode_terms(_infos(*away, stopped=True), progress_needs_stop=True)["progress"] == pytest.approx(-0.5)
+
+
 def test_episode_terms_on_scripted_rollouts():
     """Scripted rollouts in the simulator on a training start state: the expert walking to the
     goal and stopping succeeds; turning in place and stopping stays put and fails."""

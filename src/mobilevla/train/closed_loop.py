@@ -14,7 +14,9 @@ produced (``history.prompt_history``).
 A rollout's terms (``episode_terms``, on the env's per-step ``info``):
 
     S    = 1[stopped and d_T < 3 m]                     (the suite's success)
-    P    = clip((d_0 - d_T) / d_0, -1, 1)                (progress along the geodesic)
+    P    = clip((d_0 - d_T) / d_0, -1, 1)                (progress along the geodesic; with
+                                                          progress_needs_stop, min(P, 0) for a
+                                                          rollout that never stops)
     SPL  = S * d_0 / max(p, d_0)                         (p = path length, d_0 = the shortest path)
     C    = (decisions whose step collided) / decisions
     R_mov, R_beh, R_fmt: the paper's step rewards, averaged over the rollout's decisions
@@ -46,11 +48,13 @@ from .scoring import Sequences
 EPISODE_TERMS = ("success", "progress", "spl", "collision")
 
 
-def episode_terms(infos: Sequence[dict[str, Any]], success_m: float | None = None) -> dict[str, float]:
+def episode_terms(infos: Sequence[dict[str, Any]], success_m: float | None = None, progress_needs_stop: bool = False) -> dict[str, float]:
     """S, P, SPL and C of one rollout from its env infos (the reset's, then one per step).
 
     Each info needs ``geodesic_distance_m``, ``position`` ([x, y, ...]), ``stopped`` and
-    (steps) ``collided``. ``success_m``: the success distance (default the suites' 3 m)."""
+    (steps) ``collided``. ``success_m``: the success distance (default the suites' 3 m).
+    ``progress_needs_stop``: a rollout that never stops keeps only its negative progress
+    (walking away still costs; walking on without stopping earns nothing)."""
     if success_m is None:
         from ..tasks.suites import SUCCESS_DISTANCE_M
 
@@ -60,6 +64,8 @@ def episode_terms(infos: Sequence[dict[str, Any]], success_m: float | None = Non
     d0, dT = float(infos[0]["geodesic_distance_m"]), float(infos[-1]["geodesic_distance_m"])
     success = float(bool(infos[-1].get("stopped")) and dT < success_m)
     progress = max(-1.0, min(1.0, (d0 - dT) / d0)) if d0 > 0 else float(dT <= 0)
+    if progress_needs_stop and not infos[-1].get("stopped"):
+        progress = min(progress, 0.0)
     xy = [(float(i["position"][0]), float(i["position"][1])) for i in infos]
     path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(xy, xy[1:]))
     spl = success * d0 / max(path, d0) if d0 > 0 else success
@@ -251,7 +257,7 @@ class ClosedLoopGroups:
         names, weights = rollout_reward_terms(self.cl, reward_cfg)
         rows = []
         for p in plays:
-            ep_terms = episode_terms(p.infos)
+            ep_terms = episode_terms(p.infos, progress_needs_stop=self.cl.progress_needs_stop)
             per_step = step_terms[p.rows] if p.rows else torch.full((1, step_terms.shape[1]), float("nan"))
             rows.append([ep_terms[k] for k in EPISODE_TERMS] + torch.nanmean(per_step, 0).tolist())
         per_func = torch.tensor(rows, dtype=torch.float32)  # (R, K)

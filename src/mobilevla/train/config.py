@@ -55,6 +55,10 @@ class ClosedLoopConfig:
     history_steps: int = 4  # state-action pairs in the prompt, as the evaluation's checkpoint policy
     lambda_success: float = 1.0  # S: stopped within the success distance (3 m)
     lambda_progress: float = 1.0  # P: (d_0 - d_T) / d_0 along the geodesic, clipped to [-1, 1]
+    # P only for a rollout that stops (one that never stops keeps min(P, 0)): with P paid to every
+    # rollout, closed-loop GRPO from the study policy learned not to stop
+    # (docs/experiments/2026-12-17-closed-loop-grpo-pilot.md)
+    progress_needs_stop: bool = False
     lambda_spl: float = 0.5  # SPL: S * l / max(p, l), l = start geodesic distance, p = path length
     lambda_collision: float = 0.5  # C: fraction of decisions whose step collided
     # the step rewards' targets: the simulator expert's decision at each visited state

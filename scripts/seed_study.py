@@ -83,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                            trace=False, progress=False)
     if args.no_summary or not args.runs:
         return 0
-    md = [f"# Seed study: preset `{args.preset}`, {args.episodes} {args.split} episodes, fit on {args.fit} training episodes", ""]
+    md = [f"# Seed study: {', '.join(Path(r).name for r in args.runs)}; {args.episodes} {args.split} episodes of the `{args.preset}` "
+          f"episode shape, fit on {args.fit} training episodes", ""]
     for split in sets:
         fwd = log_rows(out / f"forward-{split}")
         md += [f"## {split}", "", "| row | SR [95% CI] | OS | NE (m) | SPL | vs forward-only: only row / only forward, exact McNemar p |",

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--nav-only needs one log folder per --runs entry ({len(args.runs)}), got {len(args.nav_only)}")
 
     from mobilevla.eval.metrics import suite_rows_of_run
-    from mobilevla.eval.stats import compare_rows, seed_ci, wilson_ci
+    from mobilevla.eval.stats import compare_rows, metric_intervals, seed_ci
 
     runs = [Path(r) for r in args.runs]
     summary: dict = {"runs": [str(r) for r in runs], "alpha": ALPHA, "suites": {}}
@@ -60,19 +60,15 @@ def main(argv: list[str] | None = None) -> int:
         md += [f"## {title}", "", "| seed | model | random | forward-only | oracle | vs random | vs forward-only |",
                "| --- | --- | --- | --- | --- | --- | --- |"]
 
-        def cell(rs: list[dict]) -> str:
-            k, n = int(sum(r["SR"] for r in rs)), len(rs)
-            lo, hi = wilson_ci(k, n)
-            return f"{100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
-
         pooled: dict[str, list[dict]] = {name: [] for name in rows}
         for k, run in enumerate(runs):
             seed_res = {"run": str(run), "episodes": len(rows[args.model][k])}
             cells = []
             for name in rows:
                 rs = rows[name][k]
-                seed_res[name] = 100 * sum(r["SR"] for r in rs) / len(rs) if rs else None
-                cells.append(cell(rs) if rs else "")
+                sr = metric_intervals(rs, ("SR",))["SR"] if rs else None  # Wilson
+                seed_res[name] = sr.value if sr else None
+                cells.append(sr.fmt() if sr else "")
                 pooled[name] += _tagged(rs, k)
             vs = []
             for b in ("random", "forward"):
@@ -108,7 +104,7 @@ def nav_only_comparison(mine: list[list[dict]], logs: list[Path], runs: list[Pat
     """The multitask policy's R2R-style rows against the navigation-only policy's, same seed and
     episodes: exact McNemar per seed and pooled, and the seed means with their intervals."""
     from mobilevla.eval.metrics import suite_rows_of_run
-    from mobilevla.eval.stats import compare_rows, seed_ci, wilson_ci
+    from mobilevla.eval.stats import compare_rows, metric_intervals, seed_ci
 
     md = ["### R2R-style: multitask against navigation-only (same seed, same episodes)", "",
           "| seed | navigation-only log | SR multitask / navigation-only | navigation-only 95% CI | only multitask / only navigation-only, exact McNemar p |",
@@ -122,11 +118,10 @@ def nav_only_comparison(mine: list[list[dict]], logs: list[Path], runs: list[Pat
         if not theirs:
             raise SystemExit(f"{log}: no episodes.jsonl (the navigation-only policy's R2R-style test log)")
         c = compare_rows(rows, theirs, alpha=0.05)
-        kk = int(sum(r["SR"] for r in theirs))
-        lo, hi = wilson_ci(kk, len(theirs))
+        iv = metric_intervals(theirs, ("SR",))["SR"]
         nav_srs.append(c.sr_b)
-        out["seeds"].append({"run": str(run), "log": str(log), **c.to_dict(), "nav_only_ci": [100 * lo, 100 * hi]})
-        md.append(f"| {run.name} | {log} | {c.sr_a:.1f} / {c.sr_b:.1f} | [{100 * lo:.1f}, {100 * hi:.1f}] | "
+        out["seeds"].append({"run": str(run), "log": str(log), **c.to_dict(), "nav_only_ci": [iv.lo, iv.hi]})
+        md.append(f"| {run.name} | {log} | {c.sr_a:.1f} / {c.sr_b:.1f} | [{iv.lo:.1f}, {iv.hi:.1f}] | "
                   f"{c.only_a} / {c.only_b}, p = {c.p_mcnemar:.2g} |")
         pa += _tagged(rows, k)
         pb += _tagged(theirs, k)
@@ -134,7 +129,7 @@ def nav_only_comparison(mine: list[list[dict]], logs: list[Path], runs: list[Pat
         c = compare_rows(pa, pb, alpha=0.05)
         lo, hi = seed_ci(nav_srs)
         mean = sum(nav_srs) / len(nav_srs)
-        mine_mean = c.sr_a
+        mine_mean = res["seed_mean"][0]
         out["pooled"] = c.to_dict()
         out["nav_only_seed_mean"] = [mean, lo, hi]
         out["multitask_seed_mean_within"] = lo <= mine_mean <= hi

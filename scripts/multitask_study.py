@@ -24,7 +24,7 @@ import json
 from pathlib import Path
 
 SUITES = (("r2r", "R2R-style SR"), ("rxr", "RxR-style SR"), ("quard", "QUARD average"), ("g1", "G1 Full average"))
-ALPHA = 0.01  # the level of the done-when's claims
+ALPHA = 0.01  # the level of the claims
 
 
 def _tagged(rows: list[dict], k: int) -> list[dict]:

@@ -11,8 +11,9 @@ file names the trained checkpoint), the learned-decoder policy plays:
 
 Forward-only, random and the oracle play the same episodes once. Every evaluation folder is
 resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
-95% intervals, exact McNemar against forward-only, and over seeds the mean with a Student-t
-interval. Nothing is chosen here: the episode sets are fixed before anything is run.
+95% intervals, exact McNemar against forward-only, over seeds the mean with a Student-t
+interval, and how each row's episodes ended (``failure_table``: the episode browser's failure
+causes). Nothing is chosen here: the episode sets are fixed before anything is run.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             summary.setdefault("seed_mean", {})[split] = {"SR": [mean, lo, hi], "seeds": srs}
             md.append(f"| **mean over {len(srs)} seeds** | {mean:.1f} [{lo:.1f}, {hi:.1f}] (Student t) | | | | |")
         md.append("")
+        md += failure_table(out, split, [Path(r).name for r in args.runs] + ["forward", "random"], summary)
         if args.baseline_runs:
             md += recipe_comparison(out, split, args.runs, args.baseline_runs, summary)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,6 +116,27 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.md").write_text("\n".join(md), encoding="utf-8")
     print("\n".join(md))
     return 0
+
+
+def failure_table(out: Path, split: str, names: list[str], summary: dict) -> list[str]:
+    """How the episodes of each row ended: success or the episode browser's failure cause
+    (``eval.browser.failure_cause``: stopped 3 m or more from the goal, came within 3 m and never
+    stopped, out of steps blocked by collisions, out of steps never within 3 m)."""
+    from mobilevla.eval.browser import CAUSES, failure_cause
+    from mobilevla.io import read_jsonl_values
+
+    causes = ("stop_far", "passed_no_stop", "blocked", "timeout")
+    md = [f"### How the episodes ended, {split}", "", "| row | success | " + " | ".join(CAUSES[c] for c in causes) + " |",
+          "| --- | --- | " + " | ".join("---" for _ in causes) + " |"]
+    res = summary.setdefault("endings", {}).setdefault(split, {})
+    for name in names:
+        recs = {r["episode_id"]: r for r in read_jsonl_values(out / f"{name}-{split}" / "episodes.jsonl")}
+        counts = {"success": 0, **{c: 0 for c in causes}}
+        for r in recs.values():
+            counts[failure_cause(r) or "success"] += 1
+        res[name] = counts
+        md.append(f"| {name} | " + " | ".join(str(counts[k]) for k in ("success", *causes)) + " |")
+    return md + [""]
 
 
 def recipe_comparison(out: Path, split: str, runs: list[str], baselines: list[str], summary: dict) -> list[str]:

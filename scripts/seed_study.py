@@ -130,9 +130,8 @@ def failure_table(out: Path, split: str, names: list[str], summary: dict) -> lis
           "| --- | --- | " + " | ".join("---" for _ in causes) + " |"]
     res = summary.setdefault("endings", {}).setdefault(split, {})
     for name in names:
-        recs = {r["episode_id"]: r for r in read_jsonl_values(out / f"{name}-{split}" / "episodes.jsonl")}
         counts = {"success": 0, **{c: 0 for c in causes}}
-        for r in recs.values():
+        for r in read_jsonl_values(out / f"{name}-{split}" / "episodes.jsonl"):
             counts[failure_cause(r) or "success"] += 1
         res[name] = counts
         md.append(f"| {name} | " + " | ".join(str(counts[k]) for k in ("success", *causes)) + " |")

@@ -1,17 +1,22 @@
 """scripts/seed_study.py's table of how episodes ended, on real evaluation logs: the runner plays
-forward-only and the oracle on R2R-style validation episodes; the table's counts are checked
-against each episode's own log (stopped, distances to the goal, success)."""
+random, forward-only and the oracle on R2R-style validation episodes; the table's counts are
+checked against each episode's own log (stopped, distances to the goal, collisions, success).
+The oracle's log with its final stop removed stands in for a policy that reaches the goal and
+never stops."""
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+N = 12
 
 
 def test_failure_table_counts_every_episode_once_by_how_it_ended(tmp_path, monkeypatch):
     from mobilevla.demo import PRESETS, tiny_vln_episodes
+    from mobilevla.eval.metrics import SUCCESS_DISTANCE_M
     from mobilevla.eval.runner import RunConfig, run_suite
     from mobilevla.io import read_jsonl_values
 
@@ -20,20 +25,29 @@ def test_failure_table_counts_every_episode_once_by_how_it_ended(tmp_path, monke
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     p = PRESETS["smoke"]
-    eps = tiny_vln_episodes("r2r", "val_unseen", 4, p)
-    for b in ("forward", "oracle"):
+    eps = tiny_vln_episodes("r2r", "val_unseen", N, p)
+    for b in ("random", "forward", "oracle"):
         run_suite(RunConfig(policy=b, suite="r2r", split="val_unseen", out=str(tmp_path / f"{b}-val_unseen"), image_size=p.image_size),
                   episodes=eps)
+    no_stop = tmp_path / "nostop-val_unseen"
+    no_stop.mkdir()
+    oracle = read_jsonl_values(tmp_path / "oracle-val_unseen" / "episodes.jsonl")
+    (no_stop / "episodes.jsonl").write_text("".join(json.dumps({**r, "stopped": False, "success": False}) + "\n" for r in oracle))
+
     summary: dict = {}
-    md = failure_table(tmp_path, "val_unseen", ["oracle", "forward"], summary)
+    md = failure_table(tmp_path, "val_unseen", ["oracle", "nostop", "forward", "random"], summary)
     counts = summary["endings"]["val_unseen"]
-    assert counts["oracle"] == {"success": 4, "stop_far": 0, "passed_no_stop": 0, "blocked": 0, "timeout": 0}
-    recs = read_jsonl_values(tmp_path / "forward-val_unseen" / "episodes.jsonl")
-    fwd = counts["forward"]
-    assert sum(fwd.values()) == len(recs) == 4
-    assert fwd["success"] == sum(bool(r["success"]) for r in recs)
-    assert fwd["stop_far"] == sum(bool(r["stopped"]) and not r["success"] for r in recs)
-    never_near = [r for r in recs if not r["stopped"] and min(r["geodesic_distances"]) >= 3.0]
-    assert fwd["blocked"] + fwd["timeout"] == len(never_near)
-    assert fwd["passed_no_stop"] == sum(not r["stopped"] and min(r["geodesic_distances"]) < 3.0 for r in recs)
-    assert any(line.startswith("| forward | ") for line in md) and "never stopped" in md[2]
+    assert counts["oracle"] == {"success": N, "stop_far": 0, "passed_no_stop": 0, "blocked": 0, "timeout": 0}
+    assert counts["nostop"] == {"success": 0, "stop_far": 0, "passed_no_stop": N, "blocked": 0, "timeout": 0}
+    for name in ("forward", "random"):
+        recs = read_jsonl_values(tmp_path / f"{name}-val_unseen" / "episodes.jsonl")
+        c = counts[name]
+        assert sum(c.values()) == len(recs) == N
+        assert c["success"] == sum(bool(r["success"]) for r in recs)
+        assert c["stop_far"] == sum(bool(r["stopped"]) and not r["success"] for r in recs)
+        never_near = [r for r in recs if not r["stopped"] and min(r["geodesic_distances"]) >= SUCCESS_DISTANCE_M]
+        assert c["blocked"] + c["timeout"] == len(never_near)
+        assert c["blocked"] == sum(r["collisions"] >= 0.5 * r["steps"] for r in never_near)
+        assert c["passed_no_stop"] == sum(not r["stopped"] and min(r["geodesic_distances"]) < SUCCESS_DISTANCE_M for r in recs)
+    assert counts["random"]["blocked"] > 0  # these episodes exercise the collision branch
+    assert any(line.startswith("| random | ") for line in md) and "never stopped" in md[2]

@@ -1,6 +1,7 @@
 """Input parity: at every state of a recorded training trajectory, the evaluation path
 (simulator observation -> checkpoint policy -> processor) builds the same model inputs as the
-data engine's training record of that step: RGB frames, depth, points, history and prompt tokens."""
+data engine's training record of that step: RGB frames, depth, points, history and prompt tokens;
+and for the object-list variant (model.perception=object_list) the simulator's object list too."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from mobilevla.types import PolicyOutput
 
 
 @pytest.mark.slow
-def test_evaluation_builds_the_training_records_inputs(tmp_path):
+@pytest.mark.parametrize("perception", ["sensors", "object_list"])
+def test_evaluation_builds_the_training_records_inputs(tmp_path, perception):
     from mobilevla.config import load_config
     from mobilevla.data.config import DataConfig
     from mobilevla.data.engine import generate, load_sources
@@ -32,7 +34,8 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path):
     try:
         record_expert_trajectory(env, ep.spec, tmp_path / "traj", suite="r2r", visible_stop_m=p.expert_visible_stop_m)
         traj = Trajectory.load(tmp_path / "traj")
-        res = generate(load_sources([str(tmp_path / "traj")]), tmp_path / "data", DataConfig(mix={"step": 1.0}), progress=False)
+        res = generate(load_sources([str(tmp_path / "traj")]), tmp_path / "data", DataConfig(mix={"step": 1.0}, object_list=perception == "object_list"),
+                       progress=False)
         records = {}
         for line in res.dataset.read_text().splitlines():
             r = CoTRecord.from_dict(json.loads(line))
@@ -40,14 +43,14 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path):
                 records[int(r.id.rsplit("-", 1)[1])] = r
         assert len(records) >= 10
 
-        cfg = load_config("tiny", overrides=[*DEMO_MODEL, f"model.image_size={p.image_size}"])
+        cfg = load_config("tiny", overrides=[*DEMO_MODEL, f"model.image_size={p.image_size}", f"model.perception={perception}"])
         model = MobileVLAPolicy.build(cfg, corpus=[r.output for r in records.values()])
         proc = model.processor
         lane = CheckpointPolicy(model=model)
         obs, info = env.reset(options={"episode": ep.spec})
         after_reset(env)
         lane.reset(ep)
-        checked = 0
+        checked = seen_any = 0
         for label in traj.steps:
             k = info["step"]
             assert k == label.step_index
@@ -59,11 +62,20 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path):
                 assert torch.equal(live["input_ids"], want["input_ids"]), f"step {k}: prompt tokens"
                 for key in ("rgb", "depth", "points"):
                     assert torch.allclose(live[key], want[key], atol=1e-6), f"step {k}: {key}"
+                text = model.tokenizer.decode(live["input_ids"])
+                if perception == "object_list":
+                    assert records[k].observation["objects"] == o.extras["object_list"], f"step {k}: object list"
+                    assert "Seen: " in text and not live["rgb"].any(), f"step {k}: the object list replaces the images"
+                    seen_any += bool(records[k].observation["objects"]["in_view"])
+                else:
+                    assert "objects" not in records[k].observation and "Seen: " not in text
                 checked += 1
             lane.finish(PolicyOutput("", "", label.action, "", {}, {}, True), obs, info)
             obs, _, term, trunc, info = env.step(label.action)
             if term or trunc:
                 break
         assert checked == len(records)
+        if perception == "object_list":
+            assert seen_any >= 3  # the route passes objects
     finally:
         env.close()

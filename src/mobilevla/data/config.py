@@ -87,6 +87,9 @@ class DataConfig:
     # whether the goal object is in view, the action) or "privileged" (also the route's progress,
     # the geodesic distance to the goal and the next bend, which only the simulator knows).
     step_facts: str = "observable"
+    # Write the simulator's object list of each step / nav sample's current frame into its
+    # record (observation.objects, schema.objects), for the model.perception=object_list variant.
+    object_list: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:

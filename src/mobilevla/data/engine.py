@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..io import atomic_write_text, iter_jsonl_lines, parse_json_line, read_jsonl_values
-from ..schema import write_records
+from ..schema import OBJECTS, write_records
 from ..types import BehaviorVocab
 from .config import DataConfig
 from .quality import QCResult, check, statistics, statistics_markdown, to_record
@@ -131,6 +131,8 @@ def materialize_observation(req: AnnotationRequest, out_dir: Path) -> dict[str, 
             _link_or_copy(Path(req.folder) / rel, out_dir / dst_rel)
             paths.append(dst_rel)
         obs[mod] = {"paths": paths}
+    if req.objects is not None:
+        obs[OBJECTS] = req.objects
     return obs
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from ..history import trajectory_history
+from ..schema import object_list
 from ..trajectory import Trajectory, frame_paths
 from ..types import NavCommand
 from .config import GRANULARITY_ORDER, DataConfig
@@ -111,6 +112,7 @@ class AnnotationRequest:
     targets: list[str] = field(default_factory=list)  # the instruction's objects/rooms, the last-mentioned (the goal) last
     scene_colors: dict[str, list[str]] = field(default_factory=dict)  # category -> colours in the scene
     source: str = "sim-expert"
+    objects: dict[str, Any] | None = None  # the simulator's object list (schema.objects), with data.object_list
 
     def frame_files(self) -> dict[str, list[Path]]:
         return {m: [Path(self.folder) / p for p in ps] for m, ps in self.frames.items()}
@@ -240,6 +242,11 @@ def _label_facts(t: Trajectory, s, mode: str = "observable") -> dict[str, Any]:
         for k in PRIVILEGED_STEP_FACTS:
             facts.pop(k)
     return facts
+
+
+def _objects(s, cfg: DataConfig) -> dict[str, Any] | None:
+    """The object list of the ``StepLabel`` ``s`` (its current frame) when the data engine writes them."""
+    return object_list(s.objects_in_view, s.room) if cfg.object_list else None
 
 
 def _history(t: Trajectory, i: int, n: int) -> list[dict[str, Any]]:
@@ -382,7 +389,7 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
             id=f"{src.key}-{name}-{k:02d}", granularity="step", step_index=lab.step_index,
             history=_history(t, i, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
             facts=_label_facts(t, lab, cfg.step_facts), expert_answer=format_step_answer(lab.action), expert_action=lab.action.to_dict(),
-            **common,
+            objects=_objects(lab, cfg), **common,
         ))
     return out
 
@@ -418,7 +425,8 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
-            facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(), **common,
+            facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(),
+            objects=_objects(s, cfg), **common,
         ))
     # stop views (sim.expert.StopViews): the final stop seen from other poses, with its history;
     # decoy views (sim.expert.DecoyViews): other objects close ahead, with the nearest step's history
@@ -436,7 +444,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         out["nav"].append(AnnotationRequest(
             id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
-            facts=facts, expert_answer=cmd.text(), **common,
+            facts=facts, expert_answer=cmd.text(), objects=_objects(s, cfg), **common,
         ))
     for g in out:  # a sample needs at least one observation
         out[g] = [r for r in out[g] if r.frames]

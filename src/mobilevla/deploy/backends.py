@@ -105,6 +105,9 @@ class MobileVLABackend:
         from ..sim.config import SimConfig
 
         policy = MobileVLAPolicy.from_pretrained(path, map_location=device or "cpu")
+        if getattr(policy.cfg.model, "perception", "sensors") != "sensors":
+            raise ValueError(f"{path}: model.perception={policy.cfg.model.perception} reads the simulator's object list, "
+                             "which no robot provides; serve a checkpoint trained on sensors")
         # the training run's record in the checkpoint names the robot; the default one otherwise
         kw.setdefault("robot", (saved_config(path).get("sim") or {}).get("robot", SimConfig().robot))
         return cls(policy, model_id=kw.pop("model_id", os.path.basename(os.path.normpath(str(path)))), **kw)

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..schema import sim_extras
 from ..types import PolicyOutput, TaskAction
 
 INTERFACES = ("decoder", "parsing")
@@ -182,7 +183,7 @@ class CheckpointPolicy:
             depth=depth,
             points=observation.points if keep is None or "point" in keep else None,
             intrinsics=observation.intrinsics, pose=observation.pose, points_frame=observation.points_frame,
-            extras={"embodiment": self.robot} if self.robot else {},
+            extras=sim_extras(info, {"embodiment": self.robot} if self.robot else {}),
         )
         pose = known_pose(observation, info)
         hist = prompt_history(self.history, self._pose, pose, self.history_steps, self.forward_step_m, self.turn_step_deg)

@@ -46,6 +46,9 @@ class ExperimentConfig:
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})
     # what step / nav rationales may state (data.step_facts): observable | privileged
     step_facts: str = "observable"
+    # what the policy perceives (model.perception): sensors, or object_list, the diagnosis variant
+    # that reads the simulator's object list instead of its RGB frames (data.object_list)
+    perception: str = "sensors"
     # the template teacher's goal-check layout (data.TeacherConfig.goal_check)
     goal_check: bool = False
     # granularities whose rationale the training data keeps (None: all; []: the paper's No-CoT,
@@ -95,6 +98,10 @@ class ExperimentConfig:
     eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
     html_pages: int = 4
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.perception not in ("sensors", "object_list"):
+            raise ValueError(f"experiment field perception must be sensors or object_list, got {self.perception!r}")
 
 
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with
@@ -228,7 +235,10 @@ def override_experiment(cfg: ExperimentConfig, items: list[str], prog: str = "mo
         if isinstance(getattr(cfg, key), tuple) and isinstance(val, list):
             val = tuple(val)
         changes[key] = val
-    return replace(cfg, **changes)
+    try:
+        return replace(cfg, **changes)
+    except ValueError as e:
+        raise SystemExit(f"{prog}: {e}") from None
 
 
 __all__ = ["ExperimentConfig", "PRESETS", "DEMO_MODEL", "DESCRIPTIONS", "experiment_help", "add_experiment_argument", "get_experiment",

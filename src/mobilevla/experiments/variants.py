@@ -36,7 +36,7 @@ def build_config(p: ExperimentConfig, v: Variant, stage_overrides: list[str] = (
         f"grpo.steps={p.grpo_steps}", f"grpo.num_generations={p.grpo_generations}", f"grpo.inputs_per_update={p.grpo_inputs}",
         f"grpo.lr={p.grpo_lr}", f"grpo.max_new_tokens={p.max_new_tokens}", f"grpo.bf16={str(p.bf16).lower()}",
         "grpo.tensorboard=false", "grpo.save_every=0", "grpo.keep_last=1", "grpo.epochs_per_batch=2",
-        *p.model_overrides, *v.cfg, *stage_overrides,
+        *p.model_overrides, *([f"model.perception={p.perception}"] if p.perception != "sensors" else []), *v.cfg, *stage_overrides,
     ]
     return load_config("tiny", overrides=ov), ov
 
@@ -59,7 +59,7 @@ def rewrite_rationale(src: Path, dst: Path, keep: tuple[str, ...] | None, modali
     """Copy a dataset, replacing the rationale of records whose granularity is not in ``keep``
     with the constant ``NO_COT`` (answers and action targets untouched: the paper's No-CoT),
     and dropping observation modalities not in ``modalities``."""
-    from ..schema import format_output, parse_output
+    from ..schema import OBJECTS, format_output, parse_output
 
     n, replaced = 0, 0
     with open(src, encoding="utf-8") as fi, open(dst, "w", encoding="utf-8") as fo:
@@ -73,7 +73,7 @@ def rewrite_rationale(src: Path, dst: Path, keep: tuple[str, ...] | None, modali
                 r["output"] = format_output(NO_COT, ans)
                 replaced += 1
             if modalities is not None:
-                r["observation"] = {m: v for m, v in r["observation"].items() if m in modalities}
+                r["observation"] = {m: v for m, v in r["observation"].items() if m in modalities or m == OBJECTS}
             fo.write(json.dumps(r, separators=(",", ":")) + "\n")
     return {"records": n, "rationale_replaced": replaced}
 

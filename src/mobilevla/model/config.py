@@ -78,6 +78,10 @@ class ModelConfig:
     # training records (no history, so the goal is 3 tokens away instead of ~60) and in 31 of
     # 32 at step 10.
     prompt_layout: str = "instruction_last"
+    # What the model perceives: sensors (RGB frames, depth, points) or object_list, a diagnosis
+    # variant in which the simulator's list of objects in view and the robot's room replace the
+    # RGB frames (schema.objects; needs data.object_list=true; simulator only, never a robot)
+    perception: str = "sensors"
     torch_dtype: str = "float32"  # float32 | bfloat16
     # Inference
     action_interface: str = "decoder"  # decoder | parsing (the paper's deterministic baseline)

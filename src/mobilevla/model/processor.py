@@ -9,6 +9,12 @@ Sequence layout (one example)::
 
 The observation placeholders mark where the projected observation tokens are spliced in
 (``token_type`` 1/2/3); their embedding rows are never used.
+
+``model.perception``: ``sensors`` (the default) reads the RGB frames, depth and points;
+``object_list`` is a diagnosis variant that blanks the RGB frames and writes the simulator's
+object list (``schema.objects``) as a ``Seen: ...`` line after the mode line instead. It comes
+from a record's ``observation.objects`` or from an ``Observation``'s ``extras["object_list"]``
+(the evaluation builds it from the simulator's step info).
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..schema import OBJECTS, object_list_text
+from ..schema.objects import EXTRAS_KEY as OBJECT_LIST_KEY
 from ..types import BehaviorVocab, Observation, TaskAction
 from .config import ModelConfig
 from .projector import MODALITY_IDS
@@ -28,6 +36,7 @@ from .tokenizer import END_THINK, OBS_TOKENS, THINK
 
 IGNORE = -100
 OBS_KEYS = ("rgb", "depth", "points")
+PERCEPTIONS = ("sensors", "object_list")
 FEATURE_KEYS = ("rgb_features", "depth_features", "point_features")
 
 
@@ -45,6 +54,9 @@ class MobileVLAProcessor:
             raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {cfg.history_format!r}")
         if getattr(cfg, "prompt_layout", "instruction_last") not in PROMPT_LAYOUTS:
             raise ValueError(f"model.prompt_layout must be one of {list(PROMPT_LAYOUTS)}, got {cfg.prompt_layout!r}")
+        if getattr(cfg, "perception", "sensors") not in PERCEPTIONS:
+            raise ValueError(f"model.perception must be one of {list(PERCEPTIONS)}, got {cfg.perception!r}")
+        self.object_list = getattr(cfg, "perception", "sensors") == "object_list"
 
     @property
     def num_obs_tokens(self) -> int:
@@ -84,6 +96,9 @@ class MobileVLAProcessor:
         c, S, T = self.cfg, self.cfg.image_size, self.cfg.rgb_frames
         out: dict[str, torch.Tensor] = {}
         for mod, spec in observation.items():
+            if mod == OBJECTS:
+                out[OBJECT_LIST_KEY] = spec  # not a tensor: encode() takes it out
+                continue
             if "features" in spec:
                 a = np.load(root / spec["features"], allow_pickle=False).astype(np.float32)
                 f = torch.from_numpy(a)
@@ -167,7 +182,22 @@ class MobileVLAProcessor:
     ) -> dict[str, Any]:
         """One example: token ids, labels, token types, the target's reasoning mask, the
         observation tensors and the action targets (with their validity masks)."""
-        obs_t = self.prepare_observation(obs) if isinstance(obs, Observation) else obs
+        if isinstance(obs, Observation):
+            objects, obs_t = obs.extras.get(OBJECT_LIST_KEY), self.prepare_observation(obs)
+        else:
+            obs_t = dict(obs)
+            objects = obs_t.pop(OBJECT_LIST_KEY, None)
+        seen_ids: list[int] = []
+        if self.object_list:
+            if objects is None:
+                raise ValueError("model.perception=object_list needs the simulator's object list: a record's observation.objects "
+                                 "(data.object_list=true) or Observation.extras['object_list'] (closed loop in the simulator); "
+                                 "a robot has none")
+            seen_ids = self._ids(object_list_text(objects))
+            if "rgb" in obs_t:
+                obs_t["rgb"] = torch.zeros_like(obs_t["rgb"])  # the object list replaces the images
+            if "rgb_features" in obs_t:
+                obs_t["rgb_features"] = torch.zeros_like(obs_t["rgb_features"])
         head = ([self.bos_id] if self.bos_id is not None else []) + [
             self.obs_ids[m] for m in ("rgb", "depth", "point") for _ in range(self.n_tokens[m])
         ]
@@ -175,7 +205,7 @@ class MobileVLAProcessor:
             MODALITY_IDS[m] for m in ("rgb", "depth", "point") for _ in range(self.n_tokens[m])
         ]
         mode, hist, ins = self.prompt_parts(instruction, history, granularity)
-        mode_ids, ins_ids = self._ids(mode), self._ids(ins)
+        mode_ids, ins_ids = self._ids(mode) + seen_ids, self._ids(ins)
         hist_ids = self._ids(hist) if hist else []
         tgt_ids, rea = ([], [])
         if target is not None:

@@ -15,8 +15,10 @@ Our pipeline adds optional fields the authors' reader ignores: ``episode_id``,
 and ``provenance`` (source split, teacher, prompt version, QC verdicts).
 
 The package: the structured-output parser/formatter (``schema.output``: ``<think>``/``<answer>``),
-the record rules (``schema.validate``), whole files and their observation files
-(``schema.files``: the streaming validator behind ``mobilevla data validate``), and the record
+the record rules (``schema.validate``), the simulator's object list that a diagnosis variant
+reads instead of images (``schema.objects``, stored as ``observation.objects``), whole files and
+their observation files (``schema.files``: the streaming validator behind ``mobilevla data
+validate``), and the record
 dataclass with its readers and writer (``schema.record``). Every name is importable from here.
 
 Validation follows the authors' reader (``mobilevla_r1/data.py``, ``validate_record``) rule by
@@ -39,11 +41,13 @@ from .output import (
     parse_output,
     parse_step_answer,
 )
+from .objects import check_object_list, object_list, object_list_text, sim_extras
 from .record import CoTRecord, iter_records, read_records, write_records
 from .validate import (
     EMBODIMENTS,
     GRANULARITIES,
     MODALITIES,
+    OBJECTS,
     SPLITS,
     STAGE_NEEDS_ACTION,
     STAGE_NEEDS_OUTPUT,
@@ -58,6 +62,11 @@ __all__ = [
     "SPLITS",
     "GRANULARITIES",
     "MODALITIES",
+    "OBJECTS",
+    "object_list",
+    "object_list_text",
+    "sim_extras",
+    "check_object_list",
     "STAGES",
     "FormatError",
     "parse_output",

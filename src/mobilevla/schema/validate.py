@@ -8,11 +8,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..types import BehaviorVocab, NavCommand
+from .objects import check_object_list
 from .output import FormatError, check_action, parse_output, parse_step_answer, type_name
 
 SPLITS = ("train", "val", "test")
 GRANULARITIES = ("episode", "nav", "step")
 MODALITIES = ("rgb", "depth", "point")
+OBJECTS = "objects"  # observation.objects: the simulator's object list (schema.objects), not a sensor
 EMBODIMENTS = ("go2", "g1")
 # Training stages and the granularities each one consumes.
 STAGES: dict[str, tuple[str, ...]] = {
@@ -145,10 +147,13 @@ def _check_observation(obj: dict) -> list[tuple[str, str]]:
     ob = obj["observation"]
     if not isinstance(ob, dict):
         return [("observation", f"must be an object, got {type_name(ob)}")]
-    if not ob:
+    if not ob or set(ob) == {OBJECTS}:
         return [("observation", f"must hold at least one of {list(MODALITIES)}")]
     for mod, spec in ob.items():
         f = f"observation.{mod}"
+        if mod == OBJECTS:  # the simulator's object list (schema.objects), our extension
+            out.extend(check_object_list(spec, f))
+            continue
         if mod not in MODALITIES:
             out.append((f, f"unknown modality (expected one of {list(MODALITIES)})"))
             continue
@@ -218,5 +223,5 @@ def record_warnings(obj: Any, *, vocab: BehaviorVocab, stage: str | None = None)
     return out
 
 
-__all__ = ["SPLITS", "GRANULARITIES", "MODALITIES", "EMBODIMENTS", "STAGES", "STAGE_NEEDS_OUTPUT", "STAGE_NEEDS_ACTION",
+__all__ = ["SPLITS", "GRANULARITIES", "MODALITIES", "OBJECTS", "EMBODIMENTS", "STAGES", "STAGE_NEEDS_OUTPUT", "STAGE_NEEDS_ACTION",
            "Problem", "validate_record", "record_warnings", "optional_str", "is_nav_command", "load_json_line"]

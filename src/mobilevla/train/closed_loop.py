@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..schema import sim_extras
 from ..types import Observation, TaskAction
 from .grpo_math import combine_rewards, group_advantages
 from .rewards import RewardConfig
@@ -101,7 +102,7 @@ class PromptLane:
         rgb = np.stack(list(self.frames))  # (T, H, W, 3), the current frame last
         depth = None if observation.depth is None else np.repeat(observation.depth[-1:], len(rgb), axis=0)
         obs = Observation(rgb=rgb, depth=depth, points=observation.points, intrinsics=observation.intrinsics,
-                          pose=observation.pose, points_frame=observation.points_frame)
+                          pose=observation.pose, points_frame=observation.points_frame, extras=sim_extras(info))
         pose = known_pose(observation, info)
         hist = prompt_history(self.history, self._pose, pose, self.history_steps, self.forward_step_m, self.turn_step_deg)
         self._pose = pose

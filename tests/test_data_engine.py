@@ -231,3 +231,28 @@ def test_perturbed_steps_are_history_but_never_targets(tmp_path):
     starts = [i for i, _ in nav_segments(t, 1e9, 1e9, targets_only=True)]
     assert k not in starts and (k + 1) in starts
     assert (k + 1) not in [i for i, _ in nav_segments(t, 1e9, 1e9)]
+
+
+def test_object_list_written_on_every_granularity_when_asked(tmp_path):
+    from mobilevla.trajectory import Trajectory
+
+    src = _trajs(tmp_path / "t", 3)
+    plain = generate(load_sources([src]), tmp_path / "plain", DataConfig(), progress=False)
+    assert all("objects" not in json.loads(l)["observation"] for l in plain.dataset.read_text().splitlines())
+    res = generate(load_sources([src]), tmp_path / "out", DataConfig(object_list=True), progress=False)
+    recs = [json.loads(l) for l in res.dataset.read_text().splitlines()]
+    assert {r["granularity"] for r in recs} == {"episode", "step", "nav"}
+    trajs = {f"ep{k}": Trajectory.load(src / f"ep{k}") for k in range(3)}
+    for r in recs:
+        objs = r["observation"]["objects"]
+        t = trajs[r["episode_id"]]
+        k = int(r["observation"]["rgb"]["paths"][-1].rsplit("/", 1)[1].split(".")[0])  # the current frame's step
+        step = next(s for s in t.steps if s.step_index == k)
+        assert [o["category"] for o in objs["in_view"]] == [o.category for o in sorted(step.objects_in_view, key=lambda o: o.distance_m)][:6]
+        assert objs["room"] == step.room
+    assert any(r["observation"]["objects"]["in_view"] for r in recs)
+    assert list(validate_file(res.dataset, check_files=True)) == []
+    # the same records otherwise: the list is added, nothing else changes
+    strip = [dict(r, observation={m: v for m, v in r["observation"].items() if m != "objects"}) for r in recs]
+    assert [json.dumps(r, sort_keys=True) for r in strip] == [json.dumps(json.loads(l), sort_keys=True)
+                                                             for l in plain.dataset.read_text().splitlines()]

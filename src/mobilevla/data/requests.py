@@ -245,7 +245,8 @@ def _label_facts(t: Trajectory, s, mode: str = "observable") -> dict[str, Any]:
 
 
 def _objects(s, cfg: DataConfig) -> dict[str, Any] | None:
-    """The object list of the ``StepLabel`` ``s`` (its current frame) when the data engine writes them."""
+    """The object list of the ``StepLabel`` ``s`` (its current frame) when the data engine writes
+    them; an episode sample gets that of its last sampled frame, as its RGB frames end there."""
     return object_list(s.objects_in_view, s.room) if cfg.object_list else None
 
 
@@ -416,7 +417,8 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
     out["episode"].append(AnnotationRequest(
         id=f"{src.key}-episode", granularity="episode", step_index=None,
         history=_history(t, len(t.steps), cfg.history_steps * 4), frames={m: v for m, v in ep_frames.items() if v},
-        facts=_episode_facts(t, cfg.nav_max_cm, cfg.nav_max_deg), expert_answer=nav_plan(t, cfg.nav_max_cm, cfg.nav_max_deg), **common,
+        facts=_episode_facts(t, cfg.nav_max_cm, cfg.nav_max_deg), expert_answer=nav_plan(t, cfg.nav_max_cm, cfg.nav_max_deg),
+        objects=_objects(t.steps[picks[-1]], cfg), **common,  # the last sampled frame is the current one
     ))
     # step (a perturbed step is history for later steps, never a target)
     for i, s in enumerate(t.steps):

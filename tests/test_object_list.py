@@ -114,7 +114,7 @@ def test_a_robot_server_refuses_an_object_list_checkpoint(policies, tmp_path):
 def test_an_unknown_perception_is_refused():
     from mobilevla.experiments.presets import PRESETS, override_experiment
 
-    with pytest.raises(SystemExit, match="perception must be sensors or object_list"):
+    with pytest.raises(SystemExit, match=r"perception must be one of \['sensors', 'object_list'\], got 'pixels'"):
         override_experiment(PRESETS["smoke"], ["perception=pixels"])
     with pytest.raises(ValueError, match="model.perception must be one of"):
         MobileVLAPolicy.build(load_config("tiny", overrides=[*SMALL, "model.perception=pixels"]), corpus=["x"])

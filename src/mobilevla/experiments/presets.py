@@ -100,8 +100,10 @@ class ExperimentConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.perception not in ("sensors", "object_list"):
-            raise ValueError(f"experiment field perception must be sensors or object_list, got {self.perception!r}")
+        from ..schema.objects import PERCEPTIONS
+
+        if self.perception not in PERCEPTIONS:
+            raise ValueError(f"experiment field perception must be one of {list(PERCEPTIONS)}, got {self.perception!r}")
 
 
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with

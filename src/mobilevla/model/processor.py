@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from ..schema import OBJECTS, object_list_text
-from ..schema.objects import EXTRAS_KEY as OBJECT_LIST_KEY
+from ..schema.objects import EXTRAS_KEY as OBJECT_LIST_KEY, PERCEPTIONS
 from ..types import BehaviorVocab, Observation, TaskAction
 from .config import ModelConfig
 from .projector import MODALITY_IDS
@@ -36,7 +36,6 @@ from .tokenizer import END_THINK, OBS_TOKENS, THINK
 
 IGNORE = -100
 OBS_KEYS = ("rgb", "depth", "points")
-PERCEPTIONS = ("sensors", "object_list")
 FEATURE_KEYS = ("rgb_features", "depth_features", "point_features")
 
 
@@ -54,9 +53,10 @@ class MobileVLAProcessor:
             raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {cfg.history_format!r}")
         if getattr(cfg, "prompt_layout", "instruction_last") not in PROMPT_LAYOUTS:
             raise ValueError(f"model.prompt_layout must be one of {list(PROMPT_LAYOUTS)}, got {cfg.prompt_layout!r}")
-        if getattr(cfg, "perception", "sensors") not in PERCEPTIONS:
-            raise ValueError(f"model.perception must be one of {list(PERCEPTIONS)}, got {cfg.perception!r}")
-        self.object_list = getattr(cfg, "perception", "sensors") == "object_list"
+        perception = getattr(cfg, "perception", "sensors")
+        if perception not in PERCEPTIONS:
+            raise ValueError(f"model.perception must be one of {list(PERCEPTIONS)}, got {perception!r}")
+        self.object_list = perception == "object_list"
 
     @property
     def num_obs_tokens(self) -> int:

@@ -23,6 +23,7 @@ from typing import Any, Iterable, Mapping
 
 from .output import type_name
 
+PERCEPTIONS = ("sensors", "object_list")  # model.perception: what the policy reads (object_list: this list)
 MAX_OBJECTS = 6  # as many as a step rationale names (data.requests._label_facts)
 EXTRAS_KEY = "object_list"  # where an Observation carries it (Observation.extras)
 
@@ -100,4 +101,4 @@ def check_object_list(v: Any, field: str = "observation.objects") -> list[tuple[
     return out
 
 
-__all__ = ["MAX_OBJECTS", "EXTRAS_KEY", "object_list", "sim_extras", "object_list_text", "check_object_list"]
+__all__ = ["PERCEPTIONS", "MAX_OBJECTS", "EXTRAS_KEY", "object_list", "sim_extras", "object_list_text", "check_object_list"]

@@ -4,7 +4,7 @@
 
 For every episode of an R2R-style evaluation run (a folder with ``episodes.jsonl``) that ended
 "stopped 3 m or more from the goal" (``eval.browser.failure_cause``), the last step's reasoning
-and the scene (regenerated from the logged scene seed and options) are compared:
+and the episode's scene (regenerated) are compared:
 
 * ``claims_not_in_view``: the reasoning says the goal is not in view, and the policy stopped anyway;
 * ``claims_other_category``: it says the goal is in view but names another category than the
@@ -19,7 +19,7 @@ and the scene (regenerated from the logged scene seed and options) are compared:
 * ``unparsed``: no goal claim, or the episode names no goal landmark (a room goal).
 
 Also reported: for the hallucinated stops, the categories of the nearest object to the stop.
-The goal landmark comes from the experiment's own episode list (``tiny_vln_episodes``, the quick
+The scene and the goal landmark come from the experiment's own episode list (``tiny_vln_episodes``, the quick
 preset's suite shape; episode identity is stable, so any count covering the ids will do).
 """
 
@@ -83,17 +83,19 @@ def main(argv=None) -> int:
         split = far[0]["split"]
         n = max(int(str(r["episode_id"]).rsplit("-", 1)[1]) for r in recs)
         if (split, n) not in landmarks:
-            landmarks[(split, n)] = {e.episode_id: e.spec.params.get("goal_landmark")
-                                     for e in tiny_vln_episodes("r2r", split, n, p)}
+            landmarks[(split, n)] = {e.episode_id: e.spec for e in tiny_vln_episodes("r2r", split, n, p)}
         goal_of = landmarks[(split, n)]
         counts: collections.Counter = collections.Counter()
         nearest: collections.Counter = collections.Counter()
         for r in far:
-            key = json.dumps(r["scene"], sort_keys=True)
+            if "reasoning" not in r:
+                raise SystemExit(f"{f}: episode {r['episode_id']} logs no reasoning (a model run's log is expected)")
+            spec = goal_of[str(r["episode_id"])]
+            key = json.dumps([spec.scene_seed, spec.scene_options], sort_keys=True)
             if key not in scenes:
-                scenes[key] = generate_scene(int(r["scene"]["seed"]), options=r["scene"].get("options"))
+                scenes[key] = generate_scene(spec.scene_seed, options=spec.scene_options)
             scene = scenes[key]
-            lm = goal_of.get(str(r["episode_id"]))
+            lm = spec.params.get("goal_landmark")
             by_id = {o.object_id: o for o in scene.objects}
             if lm is not None and lm not in by_id:
                 raise SystemExit(f"{f}: episode {r['episode_id']}: goal landmark {lm!r} is not in its scene")

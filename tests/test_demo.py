@@ -118,6 +118,6 @@ def test_study_is_quick_with_longer_vision_pretraining_and_sft_and_headlines_com
     q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
     assert {k for k in q if q[k] != s[k]} == {"name", "vision_pretrain_steps", "sft_action_steps"}
     assert s["vision_pretrain_steps"] == 3 * q["vision_pretrain_steps"] and s["dagger_rounds"] == 0
-    assert s["sft_action_steps"] == 2 * q["sft_action_steps"]
+    assert s["sft_action_steps"] == 3 * q["sft_action_steps"]
     assert PRESETS["quick"].eval_split == "test" and PRESETS["quick"].eval_episodes >= 200
     assert all(p.eval_split == "val_unseen" for p in ablation_presets().values())  # choices on val_unseen

@@ -156,13 +156,15 @@ PRESETS: dict[str, ExperimentConfig] = {
 
 # The longer recipe (at most 2 hours on 2 cores, stage times summed): quick with the tiny
 # encoders' vision pretraining three times longer (2400 steps instead of 800) and SFT stage 2
-# twice as long (4000 steps instead of 2000), each chosen on val_unseen over three training
+# three times as long (6000 steps instead of 2000), each chosen on val_unseen over three training
 # seeds by a rule written before its runs. Vision: seed-mean SR 26.8 against quick's 17.8 on the
 # same 200 episodes, exact McNemar on the 600 (seed, episode) pairs p = 1e-5
-# (docs/experiments/2026-12-17-longer-vision-pretraining.md); SFT stage 2: 37.0 against 26.8,
-# p = 1e-5 (docs/experiments/2026-12-18-longer-action-sft.md). DAgger (dagger_rounds) stays
-# available; one round on one seed showed no difference (docs/experiments/2026-12-17-dagger-one-round.md).
-PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=4000)
+# (docs/experiments/2026-12-17-longer-vision-pretraining.md); SFT stage 2 at 4000 steps: 37.0
+# against 26.8, p = 1e-5 (docs/experiments/2026-12-18-longer-action-sft.md); at 6000 steps: 43.2
+# against 37.0, p = 0.007 (docs/experiments/2026-12-18-sft-stage2-6000.md). DAgger
+# (dagger_rounds) stays available; one round on one seed showed no difference
+# (docs/experiments/2026-12-17-dagger-one-round.md).
+PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),
 # without the QUARD / G1 baselines and the HTML pages: the ablation tables' middle size
@@ -171,7 +173,7 @@ PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 4
 
 # One policy for every task family and both embodiments: study's recipe on its 400 R2R-style
 # episodes plus 100 RxR-style ones, 25 episodes of each QUARD task and 10 trials of each G1
-# scenario and task (about twice study's step records, with study's 4000 SFT stage-2 steps); the one
+# scenario and task (about twice study's step records, with 4000 SFT stage-2 steps); the one
 # checkpoint is scored on R2R-style and RxR-style (200 test episodes each), QUARD (25 per task)
 # and G1 (10 trials per task) beside random, forward-only and the oracle on the same episodes
 PRESETS["multitask"] = replace(PRESETS["study"], name="multitask", vln_train={"r2r": 400, "rxr": 100}, quard_train_per_task=25,
@@ -187,7 +189,7 @@ PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", v
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
-    "study": "quick with 2400 vision pretraining and 4000 SFT-2 steps instead of 800 and 2000, at most 2 h",
+    "study": "quick with 2400 vision pretraining and 6000 SFT-2 steps instead of 800 and 2000, at most 2 h",
     "medium": "quick with 48 training episodes and 800 SFT-2 steps, for the ablation tables",
     "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
     "multitask-smoke": "multitask at test size",

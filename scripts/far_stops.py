@@ -19,8 +19,9 @@ and the episode's scene (regenerated) are compared:
 * ``unparsed``: no goal claim, or the episode names no goal landmark (a room goal).
 
 Also reported: for the hallucinated stops, the categories of the nearest object to the stop.
-The scene and the goal landmark come from the experiment's own episode list (``tiny_vln_episodes``, the quick
-preset's suite shape; episode identity is stable, so any count covering the ids will do).
+The scene and the goal landmark come from the experiment's own episode list
+(``tiny_vln_episodes``, the quick preset's suite shape; episode identity is stable, so any count
+covering the ids will do).
 """
 
 from __future__ import annotations
@@ -68,8 +69,8 @@ def main(argv=None) -> int:
     from mobilevla.tasks.vln import r2r_to_sim
 
     p = PRESETS["quick"]
-    scenes: dict[str, object] = {}
-    landmarks: dict[tuple[str, int], dict[str, str | None]] = {}
+    scenes: dict[str, tuple[object, dict]] = {}  # scene key -> (scene, its objects by id)
+    specs: dict[tuple[str, int], dict] = {}  # (split, count) -> episode id -> EpisodeSpec
     result = {}
     for run in args.runs:
         f = Path(run) / "episodes.jsonl"
@@ -82,21 +83,21 @@ def main(argv=None) -> int:
             continue
         split = far[0]["split"]
         n = max(int(str(r["episode_id"]).rsplit("-", 1)[1]) for r in recs)
-        if (split, n) not in landmarks:
-            landmarks[(split, n)] = {e.episode_id: e.spec for e in tiny_vln_episodes("r2r", split, n, p)}
-        goal_of = landmarks[(split, n)]
+        if (split, n) not in specs:
+            specs[(split, n)] = {e.episode_id: e.spec for e in tiny_vln_episodes("r2r", split, n, p)}
+        spec_of = specs[(split, n)]
         counts: collections.Counter = collections.Counter()
         nearest: collections.Counter = collections.Counter()
         for r in far:
             if "reasoning" not in r:
                 raise SystemExit(f"{f}: episode {r['episode_id']} logs no reasoning (a model run's log is expected)")
-            spec = goal_of[str(r["episode_id"])]
+            spec = spec_of[str(r["episode_id"])]
             key = json.dumps([spec.scene_seed, spec.scene_options], sort_keys=True)
             if key not in scenes:
-                scenes[key] = generate_scene(spec.scene_seed, options=spec.scene_options)
-            scene = scenes[key]
+                scene = generate_scene(spec.scene_seed, options=spec.scene_options)
+                scenes[key] = (scene, {o.object_id: o for o in scene.objects})
+            scene, by_id = scenes[key]
             lm = spec.params.get("goal_landmark")
-            by_id = {o.object_id: o for o in scene.objects}
             if lm is not None and lm not in by_id:
                 raise SystemExit(f"{f}: episode {r['episode_id']}: goal landmark {lm!r} is not in its scene")
             x, y, _ = r2r_to_sim(r["positions"][-1])

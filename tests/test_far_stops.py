@@ -5,6 +5,7 @@ says the goal is not in view; the script must tell them apart from the regenerat
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -31,7 +32,7 @@ def test_far_stops_tells_real_goal_views_from_hallucinated_ones(tmp_path, monkey
     oracle = read_jsonl_values(tmp_path / "oracle" / "episodes.jsonl")
     assert all(r["success"] for r in oracle)
 
-    recs, expected = [], {}
+    recs, expected = [], collections.Counter()
     for r, ep in zip(oracle, eps):
         scene = generate_scene(ep.spec.scene_seed, options=ep.spec.scene_options)
         goal = next(o for o in scene.objects if o.object_id == ep.spec.params["goal_landmark"])
@@ -49,7 +50,6 @@ def test_far_stops_tells_real_goal_views_from_hallucinated_ones(tmp_path, monkey
         start_class = "other_instance_near" if any(o.category == goal.category for o in near) else "hallucinated"
         recs.append({**far, "reasoning": [f"The goal is in sight: the {other.color} {other.category.replace('_', ' ')}, 1.2 m ahead."]})
         recs.append({**far, "reasoning": ["The goal is not in view yet. I stop."]})
-        expected.setdefault(start_class, 0)
         expected[start_class] += 1
     recs.append({**oracle[0]})  # a success is not a far stop
     run = tmp_path / "relabelled"

@@ -2,11 +2,14 @@
 lockstep evaluation (``eval.model_policy.run_checkpoint``, one batched, batch-invariant model
 call per step) beside one episode at a time (``batch=1``), on the same episodes and checkpoint.
 
-    python benchmarks/bench_eval.py --checkpoint runs/demo-quick/grpo-*/final [--episodes 32]
+    python benchmarks/bench_eval.py --checkpoint runs/demo-quick/grpo-*/final [--episodes 64] [--rows refill32,chunks32,plain1]
 
-Rows: lockstep at batch 32 and 16; one episode at a time with the batch-invariant call (16 rows
-per call, the row's result independent of the batch) and with a plain one-row call
-(``invariant_rows = 0``: the baseline, whose actions may differ in the last float bits).
+Rows: lockstep with 32 and 16 slots, each refilled with the next episode as its episode ends
+(the runner's default); lockstep in chunks of 32 played to their end one after another (no
+refill: a chunk's last calls carry few live episodes); one episode at a time with the
+batch-invariant call (16 rows per call, the row's result independent of the batch) and with a
+plain one-row call (``invariant_rows = 0``: the baseline, whose actions may differ in the last
+float bits).
 """
 
 from __future__ import annotations
@@ -24,7 +27,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def run(ckpt: str, eps, batch: int, invariant_rows: int | None, out: Path) -> dict:
+ROWS = {  # name: (label, batch, invariant_rows (None: the default), refill)
+    "refill32": ("lockstep, 32 slots refilled", 32, None, True),
+    "refill16": ("lockstep, 16 slots refilled", 16, None, True),
+    "chunks32": ("lockstep, chunks of 32, no refill", 32, None, False),
+    "invariant1": ("one episode at a time, batch-invariant call", 1, None, True),
+    "plain1": ("one episode at a time, plain one-row call", 1, 0, True),
+}
+
+
+def run(ckpt: str, eps, batch: int, invariant_rows: int | None, refill: bool, out: Path) -> dict:
     from mobilevla.eval import model_policy
     from mobilevla.model.policy import INVARIANT_ROWS
 
@@ -32,7 +44,7 @@ def run(ckpt: str, eps, batch: int, invariant_rows: int | None, out: Path) -> di
     pol.invariant_rows = INVARIANT_ROWS if invariant_rows is None else invariant_rows
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    m = model_policy.run_checkpoint(ckpt, out=out, episodes=eps, batch=batch, trace=False, image_size=64)
+    m = model_policy.run_checkpoint(ckpt, out=out, episodes=eps, batch=batch, trace=False, image_size=64, refill=refill)
     wall = time.perf_counter() - t0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     steps = sum(r["steps"] for r in rows)
@@ -44,17 +56,22 @@ def main() -> int:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--split", default="val_unseen")
+    ap.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated, of {', '.join(ROWS)}; the last is the "
+                    "speed baseline, the first the reference for the actions")
     ap.add_argument("--no-record", action="store_true")
     args = ap.parse_args()
+    names = [r.strip() for r in args.rows.split(",") if r.strip()]
+    bad = [r for r in names if r not in ROWS]
+    if bad or not names:
+        ap.error(f"--rows: unknown {bad}; choose from {', '.join(ROWS)}")
     from mobilevla.demo import PRESETS, tiny_vln_episodes
 
     eps = tiny_vln_episodes("r2r", args.split, args.episodes, PRESETS["quick"])
     tmp = Path(tempfile.mkdtemp(prefix="bench-eval-"))
-    settings = [("lockstep, batch 32", 32, None), ("lockstep, batch 16", 16, None),
-                ("one episode at a time, batch-invariant call", 1, None), ("one episode at a time, plain one-row call", 1, 0)]
     res = []
-    for name, batch, inv in settings:
-        r = run(args.checkpoint, eps, batch, inv, tmp / f"b{batch}-{inv}")
+    for key in names:
+        name, batch, inv, refill = ROWS[key]
+        r = run(args.checkpoint, eps, batch, inv, refill, tmp / key)
         res.append((name, r))
         print(f"{name}: {r['decisions']} decisions in {r['wall']:.1f} s = {r['dps']:.2f}/s", file=sys.stderr, flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
@@ -62,7 +79,7 @@ def main() -> int:
     ref = res[0][1]["actions"]
     lines = [f"The quick preset's episode shape, {args.episodes} {args.split} episodes (up to 100 steps), 64 px RGB-D, one process, "
              f"checkpoint `{args.checkpoint}`. Decisions/s = policy decisions (model + simulator step + rendering) per wall second.", "",
-             "| setting | decisions | wall (s) | decisions/s | vs one-row baseline | SR | actions identical to batch 32 |",
+             f"| setting | decisions | wall (s) | decisions/s | vs {res[-1][0]} | SR | actions identical to {res[0][0]} |",
              "|---|---:|---:|---:|---:|---:|---|"]
     for name, r in res:
         same = sum(r["actions"][e] == ref[e] for e in ref)
@@ -74,7 +91,7 @@ def main() -> int:
         from _results import record
 
         record("closed-loop evaluation throughput (bench_eval.py)", f"python benchmarks/bench_eval.py --checkpoint {args.checkpoint} "
-               f"--episodes {args.episodes}", body)
+               f"--episodes {args.episodes} --rows {','.join(names)}", body)
     return 0
 
 

@@ -160,3 +160,45 @@ def test_batched_policy_plays_episodes_in_lockstep(tmp_path):
     register_policy("batched_forward", _BatchedForward)
     m, out = run(tmp_path, "b", policy="batched_forward", suite="r2r", split="val_unseen", episodes=2, batch_envs=2)
     assert [r["steps"] for _, r in read_jsonl(out / "episodes.jsonl")] == [4, 5] and m["episodes"] == 2
+
+
+class _WalkThenStop:
+    """A batched policy that walks a fixed number of steps per episode (by episode id), then
+    stops: its decisions do not depend on which rows share a call."""
+
+    def __init__(self, seed=0, lengths=None):
+        self.lengths = dict(lengths or {})
+        self.calls, self.started, self.released = [], [], []
+
+    def reset(self, episode):
+        self.started.append(episode.episode_id)
+
+    def release(self, ids):
+        self.released += list(ids)
+
+    def act_batch(self, observations, infos):
+        self.calls.append(len(observations))
+        return [TaskAction(1.0, 0.0, 0.0) if i["step"] < self.lengths[i["episode_id"]] - 1 else TaskAction.stop() for i in infos]
+
+
+def test_lockstep_slots_are_refilled_as_episodes_end_and_records_keep_episode_order(tmp_path):
+    from mobilevla.eval.runner import play_batch
+    from mobilevla.tasks.suites import build_episodes, make_env
+
+    eps = build_episodes("r2r", "val_unseen", 3)
+    ids = [e.episode_id for e in eps]
+    pol = _WalkThenStop(lengths={ids[0]: 5, ids[1]: 1, ids[2]: 2})
+    seen = []
+    recs = play_batch([make_env("go2"), make_env("go2")], pol, eps, on_record=seen.append)
+    assert [r["episode_id"] for r in recs] == ids and [r["steps"] for r in recs] == [5, 1, 2]
+    # the second slot plays episode 1, then episode 2 as soon as episode 1 has stopped
+    assert pol.calls == [2, 2, 2, 1, 1]
+    assert pol.started == ids and pol.released == [ids[1], ids[2], ids[0]]
+    assert [r["episode_id"] for r in seen] == ids  # handed on in episode order, each once
+    assert all(r["batch"] == 2 and r["stopped"] for r in recs)
+    # the runner logs them in episode order too, with the same steps whatever the slot count
+    register_policy("walk_then_stop", lambda seed=0: _WalkThenStop(seed, pol.lengths))
+    for slots in (1, 2, 3):
+        m, out = run(tmp_path, f"slots{slots}", policy="walk_then_stop", suite="r2r", split="val_unseen", episodes=3, batch_envs=slots)
+        rows = [r for _, r in read_jsonl(out / "episodes.jsonl")]
+        assert [r["episode_id"] for r in rows] == ids and [r["steps"] for r in rows] == [5, 1, 2] and m["episodes"] == 3

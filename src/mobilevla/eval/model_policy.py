@@ -165,6 +165,11 @@ class CheckpointPolicy:
                                     sample=self.sample, **lanes[0].gen_kwargs())
         return [ln.finish(out, o, i) for ln, out, o, i in zip(lanes, outs, observations, infos)]
 
+    def release(self, episode_ids: Sequence[str]) -> None:
+        """Forget the per-episode state of ended episodes (the runner calls it as each ends)."""
+        for e in episode_ids:
+            self.lanes.pop(str(e), None)
+
     def prepare(self, observation: Any, info: dict[str, Any]) -> tuple[Any, str, Any]:
         """(observation with the RGB history, instruction, history) for ``MobileVLAPolicy.act_batch``."""
         import numpy as np
@@ -299,6 +304,7 @@ def run_checkpoint(
     batch: int = 16,
     data: str | None = None,
     executor: Any = None,
+    refill: bool = True,
     **options: Any,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint closed-loop; ``episodes`` is a count or a list of ``EvalEpisode``.
@@ -307,7 +313,8 @@ def run_checkpoint(
     ``run_suite`` writes (``config.json``, ``episodes.jsonl``, ``gt.json.gz``,
     ``metrics.json``; resumable, seeded, ``workers`` processes or a Ray cluster with
     ``executor``) plus ``traces/``. Episodes are played ``batch`` at a time in lockstep
-    (``runner.play_batch``), scored by the suites' ``score_episode`` unchanged."""
+    (``runner.play_batch``; ``refill``: ``RunConfig.refill``), scored by the suites'
+    ``score_episode`` unchanged."""
     from .runner import RunConfig, run
 
     if workers < 1:
@@ -321,7 +328,7 @@ def run_checkpoint(
     cfg = RunConfig(
         policy="checkpoint", suite=suite, split=split, episodes=episodes if isinstance(episodes, int) else None,
         out=str(out), workers=workers, seed=seed, dtw=dtw, max_steps=max_steps, policy_options=opts, image_size=image_size,
-        data=data, render=True, batch_envs=max(1, int(batch)),
+        data=data, render=True, batch_envs=max(1, int(batch)), refill=refill,
     )
     eps = None if episodes is None or isinstance(episodes, int) else list(episodes)
     return run(cfg, eps, progress=progress, executor=executor, extra_metrics={"action_interface": action_interface})

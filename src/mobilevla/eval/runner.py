@@ -10,18 +10,20 @@
   ``mobilevla eval metrics --logs out/episodes.jsonl --gt out/gt.json.gz`` recomputes them;
 * ``metrics.json``: ``suite_metrics_from_logs`` of the whole log.
 
-Any registered policy (``eval.baselines``) is played the same way: the episodes still to run
-are cut into chunks, and each chunk is one task of an executor (``mobilevla.executor``: this
-process, a pool of ``spawn``ed workers, or a Ray cluster) that returns the chunk's log records.
-A policy with ``act_batch`` plays its chunk in lockstep (``play_batch``: one batched decision
-per step over the chunk's episodes, ``batch_envs`` at a time), any other plays one episode at a
-time with a fresh policy (``play_episode``).
+Any registered policy (``eval.baselines``) is played the same way. In this process (one
+worker, the local executor) every episode still to run is one task: a policy with
+``act_batch`` plays them in lockstep (``play_batch``: one batched decision per step over
+``batch_envs`` slots, each refilled with the next episode as its episode ends, so the calls
+stay full), any other plays one episode at a time with a fresh policy (``play_episode``); each
+record is logged as soon as it and every episode before it have ended. With several workers
+or a Ray cluster the episodes are cut into chunks of ``batch_envs``, and each chunk is one task
+of the executor (``mobilevla.executor``) that returns the chunk's log records.
 
 Runs are resumable (episodes already in ``episodes.jsonl`` are skipped), seeded (a policy's
 randomness is derived from ``seed`` and the episode id, so results do not depend on the number
-of workers, the chunking or the executor). Only the caller writes the log, a chunk's records
-as the chunk finishes: a worker that dies mid-chunk leaves nothing behind, and its chunk is run
-again (Ray retries it; a local run resumes on the next call). ``run_checkpoint``
+of workers, the chunking or the executor). Only the caller writes the log: a worker that dies
+mid-chunk leaves nothing of its chunk behind, and the chunk is run again (Ray retries it; a
+local run resumes on the next call). ``run_checkpoint``
 (``eval.model_policy``) is this runner with the ``checkpoint`` policy on rendering envs.
 """
 
@@ -33,7 +35,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from ..tasks.suites import EvalEpisode, after_reset, build_episodes, make_env, score_episode
 from ..tasks.vln import sim_to_r2r
@@ -62,6 +64,10 @@ class RunConfig:
     image_size: int = 64
     render: bool = False  # baselines read no pixels; a model policy needs rendering on
     batch_envs: int = 1  # episodes played in lockstep (one env each) when the policy has act_batch
+    # in this process, refill a lockstep slot with the next episode as soon as its episode ends;
+    # False: chunks of batch_envs episodes, each played to its end before the next starts (the
+    # baseline of benchmarks/bench_eval.py; the actions are the same, only the time differs)
+    refill: bool = True
 
     @classmethod
     def from_eval_config(cls, cfg: Any, out: str, **overrides: Any) -> "RunConfig":
@@ -142,22 +148,47 @@ def play_episode(env: Any, policy: Any, ep: EvalEpisode, max_steps: int | None =
     return ro.record()
 
 
-def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max_steps: int | None = None) -> list[dict[str, Any]]:
+def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max_steps: int | None = None,
+               on_record: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Several episodes in lockstep, one env each, with one ``policy.act_batch(observations,
-    infos)`` call per step over the episodes still running (batched model inference; the
-    generation loop costs about the same for 1 or 16 rows on a CPU). ``policy.reset(ep)`` is
-    called for every episode first. Each record is ``play_episode``'s, with ``step_ms`` the
-    batch's decision time (what each of its rows waited for), plus ``batch`` (the episodes
-    played together)."""
-    if len(envs) < len(eps):
-        raise ValueError(f"play_batch needs one env per episode: {len(envs)} envs for {len(eps)} episodes")
-    rollouts = [_Rollout(env, ep, max_steps) for env, ep in zip(envs, eps)]
-    for ep in eps:
+    infos)`` call per step over the episodes still running (batched model inference). With fewer
+    envs than episodes the envs are slots: when an episode ends, its env starts the next episode
+    of ``eps``, so every call stays full until the queue runs out (a batch-invariant policy, as
+    ``CheckpointPolicy``, decides the same whichever rows share its call). ``policy.reset(ep)``
+    is called as an episode starts and ``policy.release([id])`` (where the policy has it) as it
+    ends. Each record is ``play_episode``'s, with ``step_ms`` the call's decision time (what each
+    of its rows waited for), plus ``batch`` (the slots). Records come back in the order of
+    ``eps``; ``on_record`` receives each one as soon as it and all before it have ended."""
+    if not envs:
+        raise ValueError("play_batch needs at least one env")
+    slots = list(envs[:len(eps)])
+    release = getattr(policy, "release", None)
+    queue = list(enumerate(eps))
+    running: list[tuple[int, _Rollout]] = []
+    done: dict[int, dict[str, Any]] = {}
+    flushed = 0
+
+    def start(env: Any) -> None:
+        k, ep = queue.pop(0)
         policy.reset(ep)
-    while True:
-        live = [r for r in rollouts if not r.done]
+        running.append((k, _Rollout(env, ep, max_steps)))
+
+    for env in slots:
+        start(env)
+    while running:
+        for k, r in [(k, r) for k, r in running if r.done]:
+            running.remove((k, r))
+            done[k] = dict(r.record(), batch=len(slots))
+            if release is not None:
+                release([r.ep.episode_id])
+            if queue:
+                start(r.env)
+        while flushed in done and on_record is not None:
+            on_record(done[flushed])
+            flushed += 1
+        live = [r for _, r in running if not r.done]
         if not live:
-            break
+            continue
         t0 = time.perf_counter()
         outs = list(policy.act_batch([r.obs for r in live], [r.info for r in live]))
         if len(outs) != len(live):
@@ -165,7 +196,7 @@ def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max
         ms = (time.perf_counter() - t0) * 1000.0
         for r, out in zip(live, outs):
             r.apply(out, ms)
-    return [dict(r.record(), batch=len(rollouts)) for r in rollouts]
+    return [done[k] for k in range(len(eps))]
 
 
 def _finite_geodesic(env: Any, info: dict[str, Any]) -> float:
@@ -218,10 +249,12 @@ class _EnvPool:
 _POOL = _EnvPool()  # a worker's envs live as long as the worker (closing them at exit would race EGL's own teardown)
 
 
-def play_chunk(episodes: Sequence[EvalEpisode], cfg_dict: dict[str, Any], server: Any = None) -> list[dict[str, Any]]:
+def play_chunk(episodes: Sequence[EvalEpisode], cfg_dict: dict[str, Any], server: Any = None,
+               on_record: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """One task: play ``episodes`` with the run's policy; returns their log records (the
-    lockstep groups' order: one group per robot). ``server``: a Ray policy actor
-    (``eval.policy_server``) that decides for this chunk instead of a local policy copy."""
+    lockstep groups' order: one group per robot, ``batch_envs`` slots each, see ``play_batch``).
+    ``server``: a Ray policy actor (``eval.policy_server``) that decides for this chunk instead
+    of a local policy copy; ``on_record``: called with each record as soon as it is final."""
     cfg = RunConfig(**cfg_dict)
     if server is not None:
         from .policy_server import RemotePolicy
@@ -235,16 +268,16 @@ def play_chunk(episodes: Sequence[EvalEpisode], cfg_dict: dict[str, Any], server
         for ep in episodes:
             policy = make_policy(cfg.policy, seed=cfg.seed, **cfg.policy_options)
             recs.append(play_episode(_POOL.get(ep.robot, 1, cfg.image_size, render)[0], policy, ep, cfg.max_steps))
+            if on_record is not None:
+                on_record(recs[-1])
         return recs
     groups: dict[str, list[EvalEpisode]] = {}
     for ep in episodes:
         groups.setdefault(ep.robot, []).append(ep)
     recs = []
     for robot, eps in groups.items():
-        recs += play_batch(_POOL.get(robot, len(eps), cfg.image_size, render), policy, eps, cfg.max_steps)
-        release = getattr(policy, "release", None)
-        if release is not None:
-            release([e.episode_id for e in eps])
+        envs = _POOL.get(robot, min(len(eps), max(1, cfg.batch_envs)), cfg.image_size, render)
+        recs += play_batch(envs, policy, eps, cfg.max_steps, on_record=on_record)
     return recs
 
 
@@ -325,12 +358,22 @@ def run(cfg: RunConfig, episodes: Sequence[EvalEpisode] | None = None, *, progre
         del probe
         in_process = cfg.workers == 1 and ex.kind == "local"
         k = 0
+
+        def write(rec: dict[str, Any]) -> None:
+            nonlocal k
+            k += 1
+            append_jsonl(log, rec)
+            say(f"[{k}/{len(todo)}] {rec['episode_id']}: {_short(rec)}")
+
         try:
-            for recs in map_unordered(play_chunk, chunks, workers=cfg.workers, executor=ex, extra=(task_cfg, server)):
-                for rec in recs:
-                    k += 1
-                    append_jsonl(log, rec)
-                    say(f"[{k}/{len(todo)}] {rec['episode_id']}: {_short(rec)}")
+            if in_process and server is None and cfg.refill:
+                # one task over every episode: the lockstep slots are refilled as episodes end,
+                # and each record is logged as soon as it is final (in episode order)
+                play_chunk(todo, task_cfg, None, on_record=write)
+            else:
+                for recs in map_unordered(play_chunk, chunks, workers=cfg.workers, executor=ex, extra=(task_cfg, server)):
+                    for rec in recs:
+                        write(rec)
         except Exception as e:
             if in_process:
                 raise

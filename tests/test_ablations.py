@@ -39,6 +39,19 @@ def test_variants_are_valid_configs():
             assert cfg.grpo.objective in ("grpo", "ppo", "reward_sft")
 
 
+def test_phase_repeat_reaches_sft_and_keys_the_stages_only_when_set():
+    from dataclasses import replace
+
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.experiments.variants import Variant, build_config
+
+    v = Variant("plain")
+    plain_cfg, plain = build_config(PRESETS["smoke"], v)
+    cfg, ov = build_config(replace(PRESETS["smoke"], phase_repeat=4), v)
+    assert plain_cfg.sft.phase_repeat == 1 and not any(o.startswith("sft.phase_repeat") for o in plain)
+    assert cfg.sft.phase_repeat == 4 and "sft.phase_repeat=4" in ov
+
+
 def test_measured_columns_from_runs():
     runs = {"model-parsing-r2r-f0": {"SR": 0.25, "SPL": 0.2}, "model-parsing-r2r-f1": {"SR": 0.5, "SPL": 0.4},
             "model-decoder-r2r-f0": {"SR": 1.0, "SPL": 1.0}}

@@ -3,6 +3,7 @@ checkpoints, exact resume, the rollout/teacher-forcing alignment, the baselines,
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -181,6 +182,44 @@ def test_sft_balanced_behavior_weighting_changes_only_the_behavior_term(toy, ini
     assert b["loss_beh"] != pytest.approx(p["loss_beh"])  # the toy data's behaviors are not uniform
     with pytest.raises(ValueError, match="behavior_weighting"):
         train_sft(load_config(overrides=base + ["sft.behavior_weighting=focal"]), [toy["step"]], tmp_path / "bad", stage="action", init=init_ckpt)
+
+
+def test_phase_change_records_are_the_steps_whose_behavior_differs_from_the_step_before():
+    from mobilevla.schema.record import CoTRecord
+    from mobilevla.train.data import StageRecord, phase_change_records
+    from mobilevla.types import TaskAction
+
+    def rec(rid, traj, k, behavior, granularity="step"):
+        act = TaskAction(0.0, 0.0, 0.0, behavior) if behavior else None
+        return StageRecord(CoTRecord(id=rid, split="train", granularity=granularity, instruction="go", observation={},
+                                     output="<think>.</think><answer>.</answer>", action=act, trajectory_id=traj, step_index=k), Path("."))
+
+    recs = [rec("a-step-0", "a", 0, "locomotion"), rec("a-step-1", "a", 1, "locomotion"), rec("a-step-2", "a", 2, "crawl"),
+            rec("a-decoyview-00", "a", 2, "locomotion"),  # a view at step 2 labelled as the step before: no change
+            rec("a-step-3", "a", 3, "crawl"), rec("a-step-5", "a", 5, "stop"),  # step 4 perturbed, not a record
+            rec("a-stopview-00", "a", 5, "stop"),  # another view of the stop: a change too
+            rec("b-step-0", "b", 0, "reach"),  # a trajectory's first step is never a change
+            rec("b-step-1", "b", 1, "grasp"), rec("c-step-3", None, 3, "stop"), rec("a-nav-3", "a", 3, "stop", "nav")]
+    assert [sr.record.id for sr in phase_change_records(recs)] == ["a-step-2", "a-step-5", "a-stopview-00", "b-step-1"]
+    assert [sr.record.id for sr in phase_change_records(recs, skip=("stop",))] == ["a-step-2", "b-step-1"]
+
+
+def test_sft_phase_repeat_adds_the_phase_change_records_to_each_epoch(toy, init_ckpt, tmp_path):
+    from mobilevla.train.data import load_stage_records, phase_change_records
+    from mobilevla.train.sft import train_sft
+
+    # the toy step records as one trajectory, in file order (its families' behaviors alternate)
+    lines = [json.loads(x) for x in toy["step"].read_text().splitlines()]
+    data = toy["step"].parent / "one-trajectory.jsonl"
+    data.write_text("".join(json.dumps({**d, "trajectory_id": "t", "step_index": i}) + "\n" for i, d in enumerate(lines)))
+    recs = load_stage_records([data], "action_sft")
+    n = len(phase_change_records(recs, skip=("stop",)))  # the stop has its own stop_repeat
+    assert 0 < n < len(recs)
+    base = MICRO + ["sft.batch_size=4", "sft.epochs=1", "sft.max_steps=0", "sft.log_every=100", "sft.save_every=0"]
+    rep = train_sft(load_config(overrides=base + ["sft.phase_repeat=4"]), [data], tmp_path / "rep", stage="action", init=init_ckpt, write_final=False)
+    assert rep.steps == math.ceil((len(recs) + 3 * n) / 4)
+    with pytest.raises(ValueError, match="phase_repeat"):
+        train_sft(load_config(overrides=base + ["sft.phase_repeat=0"]), [data], tmp_path / "bad", stage="action", init=init_ckpt)
 
 
 def test_sft_stop_repeat_adds_the_stop_records_to_each_epoch(toy, init_ckpt, tmp_path):

@@ -66,6 +66,9 @@ class ExperimentConfig:
     # learns far faster at 1e-3 (measured: L_CoT 1.65 -> 0.56 after 400 SFT-2 steps, and only
     # then does greedy reasoning stop looping)
     sft_lr: float = 1e-3
+    # SFT stage 2 sees each step record at a phase change other than a stop (the start of unload
+    # or crawl, reach after walking, ...; train.data.phase_change_records) this many times per epoch
+    phase_repeat: int = 1
     # DAgger (eval.rollouts): after SFT stage 2, ``dagger_rounds`` rounds of rolling the current
     # policy out on the first ``dagger_episodes`` training episodes, labelling every visited state
     # with the expert (round r executes the expert's command with probability dagger_beta ** r,

@@ -36,7 +36,8 @@ def build_config(p: ExperimentConfig, v: Variant, stage_overrides: list[str] = (
         f"grpo.steps={p.grpo_steps}", f"grpo.num_generations={p.grpo_generations}", f"grpo.inputs_per_update={p.grpo_inputs}",
         f"grpo.lr={p.grpo_lr}", f"grpo.max_new_tokens={p.max_new_tokens}", f"grpo.bf16={str(p.bf16).lower()}",
         "grpo.tensorboard=false", "grpo.save_every=0", "grpo.keep_last=1", "grpo.epochs_per_batch=2",
-        *p.model_overrides, *([f"model.perception={p.perception}"] if p.perception != "sensors" else []), *v.cfg, *stage_overrides,
+        *p.model_overrides, *([f"model.perception={p.perception}"] if p.perception != "sensors" else []),
+        *([f"sft.phase_repeat={p.phase_repeat}"] if p.phase_repeat != 1 else []), *v.cfg, *stage_overrides,
     ]
     return load_config("tiny", overrides=ov), ov
 

@@ -28,6 +28,11 @@ class SFTConfig:
     # Step records whose action is `stop` appear this many times per epoch (ours, not the paper's:
     # one stop per trajectory is ~3% of the step records; 1 = the plain data).
     stop_repeat: int = 1
+    # Step records at a phase change other than a stop (train.data.phase_change_records: the
+    # behavior differs from the trajectory's step before, e.g. the start of unload or crawl, reach
+    # after walking, grasp after reach) appear this many times per epoch (ours: one such step per
+    # phase of a trajectory; 1 = the plain data)
+    phase_repeat: int = 1
     # A folder written by vision pretraining (mobilevla train vision): its tiny_cnn encoder
     # weights initialise a freshly built policy ("" = random encoders, as before)
     encoder_init: str = ""

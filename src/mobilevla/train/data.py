@@ -56,6 +56,32 @@ def load_stage_records(
     return out
 
 
+def phase_change_records(records: Sequence[StageRecord], skip: Sequence[str] = ()) -> list[StageRecord]:
+    """The step records whose behavior differs from the behavior of their trajectory's step
+    before (the nearest smaller ``step_index`` among its records): the decisions that change a
+    task's phase (a stop; the start of crawl or unload; reach after walking, grasp after reach,
+    ...), less those whose behavior is in ``skip``. Each is one step of tens in a trajectory.
+    Records without ``trajectory_id``, ``step_index`` or an action are never counted; neither
+    is a trajectory's first step."""
+    by_traj: dict[str, list[StageRecord]] = {}
+    for sr in records:
+        r = sr.record
+        if r.granularity == "step" and r.action is not None and r.trajectory_id is not None and r.step_index is not None:
+            by_traj.setdefault(r.trajectory_id, []).append(sr)
+    out: list[StageRecord] = []
+    for recs in by_traj.values():
+        first: dict[int, str] = {}  # step index -> the behavior of its first record (file order)
+        for sr in recs:
+            first.setdefault(int(sr.record.step_index), sr.record.action.behavior)
+        steps = sorted(first)
+        for sr in recs:
+            k = steps.index(int(sr.record.step_index))
+            b = sr.record.action.behavior
+            if k > 0 and b != first[steps[k - 1]] and b not in skip:
+                out.append(sr)
+    return out
+
+
 class EncodedDataset:
     """Records encoded on first use and cached (encoding loads .npy/.png files; tiny data fits)."""
 

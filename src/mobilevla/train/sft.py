@@ -26,7 +26,7 @@ from typing import Any, Sequence
 
 import torch
 
-from .data import EncodedDataset, load_stage_records
+from .data import EncodedDataset, load_stage_records, phase_change_records
 from .losses import SFTLossWeights, balanced_class_weights, beh_loss, loc_loss
 from .loop_utils import (
     EpochBatches,
@@ -126,9 +126,14 @@ def train_sft(
     records = load_stage_records(data, pstage, root=root)
     if sc.stop_repeat < 1:
         raise ValueError(f"sft.stop_repeat must be >= 1, got {sc.stop_repeat}")
+    if sc.phase_repeat < 1:
+        raise ValueError(f"sft.phase_repeat must be >= 1, got {sc.phase_repeat}")
+    # the stop has its own stop_repeat
+    changes = phase_change_records(records, skip=("stop",)) if sc.phase_repeat > 1 and pstage == "action_sft" else []
     if sc.stop_repeat > 1 and pstage == "action_sft":
         stops = [sr for sr in records if sr.record.action is not None and sr.record.action.behavior == "stop"]
         records = records + stops * (sc.stop_repeat - 1)
+    records = records + changes * (sc.phase_repeat - 1)
     if resume == "auto":
         resume = latest_checkpoint(ckpt_root)
     if not resume and not init:

@@ -164,7 +164,8 @@ PRESETS: dict[str, ExperimentConfig] = {
 # same 200 episodes, exact McNemar on the 600 (seed, episode) pairs p = 1e-5
 # (docs/experiments/2026-12-17-longer-vision-pretraining.md); SFT stage 2 at 4000 steps: 37.0
 # against 26.8, p = 1e-5 (docs/experiments/2026-12-18-longer-action-sft.md); at 6000 steps: 43.2
-# against 37.0, p = 0.007 (docs/experiments/2026-12-18-sft-stage2-6000.md). DAgger
+# against 37.0, p = 0.007 (docs/experiments/2026-12-18-sft-stage2-6000.md); 12000 steps gave no
+# more (43.7 against 43.2, p = 0.89; docs/experiments/2026-12-18-sft-stage2-12000.md). DAgger
 # (dagger_rounds) stays available; one round on one seed showed no difference
 # (docs/experiments/2026-12-17-dagger-one-round.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)

@@ -2,7 +2,7 @@
 lockstep evaluation (``eval.model_policy.run_checkpoint``, one batched, batch-invariant model
 call per step) beside one episode at a time (``batch=1``), on the same episodes and checkpoint.
 
-    python benchmarks/bench_eval.py --checkpoint runs/demo-quick/grpo-*/final [--episodes 64] [--rows refill32,chunks32,plain1]
+    python benchmarks/bench_eval.py --checkpoint runs/demo-quick/grpo-*/final [--episodes N] [--rows refill32,chunks32,plain1]
 
 Rows: lockstep with 32 and 16 slots, each refilled with the next episode as its episode ends
 (the runner's default); lockstep in chunks of 32 played to their end one after another (no

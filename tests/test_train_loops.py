@@ -199,7 +199,8 @@ def test_phase_change_records_are_the_steps_whose_behavior_differs_from_the_step
             rec("a-step-3", "a", 3, "crawl"), rec("a-step-5", "a", 5, "stop"),  # step 4 perturbed, not a record
             rec("a-stopview-00", "a", 5, "stop"),  # another view of the stop: a change too
             rec("b-step-0", "b", 0, "reach"),  # a trajectory's first step is never a change
-            rec("b-step-1", "b", 1, "grasp"), rec("c-step-3", None, 3, "stop"), rec("a-nav-3", "a", 3, "stop", "nav")]
+            rec("b-step-1", "b", 1, "grasp"), rec("b-step-2", "b", 2, None),  # no action: never counted
+            rec("c-step-3", None, 3, "stop"), rec("a-nav-3", "a", 3, "stop", "nav")]
     assert [sr.record.id for sr in phase_change_records(recs)] == ["a-step-2", "a-step-5", "a-stopview-00", "b-step-1"]
     assert [sr.record.id for sr in phase_change_records(recs, skip=("stop",))] == ["a-step-2", "b-step-1"]
 
@@ -210,16 +211,17 @@ def test_sft_phase_repeat_adds_the_phase_change_records_to_each_epoch(toy, init_
 
     # the toy step records as one trajectory, in file order (its families' behaviors alternate)
     lines = [json.loads(x) for x in toy["step"].read_text().splitlines()]
-    data = toy["step"].parent / "one-trajectory.jsonl"
+    data, root = tmp_path / "one-trajectory.jsonl", toy["step"].parent  # the observations stay where the toy wrote them
     data.write_text("".join(json.dumps({**d, "trajectory_id": "t", "step_index": i}) + "\n" for i, d in enumerate(lines)))
-    recs = load_stage_records([data], "action_sft")
+    recs = load_stage_records([data], "action_sft", root=root)
     n = len(phase_change_records(recs, skip=("stop",)))  # the stop has its own stop_repeat
     assert 0 < n < len(recs)
     base = MICRO + ["sft.batch_size=4", "sft.epochs=1", "sft.max_steps=0", "sft.log_every=100", "sft.save_every=0"]
-    rep = train_sft(load_config(overrides=base + ["sft.phase_repeat=4"]), [data], tmp_path / "rep", stage="action", init=init_ckpt, write_final=False)
+    rep = train_sft(load_config(overrides=base + ["sft.phase_repeat=4"]), [data], tmp_path / "rep", stage="action", init=init_ckpt,
+                    write_final=False, root=root)
     assert rep.steps == math.ceil((len(recs) + 3 * n) / 4)
     with pytest.raises(ValueError, match="phase_repeat"):
-        train_sft(load_config(overrides=base + ["sft.phase_repeat=0"]), [data], tmp_path / "bad", stage="action", init=init_ckpt)
+        train_sft(load_config(overrides=base + ["sft.phase_repeat=0"]), [data], tmp_path / "bad", stage="action", init=init_ckpt, root=root)
 
 
 def test_sft_stop_repeat_adds_the_stop_records_to_each_epoch(toy, init_ckpt, tmp_path):

@@ -163,26 +163,28 @@ def play_batch(envs: Sequence[Any], policy: Any, eps: Sequence[EvalEpisode], max
         raise ValueError("play_batch needs at least one env")
     slots = list(envs[:len(eps)])
     release = getattr(policy, "release", None)
-    queue = list(enumerate(eps))
+    queue = iter(enumerate(eps))
     running: list[tuple[int, _Rollout]] = []
     done: dict[int, dict[str, Any]] = {}
     flushed = 0
 
     def start(env: Any) -> None:
-        k, ep = queue.pop(0)
-        policy.reset(ep)
-        running.append((k, _Rollout(env, ep, max_steps)))
+        nxt = next(queue, None)
+        if nxt is not None:
+            k, ep = nxt
+            policy.reset(ep)
+            running.append((k, _Rollout(env, ep, max_steps)))
 
     for env in slots:
         start(env)
     while running:
-        for k, r in [(k, r) for k, r in running if r.done]:
-            running.remove((k, r))
+        ended = [(k, r) for k, r in running if r.done]
+        running = [(k, r) for k, r in running if not r.done]
+        for k, r in ended:
             done[k] = dict(r.record(), batch=len(slots))
             if release is not None:
                 release([r.ep.episode_id])
-            if queue:
-                start(r.env)
+            start(r.env)
         while flushed in done and on_record is not None:
             on_record(done[flushed])
             flushed += 1
@@ -347,7 +349,7 @@ def run(cfg: RunConfig, episodes: Sequence[EvalEpisode] | None = None, *, progre
     if logged:
         say(f"resuming: {len(logged)} episodes already logged, {len(todo)} to run")
     if todo:
-        chunks = iter_chunks(todo, _chunk_size(cfg, probe))
+        chunk_size = _chunk_size(cfg, probe)
         task_cfg = _task_config(cfg)
         task_cfg["render"] = cfg.render or bool(getattr(probe, "needs_render", False))  # also for a policy actor's tasks
         server = None
@@ -371,6 +373,7 @@ def run(cfg: RunConfig, episodes: Sequence[EvalEpisode] | None = None, *, progre
                 # and each record is logged as soon as it is final (in episode order)
                 play_chunk(todo, task_cfg, None, on_record=write)
             else:
+                chunks = iter_chunks(todo, chunk_size)
                 for recs in map_unordered(play_chunk, chunks, workers=cfg.workers, executor=ex, extra=(task_cfg, server)):
                     for rec in recs:
                         write(rec)

@@ -74,10 +74,11 @@ def phase_change_records(records: Sequence[StageRecord], skip: Sequence[str] = (
         for sr in recs:
             first.setdefault(int(sr.record.step_index), sr.record.action.behavior)
         steps = sorted(first)
+        before = {s: first[p] for p, s in zip(steps, steps[1:])}  # step index -> the step before's behavior
         for sr in recs:
-            k = steps.index(int(sr.record.step_index))
             b = sr.record.action.behavior
-            if k > 0 and b != first[steps[k - 1]] and b not in skip:
+            prev = before.get(int(sr.record.step_index))
+            if prev is not None and b != prev and b not in skip:
                 out.append(sr)
     return out
 

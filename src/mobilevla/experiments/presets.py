@@ -165,7 +165,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # (docs/experiments/2026-12-17-longer-vision-pretraining.md); SFT stage 2 at 4000 steps: 37.0
 # against 26.8, p = 1e-5 (docs/experiments/2026-12-18-longer-action-sft.md); at 6000 steps: 43.2
 # against 37.0, p = 0.007 (docs/experiments/2026-12-18-sft-stage2-6000.md); 12000 steps gave no
-# more (43.7 against 43.2, p = 0.89; docs/experiments/2026-12-18-sft-stage2-12000.md). DAgger
+# more (43.7 against 43.2, p = 0.89; docs/experiments/2026-12-18-sft-stage2-12000.md), and a
+# backbone of hidden 256 was worse (35.7 against 43.2, p = 0.002;
+# docs/experiments/2026-12-18-wider-backbone.md). DAgger
 # (dagger_rounds) stays available; one round on one seed showed no difference
 # (docs/experiments/2026-12-17-dagger-one-round.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)

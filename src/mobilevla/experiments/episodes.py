@@ -52,38 +52,78 @@ def expert_options(p: ExperimentConfig):
                          stop_views=p.expert_stop_views, decoy_views=p.expert_decoy_views)
 
 
-def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool) -> dict[str, Any]:
+def trajectory_folder_name(suite: str, ep) -> str:
+    """The demo's trajectory folder of a training episode: ``<suite>-<episode id>``."""
+    return f"{suite}-{ep.spec.episode_id}".replace("/", "_")
+
+
+def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, executor: Any = None,
+                        workers: int | None = None) -> dict[str, Any]:
     """The expert's demonstrations of the training episodes (``data.simsource.record_episode``),
     one trajectory folder each under ``folder`` (a folder already recorded is kept); returns the
-    folders, their success count and steps, and per task family the episodes and successes."""
-    from ..data.simsource import EnvPool, record_episode
+    folders, their success count and steps, and per task family the episodes and successes.
+    ``executor`` (``mobilevla.executor``, default local) and ``workers`` (default the
+    experiment's ``workers``) spread the recordings, a few episodes per task; an episode's
+    recording does not depend on which process makes it."""
+    from ..executor import as_executor, iter_chunks, map_unordered
     from ..trajectory import Trajectory
 
     items = train_episodes(p)
-    opts = expert_options(p)
-    pool = EnvPool(p.image_size)
+    names = [trajectory_folder_name(suite, ep) for suite, ep in items]
+    todo = [(suite, ep, name) for (suite, ep), name in zip(items, names) if not (folder / name / "trajectory.json").exists()]
+    workers = p.workers if workers is None else int(workers)
+    ex = as_executor(executor)
+    in_process = ex.kind == "local" and workers <= 1
+    chunks = iter_chunks(todo, 1 if in_process else 4)
+    done = 0
+    try:
+        for recorded in map_unordered(_record_chunk, chunks, workers=workers, executor=ex,
+                                      extra=(str(Path(folder).resolve()), int(p.image_size), expert_options(p))):
+            done += len(recorded)
+            if progress and (done % 10 < len(recorded) or done == len(todo)):
+                print(f"  expert rollouts {done}/{len(todo)} to record ({len(items)} in all)", file=sys.stderr, flush=True)
+    finally:
+        if in_process:
+            _close_pools()
     ok, steps, folders = 0, 0, []
     families: dict[str, dict[str, int]] = {}
-    try:
-        for k, (suite, ep) in enumerate(items, 1):
-            d = folder / f"{suite}-{ep.spec.episode_id}".replace("/", "_")
-            if not (d / "trajectory.json").exists():
-                record_episode(pool, suite, ep, d, opts)
-            t = Trajectory.load(d)
-            ok += bool(t.success)
-            steps += len(t.steps)
-            folders.append(str(d))
-            fam = families.setdefault(suite, {"episodes": 0, "expert_success": 0})
-            fam["episodes"] += 1
-            fam["expert_success"] += bool(t.success)
-            if progress and (k % 10 == 0 or k == len(items)):
-                print(f"  expert rollouts {k}/{len(items)}", file=sys.stderr, flush=True)
-    finally:
-        pool.close()
+    for (suite, _ep), name in zip(items, names):
+        d = folder / name
+        t = Trajectory.load(d)
+        ok += bool(t.success)
+        steps += len(t.steps)
+        folders.append(str(d))
+        fam = families.setdefault(suite, {"episodes": 0, "expert_success": 0})
+        fam["episodes"] += 1
+        fam["expert_success"] += bool(t.success)
     res: dict[str, Any] = {"trajectories": folders, "expert_success": ok, "steps": steps}
     if set(families) - set(p.vln_train):
         res["families"] = families
     return res
 
 
-__all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories", "train_episodes", "expert_options"]
+_POOLS: dict[int, Any] = {}  # this process's simulators (data.simsource.EnvPool), reused across tasks
+
+
+def _record_chunk(chunk: list[tuple[str, Any, str]], out_dir: str, image_size: int, options) -> list[str]:
+    """One task: record the demonstrations of ``chunk`` (suite, episode, folder name) under
+    ``out_dir``; returns the folder names."""
+    from ..data.simsource import EnvPool, record_episode
+
+    pool = _POOLS.get(image_size)
+    if pool is None:
+        _close_pools()
+        pool = _POOLS[image_size] = EnvPool(image_size)
+    for suite, ep, name in chunk:
+        record_episode(pool, suite, ep, Path(out_dir) / name, options)
+    return [name for _, _, name in chunk]
+
+
+def _close_pools() -> None:
+    pools = list(_POOLS.values())
+    _POOLS.clear()
+    for pool in pools:
+        pool.close()
+
+
+__all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories", "trajectory_folder_name", "train_episodes", "expert_options"]

@@ -74,7 +74,21 @@ class Pipeline:
         if p.expert_decoy_views > 0:
             inputs["decoy_views"] = p.expert_decoy_views
         folder = self.shared / "trajectories"
-        return self.stages.run("episodes (expert rollouts, train split)", folder, lambda d: record_trajectories(p, d, self.progress), inputs)
+        store = self.trajectory_store(inputs)
+        return self.stages.run("episodes (expert rollouts, train split)", folder,
+                               lambda d: record_trajectories(p, store or d, self.progress, executor=self.executor), inputs)
+
+    def trajectory_store(self, inputs: dict[str, Any]) -> Path | None:
+        """The shared recordings folder of this expert setting (``trajectory_store``): keyed by
+        everything a recording depends on, not by how many episodes a run asks for (training
+        episode k of a suite is the same whatever the count); None without a store."""
+        if not self.p.trajectory_store:
+            return None
+        setting = {k: v for k, v in inputs.items() if k != "vln_train"}
+        store = Path(self.p.trajectory_store) / f"expert-{key_of(setting)}"
+        store.mkdir(parents=True, exist_ok=True)
+        (store / "SETTINGS.json").write_text(json.dumps(setting, indent=1, sort_keys=True), encoding="utf-8")
+        return store
 
     def _data_config(self, mix: dict[str, float], seed: int):
         """The data engine's config of this experiment (its rationale facts and teacher layout)."""

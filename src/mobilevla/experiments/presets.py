@@ -41,6 +41,10 @@ class ExperimentConfig:
     # hard negatives for that stop: views of other objects close ahead, labelled with the
     # expert's move there (sim.expert.DecoyViews; 0: none)
     expert_decoy_views: int = 0
+    # a folder of expert recordings that runs share (each training episode recorded once per
+    # expert setting, under <store>/expert-<settings key>/; a larger run records only the episodes
+    # a smaller one has not); None: in the run's own trajectories folder
+    trajectory_store: str | None = None
     image_size: int = 64
     # data engine: per-trajectory granularity weights (every step of every trajectory is used)
     mix: dict[str, float] = field(default_factory=lambda: {"episode": 1.0, "step": 40.0, "nav": 6.0})

@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", nargs="*", default=[])
     ap.add_argument("--baseline-runs", nargs="*", default=[],
-                    help="one run folder per --runs entry (same seed, other recipe): paired per seed and pooled over seeds")
+                    help="one run folder per --runs entry (same seed, other recipe), or its outcomes file on the split "
+                         "(mobilevla eval outcomes): paired per seed and pooled over seeds")
     ap.add_argument("--no-summary", action="store_true", help="play and log only (several studies filling one --out at once)")
     ap.add_argument("--split", default="test")
     ap.add_argument("--episodes", type=int, default=200)
@@ -141,7 +142,8 @@ def failure_table(out: Path, split: str, names: list[str], summary: dict) -> lis
 def recipe_comparison(out: Path, split: str, runs: list[str], baselines: list[str], summary: dict) -> list[str]:
     """Each run against its baseline run (same seed) on the same episodes, and pooled: the
     (seed, episode) pairs of all seeds in one exact McNemar test. The baselines must have been
-    played into ``out`` before (``--runs BASELINES --no-summary``)."""
+    played into ``out`` before (``--runs BASELINES --no-summary``), or be outcomes files
+    (``mobilevla eval outcomes``, ``*.jsonl``) of the same split and episodes."""
     from mobilevla.eval.metrics import vln_rows_of_run
     from mobilevla.eval.stats import compare_rows
 
@@ -150,7 +152,11 @@ def recipe_comparison(out: Path, split: str, runs: list[str], baselines: list[st
     pooled_a, pooled_b = [], []
     res = summary.setdefault("recipe_comparison", {}).setdefault(split, {})
     for k, (r, b) in enumerate(zip(runs, baselines)):
-        ra, rb = vln_rows_of_run(out / f"{Path(r).name}-{split}"), vln_rows_of_run(out / f"{Path(b).name}-{split}")
+        base = Path(b) if b.endswith(".jsonl") else out / f"{Path(b).name}-{split}"  # an outcomes file, or a run played into out
+        ra, rb = vln_rows_of_run(out / f"{Path(r).name}-{split}"), vln_rows_of_run(base)
+        if not rb:
+            raise SystemExit(f"{base}: no episodes logged")
+        b = b.removesuffix(".jsonl").removesuffix(".outcomes")
         c = compare_rows(ra, rb, alpha=0.05)
         res[f"{Path(r).name} vs {Path(b).name}"] = c.to_dict()
         md.append(f"| {Path(r).name} | {Path(b).name} | {c.sr_a:.1f} / {c.sr_b:.1f} | {c.only_a} / {c.only_b}, p = {c.p_mcnemar:.3g} | "

@@ -72,10 +72,16 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("compare", help="paired comparison of two runs on the same episodes (exact McNemar, paired bootstrap)")
-    c.add_argument("a", help="run folder (or its episodes.jsonl) of row A")
-    c.add_argument("b", help="run folder (or its episodes.jsonl) of row B")
+    c.add_argument("a", help="run folder (or its episodes.jsonl, or its outcomes file) of row A")
+    c.add_argument("b", help="run folder (or its episodes.jsonl, or its outcomes file) of row B")
     c.add_argument("--alpha", type=float, default=0.01, help="significance level of the verdict (default 0.01)")
     c.set_defaults(func=_cmd_compare)
+
+    o = sub.add_parser("outcomes", help="write a run's per-episode outcomes (success, OS, NE, SPL, how it ended): "
+                                        "a small file that compare and intervals read like the run itself")
+    o.add_argument("run", help="run folder (or its episodes.jsonl)")
+    o.add_argument("--out", default=None, help="output file (default RUN/outcomes.jsonl)")
+    o.set_defaults(func=_cmd_outcomes)
 
     g = sub.add_parser("generate", help="write generated R2R-CE/RxR-CE-format episode files")
     g.add_argument("--suite", choices=("r2r", "rxr"), required=True)
@@ -209,6 +215,32 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(metrics))
+    return 0
+
+
+def _cmd_outcomes(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ..io import read_jsonl
+    from .browser import failure_cause
+    from .metrics import outcome_records, suite_rows_of_run
+
+    run = Path(args.run)
+    log = run / "episodes.jsonl" if run.is_dir() else run
+    try:
+        rows = suite_rows_of_run(run)
+        if not rows:
+            raise ValueError(f"{run}: no episodes logged (a run folder or its episodes.jsonl)")
+        endings = [failure_cause(r) for _, r in read_jsonl(log)]
+    except ValueError as e:
+        print(f"mobilevla eval outcomes: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else (run if run.is_dir() else run.parent) / "outcomes.jsonl"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in outcome_records(rows, endings)), encoding="utf-8")
+    tmp.replace(out)
+    print(f"{out}: {len(rows)} episodes", file=sys.stderr)
     return 0
 
 

@@ -224,10 +224,58 @@ def _run_log(run: str | Path) -> list[tuple[str, Any]]:
     return read_jsonl(log) if log.exists() else []
 
 
+OUTCOME_KIND = "episode-outcome"  # the ``kind`` of an outcomes file's lines (``outcome_records``)
+_OUTCOME_FIELDS = {"SR": (0.0, 1.0), "OS": (0.0, 1.0), "NE": (0.0, None), "SPL": (0.0, 1.0), "PL": (0.0, None),
+                   "Nav": (0.0, 1.0), "Manip": (0.0, 1.0)}
+
+
+def outcome_records(rows: Sequence[Mapping[str, Any]], endings: Sequence[str | None] | None = None) -> list[dict[str, Any]]:
+    """The lines of an outcomes file: each per-episode row (``suite_rows_of_run``) with ``kind``
+    and, where given, how the episode ended (``eval.browser.failure_cause``, None: success). A
+    few dozen bytes per episode instead of the log's trajectories: enough for intervals and
+    paired tests against runs made later or elsewhere (``suite_rows_of_run`` reads them back)."""
+    out = []
+    for k, r in enumerate(rows):
+        rec = {"kind": OUTCOME_KIND, **{key: r[key] for key in r if key == "episode_id" or key in _OUTCOME_FIELDS
+                                        or key in ("task", "scenario")}}
+        if endings is not None:
+            rec["ending"] = endings[k] or "success"
+        out.append(rec)
+    return out
+
+
+def _outcome_rows(recs: list[tuple[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of an outcomes file (``outcome_records``), checked; errors name FILE:LINE and the field."""
+    rows = []
+    for w, r in recs:
+        if not isinstance(r, dict) or r.get("kind") != OUTCOME_KIND:
+            raise ValueError(f"{w}: kind: every line of an outcomes file is an {OUTCOME_KIND!r} record")
+        row: dict[str, Any] = {"episode_id": str(_require(r, "episode_id", (str, int), w))}
+        _require(r, "SR", (int, float), w)
+        for key, (lo, hi) in _OUTCOME_FIELDS.items():
+            if key in r:
+                v = r[key]
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or v < lo or (hi is not None and v > hi):
+                    raise ValueError(f"{w}: {key}: {v!r} is not a number in [{lo}, {hi if hi is not None else 'inf'}]")
+                row[key] = float(v)
+        for key in ("task", "scenario"):
+            if key in r:
+                row[key] = str(r[key])
+        rows.append(row)
+    return rows
+
+
+def _is_outcomes(recs: list[tuple[str, Any]]) -> bool:
+    return bool(recs) and isinstance(recs[0][1], dict) and recs[0][1].get("kind") == OUTCOME_KIND
+
+
 def vln_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
-    """``vln_per_episode`` of a run folder's ``episodes.jsonl`` (or of that file itself), without
-    nDTW; an empty list when the run has no log. Errors name FILE:LINE."""
+    """``vln_per_episode`` of a run folder's ``episodes.jsonl`` (or of that file itself, or the
+    rows of an outcomes file), without nDTW; an empty list when the run has no log. Errors name
+    FILE:LINE."""
     recs = _run_log(run)
+    if _is_outcomes(recs):
+        return _outcome_rows(recs)
     return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]) if recs else []
 
 
@@ -236,8 +284,11 @@ def suite_rows_of_run(run: str | Path) -> list[dict[str, Any]]:
     suite: VLN logs give ``vln_rows_of_run``'s rows; QUARD logs ``{"episode_id", "task", "SR"}``
     with ``SR`` the task's own success (1.0 / 0.0); G1 logs also ``"scenario"``, ``"Nav"`` and
     ``"Manip"``, with ``SR`` the full task (Nav. and Manip. in the same episode). An empty list
-    when the run has no log; errors name FILE:LINE and the field."""
+    when the run has no log; errors name FILE:LINE and the field. An outcomes file
+    (``outcome_records``) gives its rows back."""
     recs = _run_log(run)
+    if _is_outcomes(recs):
+        return _outcome_rows(recs)
     suites = {str(r.get("suite", "")) if isinstance(r, dict) else "" for _, r in recs}
     if not suites & {"quard", "g1"}:
         return vln_per_episode([r for _, r in recs], None, where=[w for w, _ in recs]) if recs else []
@@ -431,6 +482,8 @@ def suite_metrics_from_logs(
 
 
 __all__ = [
+    "outcome_records",
+    "OUTCOME_KIND",
     "suite_metrics_from_logs",
     "SUCCESS_DISTANCE_M",
     "VLN_KEYS",

@@ -39,7 +39,7 @@ def trained():
     pol = MobileVLAPolicy.build(cfg, corpus=[TARGET, INSTR])
     ex = pol.processor.encode(_obs(), INSTR, target=TARGET, action=ACTION)
     batch = pol.processor.collate([ex])
-    overfit(pol, batch, 60)
+    overfit(pol, batch, 120)
     pol.eval()
     yield pol, batch
     torch.set_num_threads(threads)

@@ -93,7 +93,7 @@ def test_the_parsing_interface_refuses_another_robots_behavior():
         obs = Observation(rgb=r.integers(0, 255, (3, 80, 80, 3), dtype=np.uint8), depth=(r.random((3, 80, 80)) * 5).astype(np.float32),
                           points=r.normal(size=(700, 3)).astype(np.float32))
         batch = pol.processor.collate([pol.processor.encode(obs, instr, target=target, action=TaskAction(0.2, 0.0, 0.1, "grasp"))])
-        overfit(pol, batch, 80)
+        overfit(pol, batch, 160)
         pol.action_interface = "parsing"
         free = pol.act(obs, instr)
         assert free.answer == '{"velocity":[0.2,0.0,0.1],"behavior":"grasp"}' and free.action == TaskAction(0.2, 0.0, 0.1, "grasp")

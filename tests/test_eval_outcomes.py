@@ -55,6 +55,8 @@ def test_outcomes_give_back_the_logs_rows_and_endings(runs, tmp_path, capsys):
 
     assert cli.main(["eval", "outcomes", str(tmp_path / "nothing")]) == 2
     assert "no episodes logged" in capsys.readouterr().err
+    assert cli.main(["eval", "outcomes", str(tmp_path / "oracle.outcomes.jsonl"), "--out", str(tmp_path / "again.jsonl")]) == 2
+    assert "already an outcomes file" in capsys.readouterr().err and not (tmp_path / "again.jsonl").exists()
 
 
 def test_a_damaged_outcomes_line_names_its_file_line_and_field(runs, tmp_path):

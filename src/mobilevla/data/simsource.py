@@ -246,7 +246,7 @@ def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = No
     finally:
         bar.close()
         if in_process:
-            _close_env()
+            close_process_pools()
     folders: list[Path] = []
     failed: list[str] = []
     for suite, ep in todo:
@@ -262,15 +262,23 @@ def record_preset(preset: str, out_dir: str | Path, *, episodes: int | None = No
     return folders
 
 
-_POOLS: dict[tuple[int, int], EnvPool] = {}  # this process's simulators, reused across tasks
+_POOLS: dict[tuple[int, int | None], EnvPool] = {}  # this process's simulators, reused across tasks
+
+
+def process_pool(image_size: int, max_steps: int | None = None) -> EnvPool:
+    """This process's ``EnvPool`` for (image size, step cap), made once and reused by every
+    recording task the process runs (another size closes the one before);
+    ``close_process_pools`` ends them."""
+    pool = _POOLS.get((image_size, max_steps))
+    if pool is None:
+        close_process_pools()
+        pool = _POOLS[(image_size, max_steps)] = EnvPool(image_size, max_steps)
+    return pool
 
 
 def _record_chunk(items: list[tuple[str, Any]], out_dir: str, image_size: int, max_steps: int) -> list[tuple[str, bool]]:
     """One task: record the demonstrations of ``items``; returns ``(folder name, success)``."""
-    pool = _POOLS.get((image_size, max_steps))
-    if pool is None:
-        _close_env()
-        pool = _POOLS[(image_size, max_steps)] = EnvPool(image_size, max_steps)
+    pool = process_pool(image_size, max_steps)
     res = []
     for suite, ep in items:
         name = folder_name(suite, ep.episode_id)
@@ -278,12 +286,12 @@ def _record_chunk(items: list[tuple[str, Any]], out_dir: str, image_size: int, m
     return res
 
 
-def _close_env() -> None:
+def close_process_pools() -> None:
     pools = list(_POOLS.values())
     _POOLS.clear()
     for pool in pools:
         pool.close()
 
 
-__all__ = ["record_preset", "record_episode", "preset_episodes", "preset_items", "family_episodes", "folder_name", "EnvPool",
+__all__ = ["record_preset", "record_episode", "process_pool", "close_process_pools", "preset_episodes", "preset_items", "family_episodes", "folder_name", "EnvPool",
            "ExpertOptions", "SimulatorUnavailable", "QUARD_EXPERT_TASKS", "FAMILIES"]

@@ -223,7 +223,7 @@ def _cmd_outcomes(args: argparse.Namespace) -> int:
 
     from ..io import read_jsonl
     from .browser import failure_cause
-    from .metrics import outcome_records, suite_rows_of_run
+    from .metrics import OUTCOME_KIND, outcome_records, suite_rows_of_run
 
     run = Path(args.run)
     log = run / "episodes.jsonl" if run.is_dir() else run
@@ -231,7 +231,10 @@ def _cmd_outcomes(args: argparse.Namespace) -> int:
         rows = suite_rows_of_run(run)
         if not rows:
             raise ValueError(f"{run}: no episodes logged (a run folder or its episodes.jsonl)")
-        endings = [failure_cause(r) for _, r in read_jsonl(log)]
+        recs = [r for _, r in read_jsonl(log)]
+        if recs[0].get("kind") == OUTCOME_KIND:
+            raise ValueError(f"{log}: already an outcomes file; give the run folder or its episodes.jsonl")
+        endings = [failure_cause(r) for r in recs]
     except ValueError as e:
         print(f"mobilevla eval outcomes: error: {e}", file=sys.stderr)
         return 2

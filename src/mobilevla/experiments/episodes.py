@@ -65,6 +65,7 @@ def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, execu
     ``executor`` (``mobilevla.executor``, default local) and ``workers`` (default the
     experiment's ``workers``) spread the recordings, a few episodes per task; an episode's
     recording does not depend on which process makes it."""
+    from ..data.simsource import close_process_pools
     from ..executor import as_executor, iter_chunks, map_unordered
     from ..trajectory import Trajectory
 
@@ -78,13 +79,13 @@ def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, execu
     done = 0
     try:
         for recorded in map_unordered(_record_chunk, chunks, workers=workers, executor=ex,
-                                      extra=(str(Path(folder).resolve()), int(p.image_size), expert_options(p))):
+                                      extra=(str(folder.resolve()), int(p.image_size), expert_options(p))):
             done += len(recorded)
             if progress and (done % 10 < len(recorded) or done == len(todo)):
                 print(f"  expert rollouts {done}/{len(todo)} to record ({len(items)} in all)", file=sys.stderr, flush=True)
     finally:
         if in_process:
-            _close_pools()
+            close_process_pools()
     ok, steps, folders = 0, 0, []
     families: dict[str, dict[str, int]] = {}
     for (suite, _ep), name in zip(items, names):
@@ -102,28 +103,15 @@ def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, execu
     return res
 
 
-_POOLS: dict[int, Any] = {}  # this process's simulators (data.simsource.EnvPool), reused across tasks
-
-
 def _record_chunk(chunk: list[tuple[str, Any, str]], out_dir: str, image_size: int, options) -> list[str]:
     """One task: record the demonstrations of ``chunk`` (suite, episode, folder name) under
-    ``out_dir``; returns the folder names."""
-    from ..data.simsource import EnvPool, record_episode
+    ``out_dir`` with this process's simulators; returns the folder names."""
+    from ..data.simsource import process_pool, record_episode
 
-    pool = _POOLS.get(image_size)
-    if pool is None:
-        _close_pools()
-        pool = _POOLS[image_size] = EnvPool(image_size)
+    pool = process_pool(image_size)
     for suite, ep, name in chunk:
         record_episode(pool, suite, ep, Path(out_dir) / name, options)
     return [name for _, _, name in chunk]
-
-
-def _close_pools() -> None:
-    pools = list(_POOLS.values())
-    _POOLS.clear()
-    for pool in pools:
-        pool.close()
 
 
 __all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories", "trajectory_folder_name", "train_episodes", "expert_options"]

@@ -74,14 +74,17 @@ class Pipeline:
         if p.expert_decoy_views > 0:
             inputs["decoy_views"] = p.expert_decoy_views
         folder = self.shared / "trajectories"
-        store = self.trajectory_store(inputs)
-        return self.stages.run("episodes (expert rollouts, train split)", folder,
-                               lambda d: record_trajectories(p, store or d, self.progress, executor=self.executor), inputs)
 
-    def trajectory_store(self, inputs: dict[str, Any]) -> Path | None:
-        """The shared recordings folder of this expert setting (``trajectory_store``): keyed by
-        everything a recording depends on, not by how many episodes a run asks for (training
-        episode k of a suite is the same whatever the count); None without a store."""
+        def record(d: Path) -> dict[str, Any]:
+            return record_trajectories(p, self._trajectory_store(inputs) or d, self.progress, executor=self.executor)
+
+        return self.stages.run("episodes (expert rollouts, train split)", folder, record, inputs)
+
+    def _trajectory_store(self, inputs: dict[str, Any]) -> Path | None:
+        """The shared recordings folder of this expert setting (``trajectory_store``), with its
+        ``SETTINGS.json``: keyed by everything a recording depends on, not by how many episodes a
+        run asks for (training episode k of a suite is the same whatever the count); None
+        without a store."""
         if not self.p.trajectory_store:
             return None
         setting = {k: v for k, v in inputs.items() if k != "vln_train"}

@@ -157,12 +157,20 @@ def test_server_killed_mid_episode_stops_the_robot_then_reconnects():
         while not ctl.commands:
             time.sleep(0.01)
         time.sleep(0.3)
-        n_before = len(ctl.commands)
+        n_at_kill = len(ctl.commands)
         t_kill = time.monotonic()
         first.stop(kill=True)
+
+        def stops_since_kill():
+            return [t for t in stops.times if t >= t_kill]
+
+        while not stops_since_kill() and time.monotonic() - t_kill < cfg.watchdog_s + 0.5:
+            time.sleep(0.005)
+        assert stops_since_kill() and stops_since_kill()[0] - t_kill < cfg.watchdog_s + 0.5
+        n_before = len(ctl.commands)  # a reply already on its way at the kill may still be executed
+        assert n_before <= n_at_kill + 1
         time.sleep(1.0)
         assert len(ctl.commands) == n_before  # no command without a server
-        assert stops.times and stops.times[0] - t_kill < cfg.watchdog_s + 0.5
         pose_after_stop = ctl.pose
         assert ctl.base_speed() == 0.0  # the simulated base is at rest
         time.sleep(0.3)

@@ -161,12 +161,10 @@ def test_server_killed_mid_episode_stops_the_robot_then_reconnects():
         t_kill = time.monotonic()
         first.stop(kill=True)
 
-        def stops_since_kill():
-            return [t for t in stops.times if t >= t_kill]
-
-        while not stops_since_kill() and time.monotonic() - t_kill < cfg.watchdog_s + 0.5:
+        while not any(t >= t_kill for t in stops.times) and time.monotonic() - t_kill < cfg.watchdog_s + 0.5:
             time.sleep(0.005)
-        assert stops_since_kill() and stops_since_kill()[0] - t_kill < cfg.watchdog_s + 0.5
+        first_stop = min((t for t in stops.times if t >= t_kill), default=None)
+        assert first_stop is not None and first_stop - t_kill < cfg.watchdog_s + 0.5
         n_before = len(ctl.commands)  # a reply already on its way at the kill may still be executed
         assert n_before <= n_at_kill + 1
         time.sleep(1.0)

@@ -6,6 +6,7 @@ robot."""
 
 import socket
 import threading
+import time
 import urllib.error
 import urllib.request
 
@@ -13,12 +14,13 @@ import numpy as np
 import pytest
 
 from mobilevla.deploy import protocol as P
-from mobilevla.deploy.backends import MobileVLABackend
+from mobilevla.deploy.backends import MobileVLABackend, ScriptedBackend
 from mobilevla.deploy.client import AuthError, PolicyClient, ServerError
 from mobilevla.deploy.config import ServerConfig
-from mobilevla.deploy.server import run_server_in_thread
+from mobilevla.deploy.server import PolicyServer, ServerHandle, run_server_in_thread
 from mobilevla.deploy.testing import build_tiny_checkpoint, observation_for
 from mobilevla.sim.robots import ROBOTS
+from mobilevla.types import TaskAction
 
 
 @pytest.fixture(scope="module")
@@ -266,3 +268,46 @@ def test_robots_of_different_kinds_in_one_batch_each_get_their_own_behaviors(gra
         assert r_g1["action"]["behavior"] == "grasp"
         go2.close()
         g1.close()
+
+
+class _HeldBackend(ScriptedBackend):
+    """A scripted backend whose inference waits until the test lets it go."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.entered, self.release = threading.Event(), threading.Event()
+
+    def infer_batch(self, *a, **kw):
+        self.entered.set()
+        self.release.wait(10)
+        return super().infer_batch(*a, **kw)
+
+
+def test_stop_with_a_request_in_flight_shuts_the_server_down():
+    """Stopping while a request is being inferred: the batcher answers it before the server
+    closes its connections, so the server thread ends instead of waiting on that reply forever."""
+    backend = _HeldBackend([TaskAction(0.4, 0.0, 0.0)])
+    handle = ServerHandle(PolicyServer(backend, ServerConfig(port=0))).start()
+    c = PolicyClient(handle.url, request_timeout_s=20)
+    c.connect()
+    obs = observation_for(c.metadata)
+    errors = []
+
+    def request():
+        try:
+            c.infer(obs, "go")
+        except Exception as e:  # the server may close before or after sending the reply
+            errors.append(e)
+
+    req = threading.Thread(target=request)
+    req.start()
+    assert backend.entered.wait(10)  # the request is inside the backend
+    stopper = threading.Thread(target=handle.stop)
+    stopper.start()
+    time.sleep(0.2)  # the stop is under way while the request is still held
+    backend.release.set()
+    stopper.join(15)
+    req.join(15)
+    assert not handle._thread.is_alive()  # the server thread ended
+    assert not stopper.is_alive() and not req.is_alive()
+    c.close()

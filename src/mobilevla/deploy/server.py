@@ -286,29 +286,31 @@ class PolicyServer:
         self._queue = asyncio.Queue()
         batcher = asyncio.create_task(self._batch_loop())
         cfg = self.config
-        async with serve(
-            self._handler,
-            cfg.host,
-            cfg.port,
-            process_request=self._process_request,
-            max_size=cfg.max_frame_bytes,
-            compression=None,
-            open_timeout=cfg.open_timeout_s,
-            ping_interval=cfg.ping_interval_s or None,
-            ping_timeout=cfg.ping_timeout_s or None,
-        ) as server:
-            self._server = server
-            self.port = server.sockets[0].getsockname()[1]
-            log.info("policy server on ws://%s:%d", cfg.host, self.port)
-            if ready is not None:
-                ready.set()
-            try:
+        try:
+            # leaving this block closes every connection and waits for its handler, so the batcher
+            # must outlive it: a handler awaiting its request's reply would otherwise wait forever
+            async with serve(
+                self._handler,
+                cfg.host,
+                cfg.port,
+                process_request=self._process_request,
+                max_size=cfg.max_frame_bytes,
+                compression=None,
+                open_timeout=cfg.open_timeout_s,
+                ping_interval=cfg.ping_interval_s or None,
+                ping_timeout=cfg.ping_timeout_s or None,
+            ) as server:
+                self._server = server
+                self.port = server.sockets[0].getsockname()[1]
+                log.info("policy server on ws://%s:%d", cfg.host, self.port)
+                if ready is not None:
+                    ready.set()
                 if stop is None:
                     await asyncio.Future()
                 else:
                     await stop.wait()
-            finally:
-                batcher.cancel()
+        finally:
+            batcher.cancel()
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     def abort_connections(self) -> None:

@@ -172,8 +172,10 @@ PRESETS: dict[str, ExperimentConfig] = {
 # more (43.7 against 43.2, p = 0.89; docs/experiments/2026-12-18-sft-stage2-12000.md), and a
 # backbone of hidden 256 was worse (35.7 against 43.2, p = 0.002;
 # docs/experiments/2026-12-18-wider-backbone.md). DAgger
-# (dagger_rounds) stays available; one round on one seed showed no difference
-# (docs/experiments/2026-12-17-dagger-one-round.md).
+# (dagger_rounds) stays available; one round on this recipe showed no difference over three
+# seeds (41.8 against 43.2, p = 0.62; docs/experiments/2026-12-21-dagger-on-study.md), nor
+# did 4800 vision pretraining steps (41.0 against 43.2, p = 0.37;
+# docs/experiments/2026-12-21-vision-pretraining-4800.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

@@ -121,3 +121,21 @@ def test_study_is_quick_with_longer_vision_pretraining_and_sft_and_headlines_com
     assert s["sft_action_steps"] == 3 * q["sft_action_steps"]
     assert PRESETS["quick"].eval_split == "test" and PRESETS["quick"].eval_episodes >= 200
     assert all(p.eval_split == "val_unseen" for p in ablation_presets().values())  # choices on val_unseen
+
+
+def test_stages_after_a_dagger_round_depend_on_its_settings():
+    from dataclasses import replace
+
+    from mobilevla.experiments.pipeline import dagger_round_keys
+    from mobilevla.experiments.presets import PRESETS
+
+    p = replace(PRESETS["study"], dagger_rounds=1)
+    base = dagger_round_keys("sft2", 1, p)
+    assert dagger_round_keys("sft2", 1, replace(p)) == base  # the same settings reuse the folders
+    # a round that differs in any DAgger field, or starts from another checkpoint, ends with
+    # another checkpoint key, so the GRPO stage after it is not reused from the other run
+    for other in (replace(p, dagger_beta=0.0), replace(p, dagger_steps=3000), replace(p, dagger_episodes=100)):
+        key, after = dagger_round_keys("sft2", 1, other)
+        assert key != base[0] and after != base[1]
+    assert dagger_round_keys("other-sft2", 1, p)[1] != base[1]
+    assert dagger_round_keys("sft2", 2, p)[1] != base[1]

@@ -196,7 +196,7 @@ class Pipeline:
         ckpt, extra = init, []
         for r in range(1, p.dagger_rounds + 1):
             beta = p.dagger_beta ** r
-            key = key_of([self._sft_key, r, p.dagger_episodes, p.dagger_beta, p.dagger_steps])
+            key, next_sft_key = dagger_round_keys(self._sft_key, r, p)
             rdir = self.shared / f"dagger-{key}"
 
             def roll(d: Path, ckpt=ckpt, beta=beta) -> dict[str, Any]:
@@ -228,7 +228,7 @@ class Pipeline:
             self.stages.run(f"DAgger round {r}: SFT stage 2 on the aggregated data", rdir / "sft-action", retrain,
                             [str(ckpt), sft_only(ov), [str(x) for x in extra]], relevant=lambda x: [x[0], x[2]])
             ckpt = rdir / "sft-action" / "final"
-            self._sft_key = key_of([self._sft_key, "dagger", r])
+            self._sft_key = next_sft_key
         return ckpt
 
     def rl(self, dataset: Path, init: Path) -> Path:
@@ -335,6 +335,14 @@ class Pipeline:
         ck = self.dagger(ds, ck)
         ck = self.rl(ds, ck)
         return ds, ck
+
+
+def dagger_round_keys(sft_key: str, r: int, p: ExperimentConfig) -> tuple[str, str]:
+    """(the folder key of DAgger round ``r``, the key of the SFT checkpoint it ends with) after the
+    SFT checkpoint keyed ``sft_key``. Both depend on every DAgger field, so the later stages (the
+    next round, GRPO) of runs that differ only there never share a folder."""
+    key = key_of([sft_key, r, p.dagger_episodes, p.dagger_beta, p.dagger_steps])
+    return key, key_of([key, "dagger", r])
 
 
 def write_experiment_config(p: ExperimentConfig, out: Path) -> Path:

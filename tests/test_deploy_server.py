@@ -15,7 +15,7 @@ import pytest
 
 from mobilevla.deploy import protocol as P
 from mobilevla.deploy.backends import MobileVLABackend, ScriptedBackend
-from mobilevla.deploy.client import AuthError, PolicyClient, ServerError
+from mobilevla.deploy.client import AuthError, ConnectionLost, PolicyClient, ServerError
 from mobilevla.deploy.config import ServerConfig
 from mobilevla.deploy.server import PolicyServer, ServerHandle, run_server_in_thread
 from mobilevla.deploy.testing import build_tiny_checkpoint, observation_for
@@ -310,4 +310,5 @@ def test_stop_with_a_request_in_flight_shuts_the_server_down():
     req.join(15)
     assert not handle._thread.is_alive()  # the server thread ended
     assert not stopper.is_alive() and not req.is_alive()
+    assert all(isinstance(e, ConnectionLost) for e in errors), errors  # a reply, or the closed connection
     c.close()

@@ -49,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="quick", help="the demo preset whose episode shape is used")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--goal-claim-min-prob", type=float, default=None,
+                    help="the goal claim's confidence floor for every run (generation.GoalClaimRule); default: each checkpoint's")
+    ap.add_argument("--tag", default="", help="suffix of the run rows (e.g. -claim80): <run><tag>-<split>")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
         ap.error(f"--baseline-runs needs one folder per --runs entry ({len(args.runs)}), got {len(args.baseline_runs)}")
@@ -79,10 +82,11 @@ def main(argv: list[str] | None = None) -> int:
         run = Path(run)
         ck = checkpoint_of(run)
         for split, eps in sets.items():
-            d = out / f"{run.name}-{split}"
+            d = out / f"{run.name}{args.tag}-{split}"
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
-                           trace=False, progress=False)
+                           trace=False, progress=False,
+                           **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}))
     if args.no_summary or not args.runs:
         return 0
     md = [f"# Seed study: {', '.join(Path(r).name for r in args.runs)}; {args.episodes} {args.split} episodes of the `{args.preset}` "
@@ -92,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         md += [f"## {split}", "", "| row | SR [95% CI] | OS | NE (m) | SPL | vs forward-only: only row / only forward, exact McNemar p |",
                "| --- | --- | --- | --- | --- | --- |"]
         srs = []
-        for name in [f"{Path(r).name}" for r in args.runs] + ["forward", "random", "oracle"]:
+        for name in [f"{Path(r).name}{args.tag}" for r in args.runs] + ["forward", "random", "oracle"]:
             rows = log_rows(out / f"{name}-{split}")
             iv = metric_intervals(rows)
             cmp = compare_rows(rows, fwd) if name != "forward" else None
@@ -109,9 +113,9 @@ def main(argv: list[str] | None = None) -> int:
             summary.setdefault("seed_mean", {})[split] = {"SR": [mean, lo, hi], "seeds": srs}
             md.append(f"| **mean over {len(srs)} seeds** | {mean:.1f} [{lo:.1f}, {hi:.1f}] (Student t) | | | | |")
         md.append("")
-        md += failure_table(out, split, [Path(r).name for r in args.runs] + ["forward", "random"], summary)
+        md += failure_table(out, split, [Path(r).name + args.tag for r in args.runs] + ["forward", "random"], summary)
         if args.baseline_runs:
-            md += recipe_comparison(out, split, args.runs, args.baseline_runs, summary)
+            md += recipe_comparison(out, split, [r.rstrip("/") + args.tag for r in args.runs], args.baseline_runs, summary)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
     (out / "summary.md").write_text("\n".join(md), encoding="utf-8")

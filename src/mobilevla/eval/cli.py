@@ -50,6 +50,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--action-interface", choices=("decoder", "parsing"), default="decoder",
                    help="with --checkpoint: the learned action decoder or deterministic parsing of the answer")
     r.add_argument("--batch", type=int, default=16, help="with --checkpoint: episodes played in lockstep per batched model call")
+    r.add_argument("--goal-claim-min-prob", type=float, default=None,
+                   help="with --checkpoint: the reasoning claims the goal in view only at p(in)/(p(in)+p(not)) >= this "
+                        "(0: off; default: the checkpoint config's goal_claim_min_prob)")
     r.add_argument("--suite", choices=SUITES, required=True)
     r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen | test (choose on val_unseen, "
                    "report test)")
@@ -210,6 +213,7 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             batch=args.batch,
             data=args.data,
             executor=_executor(args),
+            **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}),
         )
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)

@@ -92,6 +92,7 @@ class CheckpointPolicy:
         sample: bool = False,
         temperature: float = 1.0,
         max_new_tokens: int | None = None,
+        goal_claim_min_prob: float | None = None,
         control_period_s: float = 0.25,
         forward_step_m: float = 0.25,
         turn_step_deg: float = 15.0,
@@ -105,7 +106,7 @@ class CheckpointPolicy:
         if model is None and not checkpoint:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
         self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
-                          max_new_tokens=max_new_tokens, control_period_s=control_period_s, forward_step_m=forward_step_m,
+                          max_new_tokens=max_new_tokens, goal_claim_min_prob=goal_claim_min_prob, control_period_s=control_period_s, forward_step_m=forward_step_m,
                           turn_step_deg=turn_step_deg, trace_dir=trace_dir,
                           save_frames=save_frames, modalities=modalities)
         self._lane = _lane
@@ -119,6 +120,7 @@ class CheckpointPolicy:
         self.sample = bool(sample)
         self.temperature = float(temperature)
         self.max_new_tokens = max_new_tokens
+        self.goal_claim_min_prob = goal_claim_min_prob  # None: the checkpoint config's (generation.GoalClaimRule)
         self.control_period_s = float(control_period_s)
         self.forward_step_m = float(forward_step_m)
         self.turn_step_deg = float(turn_step_deg)
@@ -199,6 +201,8 @@ class CheckpointPolicy:
         kw: dict[str, Any] = {}
         if self.max_new_tokens:
             kw["max_new_tokens"] = int(self.max_new_tokens)
+        if self.goal_claim_min_prob is not None:
+            kw["goal_claim_min_prob"] = float(self.goal_claim_min_prob)
         if self.sample:
             kw.update(generator=self.generator, temperature=self.temperature)
         return kw

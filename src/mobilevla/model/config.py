@@ -86,6 +86,11 @@ class ModelConfig:
     # Inference
     action_interface: str = "decoder"  # decoder | parsing (the paper's deterministic baseline)
     max_new_tokens: int = 96
+    # A confidence floor on the reasoning's goal claim ("The goal is in view", on which the stop
+    # follows): the claim needs p(in) / (p(in) + p(not)) >= this, else the text says "not"
+    # (generation.GoalClaimRule). 0: off (plain greedy / sampled decoding). Acting only; training
+    # rollouts (GRPO) sample the model's own distribution.
+    goal_claim_min_prob: float = 0.0
     nav_period_s: float = 1.0  # parsing: 'move forward N cm' -> vx = N/100/nav_period_s m/s
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)

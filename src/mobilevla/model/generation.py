@@ -33,6 +33,7 @@ class GenerationOutput:
     finished: torch.Tensor  # (B,) bool, stopped at </answer> or eos before max_new_tokens
     prompt_lengths: torch.Tensor  # (B,) prompt tokens per row (without left padding)
     timing_ms: dict[str, float] = field(default_factory=dict)
+    claims_floored: int = 0  # goal claims " in" written as " not" by the confidence floor (GoalClaimRule)
 
 
 class StopSpec:
@@ -91,6 +92,43 @@ class StopSpec:
         return [s >= lo and e <= hi and e > s for s, e in zip(starts, ends)]
 
 
+class GoalClaimRule:
+    """A confidence floor on the reasoning's goal claim: after "The goal is", the token " in"
+    (the goal is in view, on which the stop follows) is kept only when
+    p(in) / (p(in) + p(not)) >= ``min_prob``; below it the row writes " not" instead.
+
+    The template rationale decides the goal's visibility with that one token
+    (``data.template_teacher``), so the floor acts on the decision itself and on nothing else;
+    greedy decoding is the floor at 0.5 when " in" and " not" are the two likeliest tokens.
+    ``min_prob`` 0 turns it off. Needs " goal", " is", " in" and " not" to be single tokens
+    (the tiny tokenizer's BPE); otherwise ``ValueError``."""
+
+    def __init__(self, tok, min_prob: float):
+        if not 0.0 <= float(min_prob) < 1.0:
+            raise ValueError(f"goal_claim_min_prob must be in [0, 1), got {min_prob}")
+        self.min_prob = float(min_prob)
+        ids = {}
+        for w in (" goal", " is", " in", " not"):
+            t = list(tok(w, add_special_tokens=False).input_ids)
+            if len(t) != 1:
+                raise ValueError(f"goal_claim_min_prob needs {w!r} as one token; this tokenizer splits it into {len(t)}")
+            ids[w.strip()] = int(t[0])
+        self.goal, self.is_, self.yes, self.no = ids["goal"], ids["is"], ids["in"], ids["not"]
+
+    def apply(self, ids: torch.Tensor, t: int, logits: torch.Tensor, nxt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``ids`` (B, T) generated so far, ``t`` the step being chosen, ``logits`` (B, V), ``nxt``
+        (B,) the chosen ids -> (ids to emit, (B,) bool rows whose " in" became " not")."""
+        if t < 2:
+            return nxt, torch.zeros_like(nxt, dtype=torch.bool)
+        at = (ids[:, t - 2] == self.goal) & (ids[:, t - 1] == self.is_) & (nxt == self.yes)  # (B,)
+        if not bool(at.any()):
+            return nxt, at
+        lp_yes, lp_no = logits[:, self.yes], logits[:, self.no]
+        ratio = torch.sigmoid(lp_yes - lp_no)  # p(in) / (p(in) + p(not))
+        swap = at & (ratio < self.min_prob)
+        return torch.where(swap, self.no, nxt), swap
+
+
 def _categorical(probs: torch.Tensor, generator) -> torch.Tensor:
     """One draw per row from unnormalised non-negative ``probs`` (B, V) -> (B,) ids.
 
@@ -135,12 +173,15 @@ def generate(
     num_repeats: int = 1,
     fast_compile: bool | None = None,
     fast_dtype: torch.dtype | None = None,
+    goal_claim_min_prob: float = 0.0,
 ) -> GenerationOutput:
-    """``num_repeats`` = N > 1: the B prompts are prefilled once and each is continued by N
+    """``goal_claim_min_prob`` > 0: the goal claim's confidence floor (``GoalClaimRule``).
+    ``num_repeats`` = N > 1: the B prompts are prefilled once and each is continued by N
     rows (output row b*N + j, as ``repeat_interleave``): the same result as generating from
     the prompts repeated N times, without N-fold prefill. ``fast_compile`` / ``fast_dtype``
     override the model's fast-path options (``fastpath.configure_fast_path``)."""
     stop = stop or StopSpec(tok)
+    claim = GoalClaimRule(tok, goal_claim_min_prob) if goal_claim_min_prob > 0 else None
     base, body, head = lm_parts(lm)
     B0, L, d = inputs_embeds.shape
     N = int(num_repeats)
@@ -186,9 +227,13 @@ def generate(
     next_pos = pos[:, -1] + 1  # (B,)
     T = 0
     any_done = False
+    claims_floored = 0
     with decode_threads(fast, B):
         for t in range(max_new_tokens):
             nxt = _sample(logits, temp, top_p, generator)  # (B,)
+            if claim is not None:
+                nxt, swapped = claim.apply(ids, t, logits, nxt)
+                claims_floored += int(swapped.sum())
             lp = logits.gather(-1, nxt[:, None])[:, 0] - logits.logsumexp(-1)  # (B,)
             if any_done:  # finished rows emit pad (few kernels saved while none has finished)
                 nxt = torch.where(done, pad_id, nxt)
@@ -234,4 +279,5 @@ def generate(
         hidden=hidden, obs_hidden=obs_hidden, obs_mask=torch.ones(B, n_obs, dtype=torch.bool, device=dev),
         finished=done, prompt_lengths=attention_mask.sum(-1),
         timing_ms={"prefill": (t1 - t0) * 1e3, "generate": (t2 - t1) * 1e3},
+        claims_floored=claims_floored,
     )

@@ -305,9 +305,12 @@ class MobileVLAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ generation
     @torch.no_grad()
-    def generate(self, batch: dict[str, torch.Tensor], max_new_tokens: int | None = None, sample: bool = False, temperature: float = 1.0, top_p: float = 1.0, generator: torch.Generator | None = None, num_repeats: int = 1) -> GenerationOutput:
+    def generate(self, batch: dict[str, torch.Tensor], max_new_tokens: int | None = None, sample: bool = False, temperature: float = 1.0, top_p: float = 1.0, generator: torch.Generator | None = None, num_repeats: int = 1,
+                 goal_claim_min_prob: float | None = None) -> GenerationOutput:
         """``batch`` from ``processor.collate(..., padding_side="left")`` without targets.
-        ``num_repeats`` = N: each prompt is encoded and prefilled once and continued by N rows."""
+        ``num_repeats`` = N: each prompt is encoded and prefilled once and continued by N rows.
+        ``goal_claim_min_prob``: the goal claim's confidence floor (``generation.GoalClaimRule``;
+        None: the model config's ``goal_claim_min_prob``)."""
         t0 = time.perf_counter()
         embeds = self.embed_inputs(batch)
         t1 = time.perf_counter()
@@ -315,6 +318,7 @@ class MobileVLAPolicy(nn.Module):
             self.lm, self.tokenizer, embeds, batch["attention_mask"].to(self.device), batch["token_type"].to(self.device) > 0,
             max_new_tokens=max_new_tokens or self.cfg.model.max_new_tokens, sample=sample, temperature=temperature,
             top_p=top_p, generator=generator, stop=self.stop, num_repeats=num_repeats,
+            goal_claim_min_prob=self.cfg.model.goal_claim_min_prob if goal_claim_min_prob is None else goal_claim_min_prob,
         )
         g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
         return g

@@ -110,16 +110,16 @@ def generate_candidates(
             # the N candidates of one input share its prompt: encode + prefill it once, then
             # continue N rows from the repeated cache (same rows, same order as _repeat)
             batch = proc.collate(list(examples), padding_side="left")
-            outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator, num_repeats=N)]
+            outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator, num_repeats=N, goal_claim_min_prob=0.0)]
         elif batched:
             batch = _repeat(proc.collate(list(examples), padding_side="left"), N)
-            outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator)]
+            outs = [policy.generate(batch, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator, goal_claim_min_prob=0.0)]
         else:  # one candidate at a time, as the authors' code does
             outs = []
             for ex in examples:
                 one = proc.collate([ex], padding_side="left")
                 for _ in range(N):
-                    outs.append(policy.generate(one, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator))
+                    outs.append(policy.generate(one, max_new_tokens=max_new_tokens, sample=sample, temperature=temperature, top_p=top_p, generator=generator, goal_claim_min_prob=0.0))
         if action_source == "decoder":
             decs = [policy.decode_actions(g) for g in outs]
             vel = torch.cat([d.velocity.float() for d in decs]).cpu()

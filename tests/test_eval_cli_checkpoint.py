@@ -57,3 +57,12 @@ def test_policy_and_checkpoint_are_exclusive(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "eval", "run", "--policy", "random", "--checkpoint", "x",
                         "--suite", "r2r", "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not allowed with" in r.stderr
+
+
+def test_eval_run_checkpoint_bad_goal_claim_floor_is_a_clear_error(ckpt, tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "eval", "run", "--checkpoint", str(ckpt), "--suite", "r2r",
+                        "--episodes", "1", "--max-steps", "2", "--goal-claim-min-prob", "1.5", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "goal_claim_min_prob must be in [0, 1), got 1.5" in r.stderr, r.stderr[-2000:]
+    assert not (out / "episodes.jsonl").exists() or not (out / "episodes.jsonl").read_text().strip()

@@ -208,3 +208,76 @@ def test_single_row_decode_runs_on_one_thread_with_the_same_result(setup, monkey
     assert torch.equal(auto.sequences, kept.sequences) and torch.allclose(auto.hidden, kept.hidden, atol=1e-5)
     with pytest.raises(ValueError, match="decode_threads"):
         fastpath.configure_fast_path(pol.lm, decode_threads=-1)
+
+
+def _claim_model(share_in: float, steps: int = 80):
+    """A tiny LM taught a single sentence with both endings: "The goal is in view." in
+    ``share_in`` of the training rows, "The goal is not in view." in the others."""
+    torch.manual_seed(0)
+    corpus = ["The goal is in view.", "The goal is not in view."] * 20
+    pol = MobileVLAPolicy.build(load_config("tiny", overrides=SMALL), corpus=corpus)
+    tok, lm = pol.tokenizer, pol.lm
+    n_in = round(10 * share_in)
+    rows = [tok(s, add_special_tokens=False).input_ids for s in [corpus[0]] * n_in + [corpus[1]] * (10 - n_in)]
+    width = max(map(len, rows))
+    ids = torch.tensor([[tok.bos_token_id, *r] + [tok.pad_token_id] * (width - len(r)) for r in rows])
+    labels = ids.masked_fill(ids == tok.pad_token_id, -100)
+    opt = torch.optim.Adam(lm.parameters(), lr=3e-3)
+    lm.train()
+    for _ in range(steps):
+        loss = lm(input_ids=ids, labels=labels).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    lm.eval()
+    return pol
+
+
+def _continue(pol, prompt: str, **kw):
+    tok = pol.tokenizer
+    ids = torch.tensor([[tok.bos_token_id, *tok(prompt, add_special_tokens=False).input_ids]])
+    with torch.no_grad():
+        emb = pol.lm.get_input_embeddings()(ids)
+        g = generate(pol.lm, tok, emb, torch.ones_like(ids), torch.zeros_like(ids, dtype=torch.bool), max_new_tokens=5,
+                     stop=NeverStop(pol.stop), **kw)
+    return g
+
+
+def test_goal_claim_floor_turns_an_unsure_claim_into_not_in_view():
+    from mobilevla.model.generation import GoalClaimRule
+
+    pol = _claim_model(share_in=0.6)  # taught "in" 6 times in 10: p(in) / (p(in) + p(not)) about 0.6
+    tok = pol.tokenizer
+    rule = GoalClaimRule(tok, 0.5)
+    plain = _continue(pol, "The")
+    words = [tok.decode([i]) for i in plain.sequences[0].tolist()]
+    assert words[:3] == [" goal", " is", " in"], words  # greedy claims the goal
+    with torch.no_grad():  # the claim's own probability ratio, read off the model at " is"
+        ids = torch.tensor([[tok.bos_token_id, *tok("The goal is", add_special_tokens=False).input_ids]])
+        logits = pol.lm(input_ids=ids).logits[0, -1]
+    ratio = float(torch.sigmoid(logits[rule.yes] - logits[rule.no]))
+    assert 0.5 < ratio < 0.9, ratio
+    below = _continue(pol, "The", goal_claim_min_prob=min(0.95, ratio + 0.05))
+    assert [tok.decode([i]) for i in below.sequences[0, :3].tolist()] == [" goal", " is", " not"]
+    assert below.claims_floored == 1
+    assert below.token_logprobs[0, 2] == pytest.approx(float(logits.log_softmax(-1)[rule.no]), abs=1e-4)  # the emitted token's
+    above = _continue(pol, "The", goal_claim_min_prob=ratio - 0.05)
+    assert torch.equal(above.sequences, plain.sequences) and above.claims_floored == 0
+
+
+def test_goal_claim_floor_rejects_bad_values_and_split_words():
+    from mobilevla.model.generation import GoalClaimRule
+
+    pol = _claim_model(share_in=0.5, steps=0)
+    for bad in (-0.1, 1.0, 2.0):
+        with pytest.raises(ValueError, match="goal_claim_min_prob must be in"):
+            GoalClaimRule(pol.tokenizer, bad)
+
+    class Splitting:  # a tokenizer that spells " goal" in two pieces
+        def __call__(self, text, add_special_tokens=False):
+            class R:
+                input_ids = [1, 2] if text == " goal" else [3]
+            return R()
+
+    with pytest.raises(ValueError, match="' goal' as one token"):
+        GoalClaimRule(Splitting(), 0.7)

@@ -279,5 +279,5 @@ def test_goal_claim_floor_rejects_bad_values_and_split_words():
                 input_ids = [1, 2] if text == " goal" else [3]
             return R()
 
-    with pytest.raises(ValueError, match="' goal' as one token"):
+    with pytest.raises(ValueError, match="needs ' goal' as one token"):
         GoalClaimRule(Splitting(), 0.7)

@@ -117,3 +117,31 @@ def test_beh_loss_class_weights_hand_computed():
     assert beh_loss(logits, target, mask, w).item() == pytest.approx(expect, rel=1e-6)
     # without weights: the paper's plain mean over the masked samples
     assert beh_loss(logits, target, mask).item() == pytest.approx((ce0 + ce1) / 2, rel=1e-6)
+
+
+def test_goal_claim_weight_scales_only_the_claim_token_of_a_real_tokenized_rationale():
+    from mobilevla.model.tokenizer import goal_claim_token_ids, train_tokenizer
+    from mobilevla.train.losses import IGNORE_INDEX, SFTLossWeights, goal_claim_positions, weighted_cot_loss
+
+    texts = ["<think>The goal is not in view yet. I keep moving.</think>", "<think>The goal is in view: the red chair. I stop.</think>"]
+    tok = train_tokenizer(texts * 30)
+    ids = goal_claim_token_ids(tok)
+    key = (ids["goal"], ids["is"], ids["in"], ids["not"])
+    rows = [[7, 7, *tok(t, add_special_tokens=False).input_ids] for t in texts]  # two prompt tokens first
+    width = max(map(len, rows))
+    labels = torch.tensor([[IGNORE_INDEX, IGNORE_INDEX, *r[2:]] + [IGNORE_INDEX] * (width - len(r)) for r in rows])
+    at = goal_claim_positions(labels, key)
+    assert at.sum(-1).tolist() == [1, 1]  # one deciding token per rationale ...
+    assert [tok.decode([int(labels[b][at[b]][0])]) for b in range(2)] == [" not", " in"]  # ... and it is the claim
+    torch.manual_seed(0)
+    lp = -torch.rand(labels.shape) * (labels != IGNORE_INDEX)  # (B, L) log p of each label token
+    sel = labels != IGNORE_INDEX
+    plain = -lp[sel].mean()
+    same, claim1 = weighted_cot_loss(lp, labels, SFTLossWeights(goal_claim_weight=1.0, goal_claim_ids=key))
+    assert float(same) == pytest.approx(float(plain))
+    heavy, claim = weighted_cot_loss(lp, labels, SFTLossWeights(goal_claim_weight=10.0, goal_claim_ids=key))
+    assert float(claim) == pytest.approx(float(-lp[at].mean())) == pytest.approx(float(claim1))
+    assert float(heavy) == pytest.approx(float(plain) + 9 * float(-lp[at].sum()) / int(sel.sum()))
+    none = labels.masked_fill(at, IGNORE_INDEX)  # no claim in the batch: the plain mean, no claim CE
+    loss, c = weighted_cot_loss(lp, none, SFTLossWeights(goal_claim_weight=10.0, goal_claim_ids=key))
+    assert c is None and float(loss) == pytest.approx(float(-lp[none != IGNORE_INDEX].mean()))

@@ -73,6 +73,9 @@ class ExperimentConfig:
     # SFT stage 2 sees each step record at a phase change other than a stop (the start of unload
     # or crawl, reach after walking, ...; train.data.phase_change_records) this many times per epoch
     phase_repeat: int = 1
+    # both SFT stages weigh the goal claim's deciding token this many times in L_CoT
+    # (sft.goal_claim_weight; 1: the plain mean)
+    goal_claim_weight: float = 1.0
     # DAgger (eval.rollouts): after SFT stage 2, ``dagger_rounds`` rounds of rolling the current
     # policy out on the first ``dagger_episodes`` training episodes, labelling every visited state
     # with the expert (round r executes the expert's command with probability dagger_beta ** r,

@@ -37,7 +37,8 @@ def build_config(p: ExperimentConfig, v: Variant, stage_overrides: list[str] = (
         f"grpo.lr={p.grpo_lr}", f"grpo.max_new_tokens={p.max_new_tokens}", f"grpo.bf16={str(p.bf16).lower()}",
         "grpo.tensorboard=false", "grpo.save_every=0", "grpo.keep_last=1", "grpo.epochs_per_batch=2",
         *p.model_overrides, *([f"model.perception={p.perception}"] if p.perception != "sensors" else []),
-        *([f"sft.phase_repeat={p.phase_repeat}"] if p.phase_repeat != 1 else []), *v.cfg, *stage_overrides,
+        *([f"sft.phase_repeat={p.phase_repeat}"] if p.phase_repeat != 1 else []),
+        *([f"sft.goal_claim_weight={p.goal_claim_weight}"] if p.goal_claim_weight != 1 else []), *v.cfg, *stage_overrides,
     ]
     return load_config("tiny", overrides=ov), ov
 

@@ -17,7 +17,7 @@ import torch
 
 from .backbone import lm_parts
 from .fastpath import FastLlama, decode_threads, fast_path_options, supports_fast_path
-from .tokenizer import END_ANSWER, END_THINK, THINK, single_token_id
+from .tokenizer import END_ANSWER, END_THINK, THINK, goal_claim_token_ids, single_token_id
 
 
 @dataclass
@@ -107,12 +107,7 @@ class GoalClaimRule:
         if not 0.0 <= float(min_prob) < 1.0:
             raise ValueError(f"goal_claim_min_prob must be in [0, 1), got {min_prob}")
         self.min_prob = float(min_prob)
-        ids = {}
-        for w in (" goal", " is", " in", " not"):
-            t = list(tok(w, add_special_tokens=False).input_ids)
-            if len(t) != 1:
-                raise ValueError(f"goal_claim_min_prob needs {w!r} as one token; this tokenizer splits it into {len(t)}")
-            ids[w.strip()] = int(t[0])
+        ids = goal_claim_token_ids(tok)
         self.goal, self.is_, self.yes, self.no = ids["goal"], ids["is"], ids["in"], ids["not"]
 
     def apply(self, ids: torch.Tensor, t: int, logits: torch.Tensor, nxt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

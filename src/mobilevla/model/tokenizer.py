@@ -103,6 +103,19 @@ def load_tokenizer(path: str | os.PathLike):
     return prepare_pretrained_tokenizer(tok)
 
 
+def goal_claim_token_ids(tok) -> dict[str, int]:
+    """The ids of " goal", " is", " in" and " not": the template rationale's goal claim ("The goal
+    is in view" / "The goal is not in view", ``data.template_teacher``) is decided by the token
+    after " goal is". ``ValueError`` when the tokenizer splits one of them (a pretrained one may)."""
+    ids = {}
+    for w in (" goal", " is", " in", " not"):
+        t = list(tok(w, add_special_tokens=False).input_ids)
+        if len(t) != 1:
+            raise ValueError(f"the goal claim needs {w!r} as one token; this tokenizer splits it into {len(t)}")
+        ids[w.strip()] = int(t[0])
+    return ids
+
+
 def single_token_id(tok, text: str) -> int | None:
     """The id of ``text`` when the tokenizer has it as one token, else None."""
     tid = tok.convert_tokens_to_ids(text)

@@ -33,6 +33,10 @@ class SFTConfig:
     # after walking, grasp after reach) appear this many times per epoch (ours: one such step per
     # phase of a trajectory; 1 = the plain data)
     phase_repeat: int = 1
+    # The weight of the goal claim's deciding token (" in" / " not" after "The goal is", the token
+    # the stop follows; data.template_teacher) in L_CoT, the other tokens weighing 1 (ours, not the
+    # paper's: it is one of ~80 rationale tokens; 1 = the plain mean)
+    goal_claim_weight: float = 1.0
     # A folder written by vision pretraining (mobilevla train vision): its tiny_cnn encoder
     # weights initialise a freshly built policy ("" = random encoders, as before)
     encoder_init: str = ""

@@ -141,6 +141,34 @@ class SFTLossWeights:
     lambda_loc: float = 1.0
     lambda_beh: float = 1.0
     behavior_class_weight: torch.Tensor | None = None  # (K,), ``sft.behavior_weighting=balanced``
+    # ``sft.goal_claim_weight``: the weight of the goal claim's deciding token in L_CoT (1: plain
+    # mean), and the tokenizer's (" goal", " is", " in", " not") ids that locate it
+    goal_claim_weight: float = 1.0
+    goal_claim_ids: tuple[int, int, int, int] | None = None
+
+
+def goal_claim_positions(labels: torch.Tensor, ids: tuple[int, int, int, int]) -> torch.Tensor:
+    """(B, L) bool: the label positions of the goal claim's deciding token, " in" or " not"
+    right after " goal", " is" (``model.tokenizer.goal_claim_token_ids``); labels: (B, L)."""
+    goal, is_, yes, no = ids
+    at = torch.zeros_like(labels, dtype=torch.bool)
+    at[:, 2:] = (labels[:, :-2] == goal) & (labels[:, 1:-1] == is_) & ((labels[:, 2:] == yes) | (labels[:, 2:] == no))
+    return at
+
+
+def weighted_cot_loss(token_logprobs: torch.Tensor, labels: torch.Tensor, weights: SFTLossWeights) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """L_CoT with the goal claim's deciding token weighted ``weights.goal_claim_weight`` times:
+    -(sum_i w_i log p_i) / n over the n supervised tokens (w_i = 1 elsewhere; all 1: the plain
+    mean), and the claim tokens' own mean CE (None when the batch has none).
+    token_logprobs: (B, L) log p of each label token (0 where unsupervised); labels: (B, L)."""
+    sel = labels != IGNORE_INDEX
+    sel[:, 0] = False  # position 0 is never a target (the causal shift)
+    claim = goal_claim_positions(labels, weights.goal_claim_ids) & sel
+    w = torch.where(claim, weights.goal_claim_weight, 1.0).to(token_logprobs.dtype)
+    n = sel.sum().clamp(min=1)
+    loss = -(token_logprobs * w * sel).sum() / n
+    claim_ce = -(token_logprobs[claim]).mean() if bool(claim.any()) else None
+    return loss, claim_ce
 
 
 def sft_loss(
@@ -191,5 +219,7 @@ __all__ = [
     "loc_loss",
     "beh_loss",
     "SFTLossWeights",
+    "goal_claim_positions",
+    "weighted_cot_loss",
     "sft_loss",
 ]

@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import torch
 
 from .data import EncodedDataset, load_stage_records, phase_change_records
-from .losses import SFTLossWeights, balanced_class_weights, beh_loss, loc_loss
+from .losses import SFTLossWeights, balanced_class_weights, beh_loss, loc_loss, weighted_cot_loss
 from .loop_utils import (
     EpochBatches,
     RunLogger,
@@ -86,6 +86,11 @@ def sft_step_loss(policy_out: dict[str, Any], batch: dict[str, Any], weights: SF
     """L_SFT from the model's teacher-forced outputs (the action terms via ``train.losses``)."""
     total = policy_out["loss_cot"]
     parts = {"loss_cot": float(total.detach())}
+    if weights.goal_claim_ids is not None and weights.goal_claim_weight != 1.0:
+        total, claim_ce = weighted_cot_loss(policy_out["token_logprobs"], batch["labels"].to(total.device), weights)
+        parts["loss_cot_weighted"] = float(total.detach())
+        if claim_ce is not None:
+            parts["loss_claim"] = float(claim_ce.detach())
     if with_actions and "velocity" in policy_out:
         dev = policy_out["velocity"].device
         l_loc = loc_loss(policy_out["velocity"], batch["velocity"].to(dev), batch["loc_mask"].to(dev), weights.lambda_omega)
@@ -159,6 +164,14 @@ def train_sft(
         step, epoch, index = pos["step"], pos["epoch"], pos["index"]
     model, optimizer = acc.prepare(policy, optimizer)
     weights = SFTLossWeights(sc.lambda_omega, sc.lambda_loc, sc.lambda_beh)
+    if sc.goal_claim_weight <= 0:
+        raise ValueError(f"sft.goal_claim_weight must be > 0, got {sc.goal_claim_weight}")
+    if sc.goal_claim_weight != 1.0:
+        from ..model.tokenizer import goal_claim_token_ids
+
+        ids = goal_claim_token_ids(policy.tokenizer)
+        weights.goal_claim_weight = float(sc.goal_claim_weight)
+        weights.goal_claim_ids = (ids["goal"], ids["is"], ids["in"], ids["not"])
     if sc.behavior_weighting == "balanced":
         labels = [policy.vocab.index(sr.record.action.behavior) for sr in records if sr.record.action is not None]
         weights.behavior_class_weight = balanced_class_weights(labels, len(policy.vocab))

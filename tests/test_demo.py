@@ -139,3 +139,17 @@ def test_stages_after_a_dagger_round_depend_on_its_settings():
         assert key != base[0] and after != base[1]
     assert dagger_round_keys("other-sft2", 1, p)[1] != base[1]
     assert dagger_round_keys("sft2", 2, p)[1] != base[1]
+
+
+def test_goal_claim_weight_reaches_both_sft_stages_and_only_them():
+    from dataclasses import replace
+
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.experiments.variants import Variant, build_config, sft_only
+
+    p = PRESETS["study"]
+    cfg, ov = build_config(p, Variant("base"))
+    assert cfg.sft.goal_claim_weight == 1.0 and not any("goal_claim_weight" in o for o in ov)  # study's keys unchanged
+    cfg, ov = build_config(replace(p, goal_claim_weight=10.0), Variant("base"))
+    assert cfg.sft.goal_claim_weight == 10.0
+    assert "sft.goal_claim_weight=10.0" in sft_only(ov)  # keys the SFT stages, so they are trained anew

@@ -178,7 +178,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # (dagger_rounds) stays available; one round on this recipe showed no difference over three
 # seeds (41.8 against 43.2, p = 0.62; docs/experiments/2026-12-21-dagger-on-study.md), nor
 # did 4800 vision pretraining steps (41.0 against 43.2, p = 0.37;
-# docs/experiments/2026-12-21-vision-pretraining-4800.md).
+# docs/experiments/2026-12-21-vision-pretraining-4800.md), nor the goal claim's token weighted
+# ten times in L_CoT (goal_claim_weight=10: 39.3 against 43.2, p = 0.12;
+# docs/experiments/2026-12-21-goal-claim-weight.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--goal-claim-min-prob", type=float, default=None,
                     help="the goal claim's confidence floor for every run (generation.GoalClaimRule); default: each checkpoint's")
-    ap.add_argument("--tag", default="", help="suffix of the run rows (e.g. -claim80): <run><tag>-<split>")
+    ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
         ap.error(f"--baseline-runs needs one folder per --runs entry ({len(args.runs)}), got {len(args.baseline_runs)}")

@@ -125,8 +125,7 @@ def test_goal_claim_weight_scales_only_the_claim_token_of_a_real_tokenized_ratio
 
     texts = ["<think>The goal is not in view yet. I keep moving.</think>", "<think>The goal is in view: the red chair. I stop.</think>"]
     tok = train_tokenizer(texts * 30)
-    ids = goal_claim_token_ids(tok)
-    key = (ids["goal"], ids["is"], ids["in"], ids["not"])
+    key = goal_claim_token_ids(tok)
     rows = [[7, 7, *tok(t, add_special_tokens=False).input_ids] for t in texts]  # two prompt tokens first
     width = max(map(len, rows))
     labels = torch.tensor([[IGNORE_INDEX, IGNORE_INDEX, *r[2:]] + [IGNORE_INDEX] * (width - len(r)) for r in rows])

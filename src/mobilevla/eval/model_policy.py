@@ -121,12 +121,10 @@ class CheckpointPolicy:
         self.temperature = float(temperature)
         self.max_new_tokens = max_new_tokens
         self.goal_claim_min_prob = goal_claim_min_prob  # None: the checkpoint config's (generation.GoalClaimRule)
-        if goal_claim_min_prob:  # a bad floor fails here, before any episode is played
+        if goal_claim_min_prob:  # a bad floor (out of [0, 1), or words the tokenizer splits) fails here, before any episode
             from ..model.generation import GoalClaimRule
 
             GoalClaimRule(self.model.tokenizer, goal_claim_min_prob)
-        elif goal_claim_min_prob is not None and goal_claim_min_prob < 0:
-            raise ValueError(f"goal_claim_min_prob must be in [0, 1), got {goal_claim_min_prob}")
         self.control_period_s = float(control_period_s)
         self.forward_step_m = float(forward_step_m)
         self.turn_step_deg = float(turn_step_deg)

@@ -107,8 +107,7 @@ class GoalClaimRule:
         if not 0.0 <= float(min_prob) < 1.0:
             raise ValueError(f"goal_claim_min_prob must be in [0, 1), got {min_prob}")
         self.min_prob = float(min_prob)
-        ids = goal_claim_token_ids(tok)
-        self.goal, self.is_, self.yes, self.no = ids["goal"], ids["is"], ids["in"], ids["not"]
+        self.goal, self.is_, self.yes, self.no = goal_claim_token_ids(tok)
 
     def apply(self, ids: torch.Tensor, t: int, logits: torch.Tensor, nxt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``ids`` (B, T) generated so far, ``t`` the step being chosen, ``logits`` (B, V), ``nxt``

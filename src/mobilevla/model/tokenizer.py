@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, NamedTuple
 
 PAD, BOS, EOS, UNK = "<pad>", "<bos>", "<eos>", "<unk>"
 THINK, END_THINK, ANSWER, END_ANSWER = "<think>", "</think>", "<answer>", "</answer>"
@@ -103,17 +103,26 @@ def load_tokenizer(path: str | os.PathLike):
     return prepare_pretrained_tokenizer(tok)
 
 
-def goal_claim_token_ids(tok) -> dict[str, int]:
-    """The ids of " goal", " is", " in" and " not": the template rationale's goal claim ("The goal
-    is in view" / "The goal is not in view", ``data.template_teacher``) is decided by the token
-    after " goal is". ``ValueError`` when the tokenizer splits one of them (a pretrained one may)."""
-    ids = {}
+class GoalClaimIds(NamedTuple):
+    """The token ids of the template rationale's goal claim ("The goal is in view" / "The goal is
+    not in view", ``data.template_teacher``), decided by the token after " goal", " is"."""
+
+    goal: int
+    is_: int
+    yes: int  # " in"
+    no: int  # " not"
+
+
+def goal_claim_token_ids(tok) -> GoalClaimIds:
+    """The ids of " goal", " is", " in" and " not". ``ValueError`` when the tokenizer splits one of
+    them (a pretrained one may)."""
+    ids = []
     for w in (" goal", " is", " in", " not"):
         t = list(tok(w, add_special_tokens=False).input_ids)
         if len(t) != 1:
             raise ValueError(f"the goal claim needs {w!r} as one token; this tokenizer splits it into {len(t)}")
-        ids[w.strip()] = int(t[0])
-    return ids
+        ids.append(int(t[0]))
+    return GoalClaimIds(*ids)
 
 
 def single_token_id(tok, text: str) -> int | None:

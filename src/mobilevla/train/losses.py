@@ -143,6 +143,7 @@ class SFTLossWeights:
     behavior_class_weight: torch.Tensor | None = None  # (K,), ``sft.behavior_weighting=balanced``
     # ``sft.goal_claim_weight``: the weight of the goal claim's deciding token in L_CoT (1: plain
     # mean), and the tokenizer's (" goal", " is", " in", " not") ids that locate it
+    # (``model.tokenizer.goal_claim_token_ids``)
     goal_claim_weight: float = 1.0
     goal_claim_ids: tuple[int, int, int, int] | None = None
 

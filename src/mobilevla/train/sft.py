@@ -169,9 +169,8 @@ def train_sft(
     if sc.goal_claim_weight != 1.0:
         from ..model.tokenizer import goal_claim_token_ids
 
-        ids = goal_claim_token_ids(policy.tokenizer)
         weights.goal_claim_weight = float(sc.goal_claim_weight)
-        weights.goal_claim_ids = (ids["goal"], ids["is"], ids["in"], ids["not"])
+        weights.goal_claim_ids = goal_claim_token_ids(policy.tokenizer)
     if sc.behavior_weighting == "balanced":
         labels = [policy.vocab.index(sr.record.action.behavior) for sr in records if sr.record.action is not None]
         weights.behavior_class_weight = balanced_class_weights(labels, len(policy.vocab))

@@ -33,8 +33,13 @@ class TeacherConfig:
     # template teacher: the goal-check layout (data.template_teacher.GOAL_CHECK_VERSION): name the
     # goal with its colour, list the objects in view, then say whether the goal is among them
     goal_check: bool = False
+    # template teacher: the goal is claimed in view only this close, in metres (None: wherever the
+    # simulator lists it, out to its 6 m view range; data.template_teacher)
+    goal_claim_range_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.goal_claim_range_m is not None and not self.goal_claim_range_m > 0:
+            raise ValueError(f"teacher.goal_claim_range_m must be > 0 (metres) or null, got {self.goal_claim_range_m!r}")
         if self.kind not in ("template", "openai"):
             raise ValueError(f"teacher.kind must be template or openai, got {self.kind!r}")
         if self.concurrency < 1:

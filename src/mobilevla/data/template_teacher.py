@@ -33,6 +33,11 @@ TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view;
 # read off the image before anything else is said: without it, 54 of a policy's 103 stops far from
 # the goal claimed an object of the goal's category in another colour (tools/stop_claims.py).
 GOAL_CHECK_VERSION = TEMPLATE_VERSION + "-goal-check"
+# The claim range (``TeacherConfig.goal_claim_range_m``): the goal is claimed in view only within
+# that distance; beyond it the claim is "not" and the goal's place follows ("The goal is not close
+# yet: the beige chair is 4.5 m ahead to the left"). Why: with the simulator's 6 m view range, 29%
+# of the claims "in" are of a goal more than 3 m away, a few pixels of a 64 px frame, while the
+# stop follows the claim only within 2 m. The version names the range ("template-v3-claim3m").
 
 
 def _rng(key: str) -> random.Random:
@@ -83,10 +88,12 @@ def _norm(name: str) -> str:
     return name.replace("_", " ").strip().lower()
 
 
-def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> str:
+def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any], claim_range_m: float | None = None) -> str:
     """Whether the goal object is among the objects in view: the trajectory's goal object
     (``facts["goal"]``, e.g. "the green stool in the office") or else the instruction's last
-    named landmark."""
+    named landmark. With ``claim_range_m`` the goal is claimed in view only that close; farther,
+    the claim is "not" and the goal's place follows it ("The goal is not close yet: the green
+    stool is 4.5 m ahead to the left.")."""
     if _goal_name(f):
         seen = _goal_objects(f)
     elif targets:
@@ -100,6 +107,9 @@ def _goal_in_view(rng: random.Random, targets: list[str], f: dict[str, Any]) -> 
     color = f"{o['color']} " if o.get("color") else ""
     where = f"{o['distance_m']:g} m {_direction(o['bearing_deg'])}"
     cat = _norm(o["category"])
+    if claim_range_m is not None and o["distance_m"] > claim_range_m:
+        return rng.choice([f"The goal is not close yet: the {color}{cat} is {where}.",
+                           f"The goal is not near yet: the {color}{cat} is {where}."])
     return rng.choice([f"The goal is in view: the {color}{cat}, {where}.", f"The goal is in sight: the {color}{cat}, {where}."])
 
 
@@ -196,9 +206,13 @@ class TemplateTeacher:
     name = "template"
     concurrency = 1
 
-    def __init__(self, goal_check: bool = False):
+    def __init__(self, goal_check: bool = False, goal_claim_range_m: float | None = None):
+        if goal_claim_range_m is not None and not goal_claim_range_m > 0:
+            raise ValueError(f"goal_claim_range_m must be > 0 (metres) or None, got {goal_claim_range_m!r}")
         self.goal_check = goal_check  # the goal-check layout (GOAL_CHECK_VERSION)
-        self.version = GOAL_CHECK_VERSION if goal_check else TEMPLATE_VERSION
+        self.claim_range_m = goal_claim_range_m  # the goal is claimed in view only this close (None: wherever seen)
+        self.version = (GOAL_CHECK_VERSION if goal_check else TEMPLATE_VERSION) + (
+            f"-claim{goal_claim_range_m:g}m" if goal_claim_range_m is not None else "")
 
     def annotate(self, request) -> TeacherReply:
         rng = _rng(request.id)
@@ -208,9 +222,9 @@ class TemplateTeacher:
             reasoning = self._episode(rng, request)
         elif self.goal_check:
             parts = [_goal_sentence(rng, request.targets, request.instruction, _goal_name(f)), _where(rng, f),
-                     _seen(rng, _listed_objects(f)), _goal_in_view(rng, request.targets, f), _clearance(rng, f)]
+                     _seen(rng, _listed_objects(f)), _goal_in_view(rng, request.targets, f, self.claim_range_m), _clearance(rng, f)]
         else:
-            parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f),
+            parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f, self.claim_range_m),
                      _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
         if g != "episode":
             if g == "step":

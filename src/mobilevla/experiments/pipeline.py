@@ -97,14 +97,15 @@ class Pipeline:
         """The data engine's config of this experiment (its rationale facts and teacher layout)."""
         from ..data.config import DataConfig, TeacherConfig
 
-        return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check),
+        return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m),
                           object_list=self.p.perception == "object_list")
 
     def data(self, traj: dict[str, Any]) -> Path:
 
         p = self.p
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
-                              + ("-goal-check" if p.goal_check else "") + ("-objects" if p.perception == "object_list" else ""))
+                              + ("-goal-check" if p.goal_check else "") + ("-objects" if p.perception == "object_list" else "")
+                              + (f"-claim{p.goal_claim_range_m:g}m" if p.goal_claim_range_m is not None else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -116,7 +117,7 @@ class Pipeline:
         from ..data.template_teacher import TemplateTeacher
 
         # the teacher's version too: a folder written by an older template is refused, not reused
-        inputs = {"mix": p.mix, "step_facts": p.step_facts, "teacher": TemplateTeacher(goal_check=p.goal_check).version}
+        inputs = {"mix": p.mix, "step_facts": p.step_facts, "teacher": TemplateTeacher(goal_check=p.goal_check, goal_claim_range_m=p.goal_claim_range_m).version}
         if p.perception == "object_list":
             inputs["object_list"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)

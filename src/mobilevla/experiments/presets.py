@@ -55,6 +55,9 @@ class ExperimentConfig:
     perception: str = "sensors"
     # the template teacher's goal-check layout (data.TeacherConfig.goal_check)
     goal_check: bool = False
+    # the template teacher claims the goal in view only this close, in metres
+    # (data.TeacherConfig.goal_claim_range_m; None: wherever the simulator lists it, out to 6 m)
+    goal_claim_range_m: float | None = None
     # granularities whose rationale the training data keeps (None: all; []: the paper's No-CoT,
     # every rationale replaced by one constant sentence, answers and action targets unchanged)
     cot_granularities: list[str] | None = None
@@ -114,6 +117,8 @@ class ExperimentConfig:
 
         if self.perception not in PERCEPTIONS:
             raise ValueError(f"experiment field perception must be one of {list(PERCEPTIONS)}, got {self.perception!r}")
+        if self.goal_claim_range_m is not None and not (isinstance(self.goal_claim_range_m, (int, float)) and self.goal_claim_range_m > 0):
+            raise ValueError(f"experiment field goal_claim_range_m must be a distance > 0 in metres or null, got {self.goal_claim_range_m!r}")
 
 
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with

@@ -97,4 +97,9 @@ def test_experiment_fields_choose_the_rationale_variant_and_the_teacher_layout()
     cfg = pipe._data_config(mix={"step": 1.0}, seed=3)
     assert cfg.teacher.goal_check is True and cfg.seed == 3
     assert Pipeline(PRESETS["study"], Path("/nonexistent")).v.rationale is None
+    p = override_experiment(PRESETS["study"], ["goal_claim_range_m=3"])
+    assert Pipeline(p, Path("/x"))._data_config(mix={"step": 1.0}, seed=0).teacher.goal_claim_range_m == 3
+    assert Pipeline(PRESETS["study"], Path("/x"))._data_config(mix={"step": 1.0}, seed=0).teacher.goal_claim_range_m is None
+    with pytest.raises(SystemExit, match="goal_claim_range_m must be a distance > 0"):
+        override_experiment(PRESETS["study"], ["goal_claim_range_m=0"])
     assert Pipeline(override_experiment(PRESETS["study"], ['cot_granularities=["episode"]']), Path("/x")).v.rationale == ("episode",)

@@ -209,6 +209,33 @@ def test_goal_check_layout_names_the_goal_lists_it_then_claims_it():
     assert text.index("The goal is in") < text.index("the black table")
 
 
+def test_claim_range_claims_the_goal_only_that_close_and_names_itself_in_the_version():
+    from types import SimpleNamespace
+
+    from mobilevla.data.config import TeacherConfig
+    from mobilevla.data.teachers import build_teacher
+    from mobilevla.data.template_teacher import TEMPLATE_VERSION, TemplateTeacher
+
+    goal = {"category": "chair", "color": "beige", "bearing_deg": 40, "distance_m": 4.5}
+    facts = {"goal": "the beige chair in the living_room", "room": "living_room", "objects": [goal],
+             "obstacle_ahead_m": 2.0, "action": {"vx": 0.8, "vy": 0.0, "omega": 0.5, "behavior": "locomotion"}}
+    req = SimpleNamespace(id="ep-step-0003", granularity="step", facts=facts, targets=["chair"], instruction="Stop next to the beige chair.",
+                          expert_answer='{"velocity":[0.8,0.0,0.5],"behavior":"locomotion"}')
+    teacher = build_teacher(TeacherConfig(goal_claim_range_m=3.0))
+    assert teacher.version == TEMPLATE_VERSION + "-claim3m" and TemplateTeacher().version == TEMPLATE_VERSION
+    far = teacher.annotate(req).text
+    assert ("The goal is not close yet: the beige chair is 4.5 m on my left." in far
+            or "The goal is not near yet: the beige chair is 4.5 m on my left." in far), far
+    assert "The goal is in" in TemplateTeacher().annotate(req).text  # without a range: in view at 4.5 m
+    goal["distance_m"] = 2.5
+    assert "The goal is in view: the beige chair, 2.5 m on my left." in teacher.annotate(req).text.replace("in sight", "in view")
+    for bad in (0, -1.0):
+        with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):
+            TeacherConfig(goal_claim_range_m=bad)
+        with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):
+            TemplateTeacher(goal_claim_range_m=bad)
+
+
 def test_perturbed_steps_are_history_but_never_targets(tmp_path):
     """A DART-perturbed step (``StepLabel.perturbed``) gets no step or nav sample, ends a merged
     nav run, and still appears in the history of the steps after it."""

@@ -185,26 +185,35 @@ def test_the_rationale_names_the_instructions_last_mentioned_object_as_the_targe
         assert m and canonical(m.group(1)) == goal[r["episode_id"]], (r["instruction"], r["output"][:120])
 
 
-@pytest.mark.parametrize("goal_check", [False, True], ids=["default", "goal-check"])
-def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings(smoke, goal_check):
+@pytest.mark.parametrize("goal_check,claim_range", [(False, None), (True, None), (False, 3.0)], ids=["default", "goal-check", "claim-3m"])
+def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings(smoke, goal_check, claim_range):
     """template-v3: the goal's visibility is "The goal is" + "not" / "in" and the step's decision
     opens with "I" (the stop) or "So" (a move), whatever phrasing the sample's generator picks,
     so that greedy decoding is not pulled to the one answer with fewer surface forms (v2 wrote
     "The green stool is not in view yet": the mass of "not in view" split over the colour words).
-    On the smoke preset's real expert trajectories, against the simulator's labels."""
+    With a claim range the goal is "in" only that close, and a goal seen farther is "not" with
+    its place after it. On the smoke preset's real expert trajectories, against the simulator's
+    labels."""
     from mobilevla.data.template_teacher import TemplateTeacher
 
     out, _, _ = smoke
     plan = plan_requests(load_sources([out / "trajectories"]), DataConfig(mix={"episode": 0.0, "step": 1000.0, "nav": 0.0}))
     steps = [q for q in plan if q.granularity == "step" and q.suite == "r2r"]
     assert len(steps) > 20
-    seen_states, decisions = set(), set()
+    teacher = TemplateTeacher(goal_check=goal_check, goal_claim_range_m=claim_range)
+    seen_states, decisions, far = set(), set(), 0
     for q in steps:
-        think = TemplateTeacher(goal_check=goal_check).annotate(q).text.split("<think>")[1].split("</think>")[0]
+        think = teacher.annotate(q).text.split("<think>")[1].split("</think>")[0]
         goal = q.facts["goal"].removeprefix("the ").split(" in the ")[0].replace("_", " ")
-        in_view = any(f"{o.get('color') or ''} {o['category']}".strip().replace("_", " ") == goal for o in q.facts["objects"])
+        dists = [o["distance_m"] for o in q.facts["objects"] if f"{o.get('color') or ''} {o['category']}".strip().replace("_", " ") == goal]
+        in_view = bool(dists) and (claim_range is None or min(dists) <= claim_range)
         sentence = next(s for s in think.split(". ") if s.startswith("The goal is"))
-        assert sentence.startswith("The goal is in " if in_view else "The goal is not in "), (goal, q.facts["objects"], think)
+        assert sentence.startswith("The goal is in " if in_view else "The goal is not "), (goal, q.facts["objects"], think)
+        if dists and not in_view:  # seen beyond the claim range: "not", then where it is
+            assert f"{min(dists):g} m" in sentence, sentence
+            far += 1
+        elif not in_view:
+            assert sentence.startswith("The goal is not in "), sentence
         stop = json.loads(q.expert_answer)["behavior"] == "stop"
         last = think.rsplit(". ", 1)[-1]
         assert last.startswith("I " if stop else "So I "), (q.expert_answer, think)
@@ -214,3 +223,4 @@ def test_each_decision_of_the_rationale_is_one_token_shared_by_all_its_phrasings
         seen_states.add(in_view)
         decisions.add(stop)
     assert seen_states == {True, False} and decisions == {True, False}
+    assert (far > 0) == (claim_range is not None)

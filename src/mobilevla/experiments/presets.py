@@ -186,7 +186,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # docs/experiments/2026-12-21-vision-pretraining-4800.md), nor the goal claim's token weighted
 # ten times in L_CoT (goal_claim_weight=10: 39.3 against 43.2, p = 0.12;
 # docs/experiments/2026-12-21-goal-claim-weight.md), nor the goal claimed in view only within 3 m
-# (goal_claim_range_m=3: 40.7 against 43.2, p = 0.30; docs/experiments/2026-12-21-goal-claim-range.md).
+# (goal_claim_range_m=3: 40.7 against 43.2, p = 0.30; docs/experiments/2026-12-21-goal-claim-range.md),
+# nor a backbone of 4 layers instead of 2 (38.5 against 43.2, p = 0.051;
+# docs/experiments/2026-12-21-deeper-backbone.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

@@ -229,7 +229,7 @@ def test_claim_range_claims_the_goal_only_that_close_and_names_itself_in_the_ver
     assert "The goal is in" in TemplateTeacher().annotate(req).text  # without a range: in view at 4.5 m
     goal["distance_m"] = 2.5
     assert "The goal is in view: the beige chair, 2.5 m on my left." in teacher.annotate(req).text.replace("in sight", "in view")
-    for bad in (0, -1.0):
+    for bad in (0, -1.0, "3"):
         with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):
             TeacherConfig(goal_claim_range_m=bad)
         with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):

@@ -38,7 +38,7 @@ class TeacherConfig:
     goal_claim_range_m: float | None = None
 
     def __post_init__(self) -> None:
-        if self.goal_claim_range_m is not None and not self.goal_claim_range_m > 0:
+        if self.goal_claim_range_m is not None and not (isinstance(self.goal_claim_range_m, (int, float)) and self.goal_claim_range_m > 0):
             raise ValueError(f"teacher.goal_claim_range_m must be > 0 (metres) or null, got {self.goal_claim_range_m!r}")
         if self.kind not in ("template", "openai"):
             raise ValueError(f"teacher.kind must be template or openai, got {self.kind!r}")

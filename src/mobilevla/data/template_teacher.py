@@ -207,7 +207,7 @@ class TemplateTeacher:
     concurrency = 1
 
     def __init__(self, goal_check: bool = False, goal_claim_range_m: float | None = None):
-        if goal_claim_range_m is not None and not goal_claim_range_m > 0:
+        if goal_claim_range_m is not None and not (isinstance(goal_claim_range_m, (int, float)) and goal_claim_range_m > 0):
             raise ValueError(f"goal_claim_range_m must be > 0 (metres) or None, got {goal_claim_range_m!r}")
         self.goal_check = goal_check  # the goal-check layout (GOAL_CHECK_VERSION)
         self.claim_range_m = goal_claim_range_m  # the goal is claimed in view only this close (None: wherever seen)

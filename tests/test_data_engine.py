@@ -230,9 +230,9 @@ def test_claim_range_claims_the_goal_only_that_close_and_names_itself_in_the_ver
     goal["distance_m"] = 2.5
     assert "The goal is in view: the beige chair, 2.5 m on my left." in teacher.annotate(req).text.replace("in sight", "in view")
     for bad in (0, -1.0, "3"):
-        with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):
+        with pytest.raises(ValueError, match="teacher.goal_claim_range_m must be a distance > 0"):
             TeacherConfig(goal_claim_range_m=bad)
-        with pytest.raises(ValueError, match="goal_claim_range_m must be > 0"):
+        with pytest.raises(ValueError, match="goal_claim_range_m must be a distance > 0"):
             TemplateTeacher(goal_claim_range_m=bad)
 
 

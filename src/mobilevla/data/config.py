@@ -13,6 +13,13 @@ from ..types import VelocityLimits
 GRANULARITY_ORDER = ("episode", "step", "nav")
 
 
+def check_goal_claim_range(value, field: str) -> None:
+    """``ValueError`` naming ``field`` unless ``value`` (the template teacher's goal claim range) is
+    None or a distance > 0 in metres."""
+    if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0):
+        raise ValueError(f"{field} must be a distance > 0 in metres or null, got {value!r}")
+
+
 @dataclass
 class TeacherConfig:
     """Which teacher writes the reasoning, and how the OpenAI-compatible one is reached."""
@@ -38,8 +45,7 @@ class TeacherConfig:
     goal_claim_range_m: float | None = None
 
     def __post_init__(self) -> None:
-        if self.goal_claim_range_m is not None and not (isinstance(self.goal_claim_range_m, (int, float)) and self.goal_claim_range_m > 0):
-            raise ValueError(f"teacher.goal_claim_range_m must be > 0 (metres) or null, got {self.goal_claim_range_m!r}")
+        check_goal_claim_range(self.goal_claim_range_m, "teacher.goal_claim_range_m")
         if self.kind not in ("template", "openai"):
             raise ValueError(f"teacher.kind must be template or openai, got {self.kind!r}")
         if self.concurrency < 1:

@@ -23,6 +23,7 @@ import random
 from typing import Any
 
 from ..schema import format_output
+from .config import check_goal_claim_range
 from .teacher_base import TeacherReply
 
 TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view; v3: one decision token (module doc)
@@ -207,8 +208,7 @@ class TemplateTeacher:
     concurrency = 1
 
     def __init__(self, goal_check: bool = False, goal_claim_range_m: float | None = None):
-        if goal_claim_range_m is not None and not (isinstance(goal_claim_range_m, (int, float)) and goal_claim_range_m > 0):
-            raise ValueError(f"goal_claim_range_m must be > 0 (metres) or None, got {goal_claim_range_m!r}")
+        check_goal_claim_range(goal_claim_range_m, "goal_claim_range_m")
         self.goal_check = goal_check  # the goal-check layout (GOAL_CHECK_VERSION)
         self.claim_range_m = goal_claim_range_m  # the goal is claimed in view only this close (None: wherever seen)
         self.version = (GOAL_CHECK_VERSION if goal_check else TEMPLATE_VERSION) + (

@@ -102,10 +102,14 @@ class Pipeline:
 
     def data(self, traj: dict[str, Any]) -> Path:
 
+        from ..data.template_teacher import TEMPLATE_VERSION, TemplateTeacher
+
         p = self.p
+        teacher = TemplateTeacher(goal_check=p.goal_check, goal_claim_range_m=p.goal_claim_range_m)
+        # the folder is named by the teacher's layout and claim range, as its version is
+        # ("template-v3-goal-check" -> data-goal-check/, "template-v3-claim3m" -> data-claim3m/)
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
-                              + ("-goal-check" if p.goal_check else "") + ("-objects" if p.perception == "object_list" else "")
-                              + (f"-claim{p.goal_claim_range_m:g}m" if p.goal_claim_range_m is not None else ""))
+                              + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -114,10 +118,8 @@ class Pipeline:
             res = generate(load_sources(traj["trajectories"]), d, dcfg, progress=self.progress)
             return {"dataset": str(res.dataset), "stats": res.stats.get("final", {})}
 
-        from ..data.template_teacher import TemplateTeacher
-
         # the teacher's version too: a folder written by an older template is refused, not reused
-        inputs = {"mix": p.mix, "step_facts": p.step_facts, "teacher": TemplateTeacher(goal_check=p.goal_check, goal_claim_range_m=p.goal_claim_range_m).version}
+        inputs = {"mix": p.mix, "step_facts": p.step_facts, "teacher": teacher.version}
         if p.perception == "object_list":
             inputs["object_list"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)

@@ -117,8 +117,9 @@ class ExperimentConfig:
 
         if self.perception not in PERCEPTIONS:
             raise ValueError(f"experiment field perception must be one of {list(PERCEPTIONS)}, got {self.perception!r}")
-        if self.goal_claim_range_m is not None and not (isinstance(self.goal_claim_range_m, (int, float)) and self.goal_claim_range_m > 0):
-            raise ValueError(f"experiment field goal_claim_range_m must be a distance > 0 in metres or null, got {self.goal_claim_range_m!r}")
+        from ..data.config import check_goal_claim_range
+
+        check_goal_claim_range(self.goal_claim_range_m, "experiment field goal_claim_range_m")
 
 
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with

@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--goal-claim-min-prob", type=float, default=None,
                     help="the goal claim's confidence floor for every run (generation.GoalClaimRule); default: each checkpoint's")
+    ap.add_argument("--stop-confirmations", type=int, default=None,
+                    help="stops obeyed only when confirmed after this many forward steps, for every run "
+                         "(history.StopConfirmation); default: each checkpoint's")
     ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
@@ -86,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
                            trace=False, progress=False,
-                           **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}))
+                           **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}),
+                           **({} if args.stop_confirmations is None else {"stop_confirmations": args.stop_confirmations}))
     if args.no_summary or not args.runs:
         return 0
     md = [f"# Seed study: {', '.join(Path(r).name for r in args.runs)}; {args.episodes} {args.split} episodes of the `{args.preset}` "

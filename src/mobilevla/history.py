@@ -87,4 +87,49 @@ def prompt_history(history: list[dict[str, Any]], before: Pose2D | None, pose: P
     return (history[-n:] if n > 0 else None) or None
 
 
-__all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history"]
+def check_stop_confirmations(value: Any, field: str = "stop_confirmations") -> int:
+    """``value`` as a count of confirmations (an int >= 0); anything else is a ValueError naming ``field``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{field} must be an integer >= 0 (0: every stop is obeyed at once), got {value!r}")
+    return value
+
+
+class StopConfirmation:
+    """A policy's stop obeyed only when it persists: the first ``confirmations`` stops of a run of
+    consecutive stop decisions become one forward step each (``forward_step_m`` in one control
+    period, the VLN-CE forward action), and the next stop in the run is obeyed. Any other
+    decision ends the run. 0 confirmations: every stop is obeyed at once.
+
+    The evaluation's checkpoint policy and the robot runtime apply it to each decision before it
+    is executed and written into the history, so the prompt history shows the step taken::
+
+        rule = StopConfirmation(1)
+        rule.reset()                 # at the start of an episode
+        action = rule(model_action)  # per decision
+    """
+
+    def __init__(self, confirmations: int = 0, forward_step_m: float = 0.25, control_period_s: float = 0.25):
+        self.confirmations = check_stop_confirmations(confirmations)
+        if not (forward_step_m > 0 and control_period_s > 0):
+            raise ValueError(f"forward_step_m and control_period_s must be > 0, got {forward_step_m}, {control_period_s}")
+        self.step = TaskAction(float(forward_step_m) / float(control_period_s), 0.0, 0.0, "locomotion")
+        self.pending = 0  # stops replaced by a step in the current run of stop decisions
+        self.replaced = 0  # stops replaced since reset (an episode's count)
+
+    def reset(self) -> None:
+        self.pending = 0
+        self.replaced = 0
+
+    def __call__(self, action: TaskAction) -> TaskAction:
+        if action.behavior != "stop":
+            self.pending = 0
+            return action
+        if self.pending < self.confirmations:
+            self.pending += 1
+            self.replaced += 1
+            return self.step
+        return action
+
+
+__all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history",
+           "StopConfirmation", "check_stop_confirmations"]

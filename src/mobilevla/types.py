@@ -343,6 +343,8 @@ class PolicyOutput:
     behavior_probs: dict[str, float] = field(default_factory=dict)
     timing_ms: dict[str, float] = field(default_factory=dict)
     well_formed: bool = True
+    # the model said stop and the step taken instead awaits its confirmation (history.StopConfirmation)
+    deferred_stop: bool = False
 
 
 def executed_nav_command(before, after, behavior: str = "locomotion", forward_m: float = 0.25, turn_deg: float = 15.0) -> NavCommand:

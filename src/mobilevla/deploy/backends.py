@@ -148,6 +148,8 @@ class MobileVLABackend:
             "action_limits": limits,
             "observation_spec": spec,
             "control_rate_hz": self.control_rate_hz,
+            # the checkpoint's stop rule, applied by the robot runtime (history.StopConfirmation)
+            "stop_confirmations": int(getattr(c, "stop_confirmations", 0) or 0),
         }
 
     def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories,

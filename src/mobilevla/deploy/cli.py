@@ -113,6 +113,9 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: no limit)")
     r.add_argument("--give-up-after", type=float, default=0.0, help="end when the server is unreachable this long (0: never)")
     r.add_argument("--stop-on-stop", action="store_true", help="end when the policy says 'stop'")
+    r.add_argument("--stop-confirmations", type=int, default=None,
+                   help="a stop is obeyed when the policy says stop again after this many forward steps "
+                        "(0: at once; default: what the server advertises, the checkpoint's)")
     r.add_argument("--latency-out", default=None, help="write the latency summary (JSON) here")
     r.add_argument("-v", "--verbose", action="store_true")
     r.set_defaults(func=_run_robot)
@@ -174,7 +177,7 @@ def _run_robot(args: argparse.Namespace) -> int:
                               twin_frames=args.twin_frames)
     cfg = RuntimeConfig(watchdog_s=args.watchdog, control_rate_hz=args.rate, max_steps=args.steps,
                         max_duration_s=args.duration, give_up_after_s=args.give_up_after,
-                        stop_on_stop_behavior=args.stop_on_stop)
+                        stop_on_stop_behavior=args.stop_on_stop, stop_confirmations=args.stop_confirmations)
     client = PolicyClient(args.server, api_key=api_key,
                           request_timeout_s=cfg.request_timeout_s, open_timeout_s=cfg.open_timeout_s)
 

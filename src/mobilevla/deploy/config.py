@@ -47,6 +47,10 @@ class RuntimeConfig:
     max_steps: int = 0  # 0: until the controller reports done (or Ctrl-C)
     max_duration_s: float = 0.0  # 0: no limit
     stop_on_stop_behavior: bool = False  # end the episode when the policy says "stop"
+    # a stop obeyed only when the policy says stop again after this many forward steps
+    # (mobilevla.history.StopConfirmation, as the evaluation plays it); None: the server's
+    # metadata's stop_confirmations (the checkpoint's), 0 when it has none
+    stop_confirmations: int | None = None
     num_points: int = 0  # 0: what the server's metadata asks for
     # state-action pairs sent with each request, written like the training data's histories
     # (mobilevla.history.history_entry; the data engine's default data.history_steps is 4)
@@ -58,5 +62,9 @@ class RuntimeConfig:
             raise ValueError("watchdog_s must be > 0")
         if self.history_steps < 0:
             raise ValueError(f"history_steps must be >= 0, got {self.history_steps}")
+        if self.stop_confirmations is not None:
+            from ..history import check_stop_confirmations
+
+            check_stop_confirmations(self.stop_confirmations, "RuntimeConfig.stop_confirmations")
         if self.reconnect_initial_s <= 0 or self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("need 0 < reconnect_initial_s <= reconnect_max_s")

@@ -10,7 +10,11 @@ Safety holds whatever the network does: every command goes through ``SafetyFilte
 within ``watchdog_s``; an error reply or a lost connection stops the robot at once, and the
 runtime reconnects with exponential backoff. Every request names the robot that acts
 (``robot``: go2 or g1; for the simulator, the simulated one), so the policy answers with
-that robot's behaviors only. numpy, msgpack and websockets only.
+that robot's behaviors only. A policy's stop can be made to await its confirmation
+(``RuntimeConfig.stop_confirmations``, by default what the server's metadata advertises: the
+checkpoint's ``model.stop_confirmations``): the robot takes one forward step instead, and obeys
+the stop when the next reply says stop again, as the evaluation plays it
+(``history.StopConfirmation``). numpy, msgpack and websockets only.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import StopConfirmation, check_stop_confirmations, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..types import TaskAction
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
@@ -83,6 +87,7 @@ class RobotRuntime:
         self.watchdog: Watchdog | None = None
         self.safety: SafetyFilter | None = None
         self.preprocessor: Preprocessor | None = None
+        self.stop_rule: StopConfirmation | None = None  # set from the config or the metadata at connect time
 
     def request_stop(self) -> None:
         """Ask the loop to end after the current step (thread-safe)."""
@@ -102,6 +107,13 @@ class RobotRuntime:
             behaviors = behaviors & server if behaviors is not None else server
         self.safety = SafetyFilter(limits, behaviors, self.safety.counts if self.safety else {})
         self.request_robot = self._request_robot(meta)
+        n = self.config.stop_confirmations
+        if n is None:
+            n = check_stop_confirmations(meta.get("stop_confirmations", 0),
+                                         f"{getattr(self.client, 'url', 'server')}: the server's stop_confirmations")
+        if self.stop_rule is None or self.stop_rule.confirmations != n:  # a reconnect keeps the pending stop
+            rate = self.config.control_rate_hz
+            self.stop_rule = StopConfirmation(n, control_period_s=1.0 / rate if rate > 0 else 0.25)
         if self.preprocessor is None:
             self.preprocessor = Preprocessor(
                 meta.get("observation_spec", {}), self.controller.robot_T_camera, self.config.seed, self.config.num_points
@@ -203,7 +215,8 @@ class RobotRuntime:
                         break
                     continue
                 t_rx = time.perf_counter()
-                action, events = self.safety(reply.action)
+                decided = self.stop_rule(reply.action)  # a stop that awaits its confirmation: one forward step
+                action, events = self.safety(decided)
                 if any(e.kind in SAFETY_STOPS for e in events):
                     self.controller.safety_stop()  # not the policy's stop: an episode goes on
                 else:

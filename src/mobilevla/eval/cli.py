@@ -53,6 +53,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--goal-claim-min-prob", type=float, default=None,
                    help="with --checkpoint: the reasoning claims the goal in view only at p(in)/(p(in)+p(not)) >= this "
                         "(0: off; default: the checkpoint config's goal_claim_min_prob)")
+    r.add_argument("--stop-confirmations", type=int, default=None,
+                   help="with --checkpoint: a stop is obeyed when the policy says stop again after this many forward "
+                        "steps (0: at once; default: the checkpoint config's stop_confirmations)")
     r.add_argument("--suite", choices=SUITES, required=True)
     r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen | test (choose on val_unseen, "
                    "report test)")
@@ -214,6 +217,7 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             data=args.data,
             executor=_executor(args),
             **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}),
+            **({} if args.stop_confirmations is None else {"stop_confirmations": args.stop_confirmations}),
         )
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)

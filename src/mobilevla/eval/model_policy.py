@@ -13,6 +13,10 @@
   records' ``observation.rgb.paths`` hold them;
 * the action interface is selectable: ``"decoder"`` (the learned reasoning-conditioned
   decoder) or ``"parsing"`` (deterministic parsing of the answer text, the paper's baseline);
+* a stop can be made to await its confirmation (``stop_confirmations``, default the checkpoint
+  config's ``model.stop_confirmations``; ``history.StopConfirmation``): the robot takes one
+  forward step instead, and the stop is obeyed when the next decision says stop again; the
+  episode log lists those steps (``deferred_stops``);
 * greedy decoding by default; with ``sample=True`` the generator is seeded from
   ``(seed, episode_id)``, so results do not depend on the number of workers.
 
@@ -35,6 +39,7 @@ the runner renders for this policy (``needs_render``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -42,7 +47,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import StopConfirmation, check_stop_confirmations, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..schema import sim_extras
 from ..types import PolicyOutput, TaskAction
 
@@ -93,6 +98,7 @@ class CheckpointPolicy:
         temperature: float = 1.0,
         max_new_tokens: int | None = None,
         goal_claim_min_prob: float | None = None,
+        stop_confirmations: int | None = None,
         control_period_s: float = 0.25,
         forward_step_m: float = 0.25,
         turn_step_deg: float = 15.0,
@@ -106,7 +112,8 @@ class CheckpointPolicy:
         if model is None and not checkpoint:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
         self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
-                          max_new_tokens=max_new_tokens, goal_claim_min_prob=goal_claim_min_prob, control_period_s=control_period_s, forward_step_m=forward_step_m,
+                          max_new_tokens=max_new_tokens, goal_claim_min_prob=goal_claim_min_prob, stop_confirmations=stop_confirmations,
+                          control_period_s=control_period_s, forward_step_m=forward_step_m,
                           turn_step_deg=turn_step_deg, trace_dir=trace_dir,
                           save_frames=save_frames, modalities=modalities)
         self._lane = _lane
@@ -128,6 +135,9 @@ class CheckpointPolicy:
         self.control_period_s = float(control_period_s)
         self.forward_step_m = float(forward_step_m)
         self.turn_step_deg = float(turn_step_deg)
+        # a stop obeyed only when confirmed (history.StopConfirmation); None: the checkpoint config's
+        confirmations = getattr(self.model.cfg.model, "stop_confirmations", 0) if stop_confirmations is None else stop_confirmations
+        self.stop_rule = StopConfirmation(confirmations, self.forward_step_m, self.control_period_s)
         self._pose = None  # the pose at the previous decision (None: unknown)
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
@@ -150,6 +160,7 @@ class CheckpointPolicy:
         self.history = []
         self.t = 0
         self._pose = None
+        self.stop_rule.reset()
         if self.sample:
             import torch
 
@@ -216,6 +227,10 @@ class CheckpointPolicy:
         action = _finite_action(out.action)
         if action is not out.action:
             out = PolicyOutput(out.reasoning, out.answer, action, out.raw, out.behavior_probs, out.timing_ms, False)
+        executed = self.stop_rule(action)
+        if executed is not action:  # a stop that awaits its confirmation: one forward step instead
+            action = executed
+            out = dataclasses.replace(out, action=executed, deferred_stop=True)
         pose = pose_list(observation, info)
         if self.trace_dir is not None:
             self._write_trace(out, pose, observation)
@@ -239,6 +254,8 @@ class CheckpointPolicy:
             "timing_ms": {k: round(float(v), 3) for k, v in out.timing_ms.items()},
             "behavior_probs": {k: round(float(v), 4) for k, v in out.behavior_probs.items()},
         }
+        if out.deferred_stop:
+            row["deferred_stop"] = True
         if self.t == 0:
             row["instruction"] = self.instruction
         if self.save_frames:
@@ -327,6 +344,8 @@ def run_checkpoint(
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if options.get("stop_confirmations") is not None:  # a bad count fails here, before any env is built
+        check_stop_confirmations(options["stop_confirmations"])
     out = Path(out)
     opts: dict[str, Any] = {"checkpoint": str(checkpoint), "action_interface": action_interface, **options}
     if trace:

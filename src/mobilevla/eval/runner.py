@@ -90,6 +90,7 @@ class _Rollout:
         self.actions: list[dict[str, Any]] = []
         self.step_ms: list[float] = []
         self.reasoning: list[str] = []  # one entry per step ("" for policies that write none)
+        self.deferred_stops: list[int] = []  # steps at which a stop awaited its confirmation (history.StopConfirmation)
         self.talks = False  # the policy returned PolicyOutput (its reasoning is logged, even if empty)
         self.policy_ms: list[dict[str, float]] = []
         self.limit = ep.max_steps if max_steps is None else max_steps
@@ -101,6 +102,8 @@ class _Rollout:
         self.actions.append(action.to_dict())
         self.reasoning.append(po.reasoning if po is not None else "")
         self.talks = self.talks or po is not None
+        if po is not None and po.deferred_stop:
+            self.deferred_stops.append(len(self.actions) - 1)
         self.policy_ms.append(dict(po.timing_ms) if po is not None else {})
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
@@ -131,6 +134,8 @@ class _Rollout:
             rec["reasoning"] = self.reasoning  # aligned with actions, step by step
         if any(self.policy_ms):
             rec["policy_ms"] = self.policy_ms
+        if self.deferred_stops:
+            rec["deferred_stops"] = self.deferred_stops
         rec.update(score_episode(ep, infos, env))
         return rec
 

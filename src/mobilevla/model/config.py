@@ -91,6 +91,10 @@ class ModelConfig:
     # (generation.GoalClaimRule). 0: off (plain greedy / sampled decoding). Acting only; training
     # rollouts (GRPO) sample the model's own distribution.
     goal_claim_min_prob: float = 0.0
+    # A stop obeyed only when the next decision, one forward step later, says stop again (this
+    # many times; history.StopConfirmation). 0: every stop at once. Acting only (the evaluation's
+    # checkpoint policy; the server advertises it to the robot runtime).
+    stop_confirmations: int = 0
     nav_period_s: float = 1.0  # parsing: 'move forward N cm' -> vx = N/100/nav_period_s m/s
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)

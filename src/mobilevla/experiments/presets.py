@@ -189,7 +189,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # docs/experiments/2026-12-21-goal-claim-weight.md), nor the goal claimed in view only within 3 m
 # (goal_claim_range_m=3: 40.7 against 43.2, p = 0.30; docs/experiments/2026-12-21-goal-claim-range.md),
 # nor a backbone of 4 layers instead of 2 (38.5 against 43.2, p = 0.051;
-# docs/experiments/2026-12-21-deeper-backbone.md).
+# docs/experiments/2026-12-21-deeper-backbone.md), nor a stop obeyed only when confirmed one step
+# later (model.stop_confirmations=1, decoding only: 41.8 against 43.2, p = 0.35;
+# docs/experiments/2026-12-22-stop-confirmation.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

@@ -125,7 +125,8 @@ class ExperimentConfig:
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with
 # the history as the executed commands and the step index (model.history_format=nav_step: ~30
 # instead of ~230 prompt tokens, so SFT steps take half the time, and the model knows how long it
-# has been walking). sft.stop_repeat=3 measured no better: the policy stops too often already
+# has been walking; without the index study scores 33.7 against 43.2 on val_unseen, p = 3.4e-5,
+# docs/experiments/2026-12-22-history-without-step-index.md). sft.stop_repeat=3 measured no better: the policy stops too often already
 # (docs/experiments/2026-12-13-development-log.md).
 DEMO_MODEL = ["model.history_format=nav_step"]
 
@@ -191,7 +192,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # nor a backbone of 4 layers instead of 2 (38.5 against 43.2, p = 0.051;
 # docs/experiments/2026-12-21-deeper-backbone.md), nor a stop obeyed only when confirmed one step
 # later (model.stop_confirmations=1, decoding only: 41.8 against 43.2, p = 0.35;
-# docs/experiments/2026-12-22-stop-confirmation.md).
+# docs/experiments/2026-12-22-stop-confirmation.md), nor the history without the step index
+# (model.history_format=nav: 33.7 against 43.2, p = 3.4e-5, worse;
+# docs/experiments/2026-12-22-history-without-step-index.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

@@ -9,8 +9,9 @@ file names the trained checkpoint), the learned-decoder policy plays:
 * ``--episodes`` episodes of ``--split`` (the demo's tiny R2R-style suite, episodes 1..N);
 * ``--fit`` of its own *training* episodes (train split, episodes 1..N: closed-loop fit).
 
-Forward-only, random and the oracle play the same episodes once. Every evaluation folder is
-resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
+Forward-only, random and the oracle play the same episodes once, also when several studies (one
+process per seed, ``--no-summary``) fill one ``--out`` at once: the first plays them under a lock
+file, the others wait. Every evaluation folder is resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
 95% intervals, exact McNemar against forward-only, over seeds the mean with a Student-t
 interval, and how each row's episodes ended (``failure_table``: the episode browser's failure
 causes). Nothing is chosen here: the episode sets are fixed before anything is run.
@@ -19,6 +20,7 @@ causes). Nothing is chosen here: the episode sets are fixed before anything is r
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import sys
@@ -74,13 +76,18 @@ def main(argv: list[str] | None = None) -> int:
     log_rows = vln_rows_of_run
 
     summary: dict = {"split": args.split, "episodes": args.episodes, "fit": args.fit, "preset": args.preset, "runs": {}}
-    for split, eps in sets.items():
-        for b in ("forward", "random", "oracle"):
-            d = out / f"{b}-{split}"
-            if (d / "metrics.json").exists() and args.runs:
-                continue  # played before (baselines are the same for every run)
-            print(f"[study] {b} on {len(eps)} {split} episodes", file=sys.stderr, flush=True)
-            run_suite(RunConfig(policy=b, suite="r2r", split=split, out=str(d), image_size=p.image_size), episodes=eps)
+    out.mkdir(parents=True, exist_ok=True)
+    # several studies may fill one --out at once (one process per seed): the first to take the
+    # lock plays the baselines, the others wait for it and then find them played
+    with open(out / ".baselines.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        for split, eps in sets.items():
+            for b in ("forward", "random", "oracle"):
+                d = out / f"{b}-{split}"
+                if (d / "metrics.json").exists() and args.runs:
+                    continue  # played before (baselines are the same for every run)
+                print(f"[study] {b} on {len(eps)} {split} episodes", file=sys.stderr, flush=True)
+                run_suite(RunConfig(policy=b, suite="r2r", split=split, out=str(d), image_size=p.image_size), episodes=eps)
     for run in args.runs:
         run = Path(run)
         ck = checkpoint_of(run)

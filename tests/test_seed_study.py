@@ -51,3 +51,21 @@ def test_failure_table_counts_every_episode_once_by_how_it_ended(tmp_path, monke
         assert c["passed_no_stop"] == sum(not r["stopped"] and min(r["geodesic_distances"]) < SUCCESS_DISTANCE_M for r in recs)
     assert counts["random"]["blocked"] > 0  # these episodes exercise the collision branch
     assert any(line.startswith("| random | ") for line in md) and "never stopped" in md[2]
+
+
+def test_studies_started_together_on_one_folder_play_each_baseline_once(tmp_path):
+    """One study process per training seed, all into one --out: the baselines are played by one
+    of them, not by all at once into the same logs."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    cmd = [sys.executable, str(ROOT / "scripts" / "seed_study.py"), "--split", "val_unseen", "--episodes", "3", "--fit", "0",
+           "--out", str(tmp_path)]
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    for pr in procs:
+        _, err = pr.communicate(timeout=600)
+        assert pr.returncode == 0, err[-2000:]
+    for b in ("forward", "random", "oracle"):
+        ids = [json.loads(line)["episode_id"] for line in (tmp_path / f"{b}-val_unseen" / "episodes.jsonl").read_text().splitlines()]
+        assert sorted(ids) == ["r2r-1", "r2r-2", "r2r-3"], (b, ids)

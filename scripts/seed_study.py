@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             md.append(f"| **mean over {len(srs)} seeds** | {mean:.1f} [{lo:.1f}, {hi:.1f}] (Student t) | | | | |")
         md.append("")
         md += failure_table(out, split, [Path(r).name + args.tag for r in args.runs] + ["forward", "random"], summary)
+        md += deferred_stop_table(out, split, [Path(r).name + args.tag for r in args.runs], summary)
         if args.baseline_runs:
             md += recipe_comparison(out, split, [r.rstrip("/") + args.tag for r in args.runs], args.baseline_runs, summary)
     out.mkdir(parents=True, exist_ok=True)
@@ -151,6 +152,35 @@ def failure_table(out: Path, split: str, names: list[str], summary: dict) -> lis
             counts[failure_cause(r) or "success"] += 1
         res[name] = counts
         md.append(f"| {name} | " + " | ".join(str(counts[k]) for k in ("success", *causes)) + " |")
+    return md + [""]
+
+
+def deferred_stop_table(out: Path, split: str, names: list[str], summary: dict) -> list[str]:
+    """For rows played with a stop rule (``--stop-confirmations``; the episode log's
+    ``deferred_stops``): the episodes in which a stop awaited its confirmation, those in which
+    the next decision said stop again after the first such step, and all deferred stops. No
+    table when no row deferred a stop."""
+    from mobilevla.io import read_jsonl_values
+
+    rows = {}
+    for name in names:
+        with_deferred = confirmed = total = 0
+        for r in read_jsonl_values(out / f"{name}-{split}" / "episodes.jsonl"):
+            steps = r.get("deferred_stops") or []
+            if not steps:
+                continue
+            with_deferred += 1
+            total += len(steps)
+            nxt = steps[0] + 1
+            confirmed += nxt < len(r["actions"]) and r["actions"][nxt]["behavior"] == "stop"
+        if with_deferred:
+            rows[name] = {"episodes_with_deferred_stop": with_deferred, "first_confirmed_next": confirmed, "deferred_stops": total}
+    if not rows:
+        return []
+    summary.setdefault("deferred_stops", {})[split] = rows
+    md = [f"### Stops that awaited their confirmation, {split}", "",
+          "| row | episodes with a deferred stop | of them, the next decision said stop again | deferred stops |", "| --- | --- | --- | --- |"]
+    md += [f"| {n} | {c['episodes_with_deferred_stop']} | {c['first_confirmed_next']} | {c['deferred_stops']} |" for n, c in rows.items()]
     return md + [""]
 
 

@@ -10,6 +10,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -20,6 +21,7 @@ from mobilevla.types import TaskAction
 GO = TaskAction(0.5, 0.0, 0.2, "locomotion")
 STOP = TaskAction.stop()
 STEP = TaskAction(1.0, 0.0, 0.0, "locomotion")  # 0.25 m in one 0.25 s control period
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_first_stops_of_a_run_become_forward_steps_and_any_other_decision_ends_the_run():
@@ -85,8 +87,8 @@ def _play(ckpt, out, **options):
 def test_a_stop_is_obeyed_one_forward_step_later_in_closed_loop(stopper, tmp_path):
     from mobilevla.eval.model_policy import read_traces
 
-    at_once = _play(stopper, tmp_path / "off")
-    confirmed = _play(stopper, tmp_path / "on", stop_confirmations=1)
+    at_once = _play(stopper, tmp_path / "off-val_unseen")
+    confirmed = _play(stopper, tmp_path / "on-val_unseen", stop_confirmations=1)
     for a, c in zip(sorted(at_once, key=lambda r: r["episode_id"]), sorted(confirmed, key=lambda r: r["episode_id"])):
         assert a["steps"] == 1 and a["stopped"] and "deferred_stops" not in a
         assert c["steps"] == 2 and c["stopped"] and c["deferred_stops"] == [0]
@@ -95,8 +97,19 @@ def test_a_stop_is_obeyed_one_forward_step_later_in_closed_loop(stopper, tmp_pat
         moved = math.dist(c["positions"][1], c["positions"][0])
         assert 0.1 < moved < 0.35 or c["collisions"]  # about one 25 cm forward step
         assert len(c["reasoning"]) == 2  # the decision that was deferred is logged like any other
-    rows = next(iter(read_traces(tmp_path / "on" / "traces").values()))
+    rows = next(iter(read_traces(tmp_path / "on-val_unseen" / "traces").values()))
     assert rows[0]["deferred_stop"] is True and rows[0]["action"] == STEP.to_dict() and "deferred_stop" not in rows[1]
+    # the seed study's table of deferred stops, from these logs
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from seed_study import deferred_stop_table
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    summary: dict = {}
+    md = deferred_stop_table(tmp_path, "val_unseen", ["on", "off"], summary)
+    assert summary["deferred_stops"]["val_unseen"] == {"on": {"episodes_with_deferred_stop": 2, "first_confirmed_next": 2, "deferred_stops": 2}}
+    assert "| on | 2 | 2 | 2 |" in md and not any(line.startswith("| off |") for line in md)
+    assert deferred_stop_table(tmp_path, "val_unseen", ["off"], {}) == []
 
 
 def test_the_checkpoint_config_sets_the_default_and_the_option_overrides_it(confirming_stopper, tmp_path):

@@ -96,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
                            trace=False, progress=False,
-                           **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}),
-                           **({} if args.stop_confirmations is None else {"stop_confirmations": args.stop_confirmations}))
+                           **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob),
+                                                 ("stop_confirmations", args.stop_confirmations)) if v is not None})
     if args.no_summary or not args.runs:
         return 0
     md = [f"# Seed study: {', '.join(Path(r).name for r in args.runs)}; {args.episodes} {args.split} episodes of the `{args.preset}` "
@@ -171,8 +171,8 @@ def deferred_stop_table(out: Path, split: str, names: list[str], summary: dict) 
                 continue
             with_deferred += 1
             total += len(steps)
-            nxt = steps[0] + 1
-            confirmed += nxt < len(r["actions"]) and r["actions"][nxt]["behavior"] == "stop"
+            nxt = steps[0] + 1  # said stop again: obeyed, or deferred once more (more than one confirmation)
+            confirmed += nxt in steps or (nxt < len(r["actions"]) and r["actions"][nxt]["behavior"] == "stop")
         if with_deferred:
             rows[name] = {"episodes_with_deferred_stop": with_deferred, "first_confirmed_next": confirmed, "deferred_stops": total}
     if not rows:

@@ -27,15 +27,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_the_first_stops_of_a_run_become_forward_steps_and_any_other_decision_ends_the_run():
     rule = StopConfirmation(1)
     assert [rule(a) for a in (STOP, STOP, GO, STOP, GO, STOP, STOP)] == [STEP, STOP, GO, STEP, GO, STEP, STOP]
-    assert rule.replaced == 3
     two = StopConfirmation(2, forward_step_m=0.2, control_period_s=0.5)
     short = TaskAction(0.4, 0.0, 0.0, "locomotion")
     assert [two(a) for a in (STOP, STOP, STOP, STOP)] == [short, short, STOP, STOP]
     two(STOP)
     two.reset()  # a new episode: nothing pending
-    assert two(STOP) == short and two.replaced == 1
+    assert [two(a) for a in (STOP, STOP, STOP)] == [short, short, STOP]
     off = StopConfirmation(0)
-    assert [off(a) for a in (STOP, GO)] == [STOP, GO] and off.replaced == 0
+    assert [off(a) for a in (STOP, GO)] == [STOP, GO]
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, "1", True])
@@ -110,6 +109,14 @@ def test_a_stop_is_obeyed_one_forward_step_later_in_closed_loop(stopper, tmp_pat
     assert summary["deferred_stops"]["val_unseen"] == {"on": {"episodes_with_deferred_stop": 2, "first_confirmed_next": 2, "deferred_stops": 2}}
     assert "| on | 2 | 2 | 2 |" in md and not any(line.startswith("| off |") for line in md)
     assert deferred_stop_table(tmp_path, "val_unseen", ["off"], {}) == []
+    # two confirmations: two steps, then the stop; the first deferred stop counts as said again
+    twice = _play(stopper, tmp_path / "twice-val_unseen", stop_confirmations=2)
+    assert [(r["steps"], r["deferred_stops"]) for r in twice] == [(3, [0, 1])] * 2
+    assert [a["behavior"] for a in twice[0]["actions"]] == ["locomotion", "locomotion", "stop"]
+    summary = {}
+    deferred_stop_table(tmp_path, "val_unseen", ["twice"], summary)
+    assert summary["deferred_stops"]["val_unseen"]["twice"] == {"episodes_with_deferred_stop": 2, "first_confirmed_next": 2,
+                                                                 "deferred_stops": 4}
 
 
 def test_the_checkpoint_config_sets_the_default_and_the_option_overrides_it(confirming_stopper, tmp_path):

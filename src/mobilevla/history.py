@@ -114,11 +114,9 @@ class StopConfirmation:
             raise ValueError(f"forward_step_m and control_period_s must be > 0, got {forward_step_m}, {control_period_s}")
         self.step = TaskAction(float(forward_step_m) / float(control_period_s), 0.0, 0.0, "locomotion")
         self.pending = 0  # stops replaced by a step in the current run of stop decisions
-        self.replaced = 0  # stops replaced since reset (an episode's count)
 
     def reset(self) -> None:
         self.pending = 0
-        self.replaced = 0
 
     def __call__(self, action: TaskAction) -> TaskAction:
         if action.behavior != "stop":
@@ -126,7 +124,6 @@ class StopConfirmation:
             return action
         if self.pending < self.confirmations:
             self.pending += 1
-            self.replaced += 1
             return self.step
         return action
 

@@ -177,6 +177,7 @@ class RobotRuntime:
         period = 1.0 / cfg.control_rate_hz if cfg.control_rate_hz > 0 else 0.0
         history: list[dict] = []  # mobilevla.history.history_entry dicts, as in the training data
         last_pose = None
+        self.stop_rule = None  # a new run: no stop pending (set at connect time, kept across reconnects)
         self.controller.connect()
         self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()
         try:

@@ -216,8 +216,8 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             batch=args.batch,
             data=args.data,
             executor=_executor(args),
-            **({} if args.goal_claim_min_prob is None else {"goal_claim_min_prob": args.goal_claim_min_prob}),
-            **({} if args.stop_confirmations is None else {"stop_confirmations": args.stop_confirmations}),
+            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob), ("stop_confirmations", args.stop_confirmations))
+               if v is not None},  # None: the checkpoint config's
         )
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)

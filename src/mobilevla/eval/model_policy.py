@@ -136,7 +136,7 @@ class CheckpointPolicy:
         self.forward_step_m = float(forward_step_m)
         self.turn_step_deg = float(turn_step_deg)
         # a stop obeyed only when confirmed (history.StopConfirmation); None: the checkpoint config's
-        confirmations = getattr(self.model.cfg.model, "stop_confirmations", 0) if stop_confirmations is None else stop_confirmations
+        confirmations = self.model.cfg.model.stop_confirmations if stop_confirmations is None else stop_confirmations
         self.stop_rule = StopConfirmation(confirmations, self.forward_step_m, self.control_period_s)
         self._pose = None  # the pose at the previous decision (None: unknown)
         self.trace_dir = Path(trace_dir) if trace_dir else None

@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-confirmations", type=int, default=None,
                     help="stops obeyed only when confirmed after this many forward steps, for every run "
                          "(history.StopConfirmation); default: each checkpoint's")
+    ap.add_argument("--turn-commitment", action=argparse.BooleanOptionalAction, default=None,
+                    help="turns on the spot keep their direction, for every run (history.TurnCommitment); "
+                         "default: each checkpoint's")
     ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
@@ -97,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
                            trace=False, progress=False,
                            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob),
-                                                 ("stop_confirmations", args.stop_confirmations)) if v is not None})
+                                                 ("stop_confirmations", args.stop_confirmations),
+                                                 ("turn_commitment", args.turn_commitment)) if v is not None})
     if args.no_summary or not args.runs:
         return 0
     md = [f"# Seed study: {', '.join(Path(r).name for r in args.runs)}; {args.episodes} {args.split} episodes of the `{args.preset}` "

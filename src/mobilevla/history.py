@@ -128,5 +128,66 @@ class StopConfirmation:
         return action
 
 
+def check_turn_commitment(value: Any, field: str = "turn_commitment") -> bool:
+    """``value`` as the turn rule's switch (a bool); anything else is a ValueError naming ``field``."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{field} must be true or false, got {value!r}")
+    return value
+
+
+class TurnCommitment:
+    """A turn on the spot keeps its direction: once the policy turns on the spot one way (a
+    locomotion command with ``|vx|`` and ``|vy|`` under ``spin_speed_mps`` and ``|omega|`` at least
+    ``turn_rate_rad_s``), a decision to turn on the spot the other way is executed as the same
+    turn rate in the direction already taken. Any other decision (a step, a turn while walking,
+    a stop) ends the commitment, and so does a full turn (``max_turn_rad`` turned on the spot in
+    one direction), after which the next turn on the spot chooses again. Off (``enabled=False``):
+    every decision is executed as given.
+
+    It targets the policy that, blocked, turns right, right, left, left, ... without leaving the
+    spot; the simulator's expert never turns back on the spot. The evaluation's checkpoint policy
+    and the robot runtime apply it to each decision (after ``StopConfirmation``) before it is
+    executed and written into the history::
+
+        rule = TurnCommitment(True)
+        rule.reset()                 # at the start of an episode
+        action = rule(model_action)  # per decision
+    """
+
+    def __init__(self, enabled: bool = False, control_period_s: float = 0.25, max_turn_rad: float = 2 * math.pi,
+                 spin_speed_mps: float = 0.1, turn_rate_rad_s: float = 0.3):
+        self.enabled = check_turn_commitment(enabled, "TurnCommitment.enabled")
+        if not (control_period_s > 0 and max_turn_rad > 0 and spin_speed_mps > 0 and turn_rate_rad_s > 0):
+            raise ValueError("control_period_s, max_turn_rad, spin_speed_mps and turn_rate_rad_s must be > 0, got "
+                             f"{control_period_s}, {max_turn_rad}, {spin_speed_mps}, {turn_rate_rad_s}")
+        self.control_period_s = float(control_period_s)
+        self.max_turn_rad = float(max_turn_rad)
+        self.spin_speed_mps = float(spin_speed_mps)
+        self.turn_rate_rad_s = float(turn_rate_rad_s)
+        self.sign = 0  # the committed direction (+1 left, -1 right; 0: none)
+        self.turned_rad = 0.0  # turned on the spot since the commitment began
+
+    def reset(self) -> None:
+        self.sign, self.turned_rad = 0, 0.0
+
+    def turns_on_the_spot(self, action: TaskAction) -> bool:
+        return (action.behavior == "locomotion" and abs(action.vx) < self.spin_speed_mps
+                and abs(action.vy) < self.spin_speed_mps and abs(action.omega) >= self.turn_rate_rad_s)
+
+    def __call__(self, action: TaskAction) -> TaskAction:
+        if not self.enabled:
+            return action
+        if not self.turns_on_the_spot(action):
+            self.reset()
+            return action
+        side = 1 if action.omega > 0 else -1
+        if self.sign == 0 or self.turned_rad >= self.max_turn_rad:
+            self.sign, self.turned_rad = side, 0.0
+        self.turned_rad += abs(action.omega) * self.control_period_s
+        if side == self.sign:
+            return action
+        return TaskAction(action.vx, action.vy, -action.omega, action.behavior)
+
+
 __all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history",
-           "StopConfirmation", "check_stop_confirmations"]
+           "StopConfirmation", "check_stop_confirmations", "TurnCommitment", "check_turn_commitment"]

@@ -345,6 +345,9 @@ class PolicyOutput:
     well_formed: bool = True
     # the model said stop and the step taken instead awaits its confirmation (history.StopConfirmation)
     deferred_stop: bool = False
+    # the model turned on the spot against the turn already under way, and the turn went on
+    # (history.TurnCommitment)
+    committed_turn: bool = False
 
 
 def executed_nav_command(before, after, behavior: str = "locomotion", forward_m: float = 0.25, turn_deg: float = 15.0) -> NavCommand:

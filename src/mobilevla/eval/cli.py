@@ -56,6 +56,9 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--stop-confirmations", type=int, default=None,
                    help="with --checkpoint: a stop is obeyed when the policy says stop again after this many forward "
                         "steps (0: at once; default: the checkpoint config's stop_confirmations)")
+    r.add_argument("--turn-commitment", action=argparse.BooleanOptionalAction, default=None,
+                   help="with --checkpoint: a turn on the spot keeps its direction until the policy does something "
+                        "else or has turned a full circle (default: the checkpoint config's turn_commitment)")
     r.add_argument("--suite", choices=SUITES, required=True)
     r.add_argument("--split", default="val_unseen", help="train | val_seen | val_unseen | test (choose on val_unseen, "
                    "report test)")
@@ -216,8 +219,8 @@ def _cmd_run_checkpoint(args: argparse.Namespace) -> int:
             batch=args.batch,
             data=args.data,
             executor=_executor(args),
-            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob), ("stop_confirmations", args.stop_confirmations))
-               if v is not None},  # None: the checkpoint config's
+            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob), ("stop_confirmations", args.stop_confirmations),
+                                             ("turn_commitment", args.turn_commitment)) if v is not None},  # None: the checkpoint config's
         )
     except (ValueError, RuntimeError) as e:
         print(f"mobilevla eval run: error: {e}", file=sys.stderr)

@@ -47,7 +47,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..history import StopConfirmation, check_stop_confirmations, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..schema import sim_extras
 from ..types import PolicyOutput, TaskAction
 
@@ -99,6 +99,7 @@ class CheckpointPolicy:
         max_new_tokens: int | None = None,
         goal_claim_min_prob: float | None = None,
         stop_confirmations: int | None = None,
+        turn_commitment: bool | None = None,
         control_period_s: float = 0.25,
         forward_step_m: float = 0.25,
         turn_step_deg: float = 15.0,
@@ -113,6 +114,7 @@ class CheckpointPolicy:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
         self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
                           max_new_tokens=max_new_tokens, goal_claim_min_prob=goal_claim_min_prob, stop_confirmations=stop_confirmations,
+                          turn_commitment=turn_commitment,
                           control_period_s=control_period_s, forward_step_m=forward_step_m,
                           turn_step_deg=turn_step_deg, trace_dir=trace_dir,
                           save_frames=save_frames, modalities=modalities)
@@ -138,6 +140,9 @@ class CheckpointPolicy:
         # a stop obeyed only when confirmed (history.StopConfirmation); None: the checkpoint config's
         confirmations = self.model.cfg.model.stop_confirmations if stop_confirmations is None else stop_confirmations
         self.stop_rule = StopConfirmation(confirmations, self.forward_step_m, self.control_period_s)
+        # a turn on the spot that keeps its direction (history.TurnCommitment); None: the checkpoint config's
+        commit = getattr(self.model.cfg.model, "turn_commitment", False) if turn_commitment is None else turn_commitment
+        self.turn_rule = TurnCommitment(commit, self.control_period_s)
         self._pose = None  # the pose at the previous decision (None: unknown)
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
@@ -161,6 +166,7 @@ class CheckpointPolicy:
         self.t = 0
         self._pose = None
         self.stop_rule.reset()
+        self.turn_rule.reset()
         if self.sample:
             import torch
 
@@ -231,6 +237,10 @@ class CheckpointPolicy:
         if executed is not action:  # a stop that awaits its confirmation: one forward step instead
             action = executed
             out = dataclasses.replace(out, action=executed, deferred_stop=True)
+        turned = self.turn_rule(action)
+        if turned is not action:  # a turn on the spot against the one under way: the turn goes on
+            action = turned
+            out = dataclasses.replace(out, action=turned, committed_turn=True)
         pose = pose_list(observation, info)
         if self.trace_dir is not None:
             self._write_trace(out, pose, observation)
@@ -256,6 +266,8 @@ class CheckpointPolicy:
         }
         if out.deferred_stop:
             row["deferred_stop"] = True
+        if out.committed_turn:
+            row["committed_turn"] = True
         if self.t == 0:
             row["instruction"] = self.instruction
         if self.save_frames:
@@ -346,6 +358,8 @@ def run_checkpoint(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if options.get("stop_confirmations") is not None:  # a bad count fails here, before any env is built
         check_stop_confirmations(options["stop_confirmations"])
+    if options.get("turn_commitment") is not None:
+        check_turn_commitment(options["turn_commitment"])
     out = Path(out)
     opts: dict[str, Any] = {"checkpoint": str(checkpoint), "action_interface": action_interface, **options}
     if trace:

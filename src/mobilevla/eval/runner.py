@@ -91,6 +91,7 @@ class _Rollout:
         self.step_ms: list[float] = []
         self.reasoning: list[str] = []  # one entry per step ("" for policies that write none)
         self.deferred_stops: list[int] = []  # steps at which a stop awaited its confirmation (history.StopConfirmation)
+        self.committed_turns: list[int] = []  # steps whose turn on the spot kept the direction under way (history.TurnCommitment)
         self.talks = False  # the policy returned PolicyOutput (its reasoning is logged, even if empty)
         self.policy_ms: list[dict[str, float]] = []
         self.limit = ep.max_steps if max_steps is None else max_steps
@@ -104,6 +105,8 @@ class _Rollout:
         self.talks = self.talks or po is not None
         if po is not None and po.deferred_stop:
             self.deferred_stops.append(len(self.actions) - 1)
+        if po is not None and po.committed_turn:
+            self.committed_turns.append(len(self.actions) - 1)
         self.policy_ms.append(dict(po.timing_ms) if po is not None else {})
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
@@ -136,6 +139,8 @@ class _Rollout:
             rec["policy_ms"] = self.policy_ms
         if self.deferred_stops:
             rec["deferred_stops"] = self.deferred_stops
+        if self.committed_turns:
+            rec["committed_turns"] = self.committed_turns
         rec.update(score_episode(ep, infos, env))
         return rec
 

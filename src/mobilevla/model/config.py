@@ -95,6 +95,9 @@ class ModelConfig:
     # many times; history.StopConfirmation). 0: every stop at once. Acting only (the evaluation's
     # checkpoint policy; the server advertises it to the robot runtime).
     stop_confirmations: int = 0
+    # A turn on the spot keeps its direction until the policy does something else or has turned
+    # a full circle (history.TurnCommitment). Acting only, like stop_confirmations.
+    turn_commitment: bool = False
     nav_period_s: float = 1.0  # parsing: 'move forward N cm' -> vx = N/100/nav_period_s m/s
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)

@@ -150,6 +150,8 @@ class MobileVLABackend:
             "control_rate_hz": self.control_rate_hz,
             # the checkpoint's stop rule, applied by the robot runtime (history.StopConfirmation)
             "stop_confirmations": int(getattr(c, "stop_confirmations", 0) or 0),
+            # and its turn rule (history.TurnCommitment)
+            "turn_commitment": bool(getattr(c, "turn_commitment", False)),
         }
 
     def infer_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories,

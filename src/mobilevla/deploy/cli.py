@@ -116,6 +116,9 @@ def _add_robot(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--stop-confirmations", type=int, default=None,
                    help="a stop is obeyed when the policy says stop again after this many forward steps "
                         "(0: at once; default: what the server advertises, the checkpoint's)")
+    r.add_argument("--turn-commitment", action=argparse.BooleanOptionalAction, default=None,
+                   help="a turn on the spot keeps its direction until the policy does something else or has turned "
+                        "a full circle (default: what the server advertises, the checkpoint's)")
     r.add_argument("--latency-out", default=None, help="write the latency summary (JSON) here")
     r.add_argument("-v", "--verbose", action="store_true")
     r.set_defaults(func=_run_robot)
@@ -177,7 +180,8 @@ def _run_robot(args: argparse.Namespace) -> int:
                               twin_frames=args.twin_frames)
     cfg = RuntimeConfig(watchdog_s=args.watchdog, control_rate_hz=args.rate, max_steps=args.steps,
                         max_duration_s=args.duration, give_up_after_s=args.give_up_after,
-                        stop_on_stop_behavior=args.stop_on_stop, stop_confirmations=args.stop_confirmations)
+                        stop_on_stop_behavior=args.stop_on_stop, stop_confirmations=args.stop_confirmations,
+                        turn_commitment=args.turn_commitment)
     client = PolicyClient(args.server, api_key=api_key,
                           request_timeout_s=cfg.request_timeout_s, open_timeout_s=cfg.open_timeout_s)
 

@@ -51,6 +51,9 @@ class RuntimeConfig:
     # (mobilevla.history.StopConfirmation, as the evaluation plays it); None: the server's
     # metadata's stop_confirmations (the checkpoint's), 0 when it has none
     stop_confirmations: int | None = None
+    # a turn on the spot keeps its direction (mobilevla.history.TurnCommitment, as the evaluation
+    # plays it); None: the server's metadata's turn_commitment (the checkpoint's), off when it has none
+    turn_commitment: bool | None = None
     num_points: int = 0  # 0: what the server's metadata asks for
     # state-action pairs sent with each request, written like the training data's histories
     # (mobilevla.history.history_entry; the data engine's default data.history_steps is 4)
@@ -66,5 +69,9 @@ class RuntimeConfig:
             from ..history import check_stop_confirmations
 
             check_stop_confirmations(self.stop_confirmations, "RuntimeConfig.stop_confirmations")
+        if self.turn_commitment is not None:
+            from ..history import check_turn_commitment
+
+            check_turn_commitment(self.turn_commitment, "RuntimeConfig.turn_commitment")
         if self.reconnect_initial_s <= 0 or self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("need 0 < reconnect_initial_s <= reconnect_max_s")

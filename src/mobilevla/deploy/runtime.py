@@ -14,7 +14,9 @@ that robot's behaviors only. A policy's stop can be made to await its confirmati
 (``RuntimeConfig.stop_confirmations``, by default what the server's metadata advertises: the
 checkpoint's ``model.stop_confirmations``): the robot takes one forward step instead, and obeys
 the stop when the next reply says stop again, as the evaluation plays it
-(``history.StopConfirmation``). numpy, msgpack and websockets only.
+(``history.StopConfirmation``). Likewise a turn on the spot can be made to keep its direction
+(``RuntimeConfig.turn_commitment``, by default the checkpoint's ``model.turn_commitment``;
+``history.TurnCommitment``). numpy, msgpack and websockets only.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..history import StopConfirmation, check_stop_confirmations, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..types import TaskAction
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
@@ -88,6 +90,7 @@ class RobotRuntime:
         self.safety: SafetyFilter | None = None
         self.preprocessor: Preprocessor | None = None
         self.stop_rule: StopConfirmation | None = None  # set from the config or the metadata at connect time
+        self.turn_rule: TurnCommitment | None = None  # likewise
 
     def request_stop(self) -> None:
         """Ask the loop to end after the current step (thread-safe)."""
@@ -114,6 +117,13 @@ class RobotRuntime:
         if self.stop_rule is None or self.stop_rule.confirmations != n:  # a reconnect keeps the pending stop
             rate = self.config.control_rate_hz
             self.stop_rule = StopConfirmation(n, control_period_s=1.0 / rate if rate > 0 else 0.25)
+        commit = self.config.turn_commitment
+        if commit is None:
+            commit = check_turn_commitment(meta.get("turn_commitment", False),
+                                           f"{getattr(self.client, 'url', 'server')}: the server's turn_commitment")
+        if self.turn_rule is None or self.turn_rule.enabled != commit:  # a reconnect keeps the turn under way
+            rate = self.config.control_rate_hz
+            self.turn_rule = TurnCommitment(commit, control_period_s=1.0 / rate if rate > 0 else 0.25)
         if self.preprocessor is None:
             self.preprocessor = Preprocessor(
                 meta.get("observation_spec", {}), self.controller.robot_T_camera, self.config.seed, self.config.num_points
@@ -178,6 +188,7 @@ class RobotRuntime:
         history: list[dict] = []  # mobilevla.history.history_entry dicts, as in the training data
         last_pose = None
         self.stop_rule = None  # a new run: no stop pending (set at connect time, kept across reconnects)
+        self.turn_rule = None  # and no turn under way
         self.controller.connect()
         self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()
         try:
@@ -217,6 +228,7 @@ class RobotRuntime:
                     continue
                 t_rx = time.perf_counter()
                 decided = self.stop_rule(reply.action)  # a stop that awaits its confirmation: one forward step
+                decided = self.turn_rule(decided)  # a turn on the spot keeps the direction under way
                 action, events = self.safety(decided)
                 if any(e.kind in SAFETY_STOPS for e in events):
                     self.controller.safety_stop()  # not the policy's stop: an episode goes on

@@ -11,7 +11,9 @@ file names the trained checkpoint), the learned-decoder policy plays:
 
 Forward-only, random and the oracle play the same episodes once, also when several studies (one
 process per seed, ``--no-summary``) fill one ``--out`` at once: the first plays them under a lock
-file, the others wait. Every evaluation folder is resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
+file, the others wait; give each of them ``--threads 1`` on a small machine (three processes with
+torch's default threads each ran about four times slower on 2 cores). Every evaluation folder is
+resumable. ``summary.json`` / ``summary.md`` hold, per seed and split: SR / OS / NE / SPL with
 95% intervals, exact McNemar against forward-only, over seeds the mean with a Student-t
 interval, and how each row's episodes ended (``failure_table``: the episode browser's failure
 causes). Nothing is chosen here: the episode sets are fixed before anything is run.
@@ -59,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--turn-commitment", action=argparse.BooleanOptionalAction, default=None,
                     help="turns on the spot keep their direction, for every run (history.TurnCommitment); "
                          "default: each checkpoint's")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads per checkpoint play (0: torch's default, all cores); one process per seed "
+                         "on a small machine wants 1, or the processes oversubscribe its cores")
     ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
@@ -98,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             d = out / f"{run.name}{args.tag}-{split}"
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
             run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
-                           trace=False, progress=False,
+                           trace=False, progress=False, **({"threads": args.threads} if args.threads > 0 else {}),
                            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob),
                                                  ("stop_confirmations", args.stop_confirmations),
                                                  ("turn_commitment", args.turn_commitment)) if v is not None})

@@ -1,7 +1,8 @@
 """Input parity: at every state of a recorded training trajectory, the evaluation path
 (simulator observation -> checkpoint policy -> processor) builds the same model inputs as the
 data engine's training record of that step: RGB frames, depth, points, history and prompt tokens;
-and for the object-list variant (model.perception=object_list) the simulator's object list too."""
+for the object-list variant (model.perception=object_list) the simulator's object list too; and
+with frames four steps apart (model.rgb_frame_stride=4) the same frames on both paths."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from mobilevla.types import PolicyOutput
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("perception", ["sensors", "object_list"])
-def test_evaluation_builds_the_training_records_inputs(tmp_path, perception):
+@pytest.mark.parametrize("perception, stride", [("sensors", 1), ("object_list", 1), ("sensors", 4)])
+def test_evaluation_builds_the_training_records_inputs(tmp_path, perception, stride):
     from mobilevla.config import load_config
     from mobilevla.data.config import DataConfig
     from mobilevla.data.engine import generate, load_sources
@@ -34,7 +35,8 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path, perception):
     try:
         record_expert_trajectory(env, ep.spec, tmp_path / "traj", suite="r2r", visible_stop_m=p.expert_visible_stop_m)
         traj = Trajectory.load(tmp_path / "traj")
-        res = generate(load_sources([str(tmp_path / "traj")]), tmp_path / "data", DataConfig(mix={"step": 1.0}, object_list=perception == "object_list"),
+        res = generate(load_sources([str(tmp_path / "traj")]), tmp_path / "data", DataConfig(mix={"step": 1.0}, object_list=perception == "object_list",
+                                                                             frame_stride=stride),
                        progress=False)
         records = {}
         for line in res.dataset.read_text().splitlines():
@@ -43,7 +45,8 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path, perception):
                 records[int(r.id.rsplit("-", 1)[1])] = r
         assert len(records) >= 10
 
-        cfg = load_config("tiny", overrides=[*DEMO_MODEL, f"model.image_size={p.image_size}", f"model.perception={perception}"])
+        cfg = load_config("tiny", overrides=[*DEMO_MODEL, f"model.image_size={p.image_size}", f"model.perception={perception}",
+                                           f"model.rgb_frame_stride={stride}"])
         model = MobileVLAPolicy.build(cfg, corpus=[r.output for r in records.values()])
         proc = model.processor
         lane = CheckpointPolicy(model=model)
@@ -62,6 +65,9 @@ def test_evaluation_builds_the_training_records_inputs(tmp_path, perception):
                 assert torch.equal(live["input_ids"], want["input_ids"]), f"step {k}: prompt tokens"
                 for key in ("rgb", "depth", "points"):
                     assert torch.allclose(live[key], want[key], atol=1e-6), f"step {k}: {key}"
+                if stride > 1 and k >= stride:  # the older frame is the one `stride` steps back, not the last
+                    assert [p.rsplit("/", 1)[-1] for p in records[k].observation["rgb"]["paths"][-2:]] == \
+                        [f"{k - stride:04d}.png", f"{k:04d}.png"], f"step {k}: frame steps"
                 text = model.tokenizer.decode(live["input_ids"])
                 if perception == "object_list":
                     assert records[k].observation["objects"] == o.extras["object_list"], f"step {k}: object list"

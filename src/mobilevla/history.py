@@ -17,6 +17,7 @@ closed loop.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, Sequence
 
 from .types import Pose2D, TaskAction, executed_nav_command
@@ -189,5 +190,56 @@ class TurnCommitment:
         return TaskAction(action.vx, action.vy, -action.omega, action.behavior)
 
 
+def frame_steps(step: int, frames: int, stride: int = 1) -> list[int]:
+    """The steps (0: the episode's first) whose RGB frames the policy sees at ``step``: ``frames``
+    of them, ``stride`` steps apart, the current one last; the episode's first frame stands in for
+    those before it. The data engine picks these steps from a recorded trajectory, the evaluation,
+    closed-loop training and the robot runtime keep them with a ``FrameHistory``."""
+    check_frame_stride(stride)
+    return [max(0, step - k * stride) for k in range(frames - 1, -1, -1)]
+
+
+def check_frame_stride(value: Any, field: str = "rgb_frame_stride") -> int:
+    """``value`` as a frame stride (an int >= 1); anything else is a ValueError naming ``field``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{field} must be an integer >= 1 (1: consecutive steps), got {value!r}")
+    return value
+
+
+class FrameHistory:
+    """The frames a policy sees, kept as an episode runs (``frame_steps``)::
+
+        frames = FrameHistory(2, stride=4)
+        frames.reset()             # at the start of an episode
+        frames.push(rgb)           # each step's newest frame
+        frames.selected()          # [frame of step t - 4 (or the first), frame of step t]
+    """
+
+    def __init__(self, frames: int, stride: int = 1):
+        if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+        self.frames = frames
+        self.stride = check_frame_stride(stride)
+        self.buffer: deque = deque(maxlen=(frames - 1) * self.stride + 1)
+
+    def reset(self) -> None:
+        self.buffer.clear()
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    def push(self, frame: Any) -> None:
+        self.buffer.append(frame)
+
+    def selected(self) -> list[Any]:
+        """``frames`` frames, oldest first (empty before the first push). While the buffer is not
+        full it still holds the episode's first frame, which stands in for the steps before it."""
+        n = len(self.buffer)
+        if n == 0:
+            return []
+        return [self.buffer[max(0, n - 1 - k * self.stride)] for k in range(self.frames - 1, -1, -1)]
+
+
 __all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history",
-           "StopConfirmation", "check_stop_confirmations", "TurnCommitment", "check_turn_commitment"]
+           "StopConfirmation", "check_stop_confirmations", "TurnCommitment", "check_turn_commitment",
+           "frame_steps", "check_frame_stride", "FrameHistory"]

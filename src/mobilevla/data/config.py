@@ -91,6 +91,8 @@ class DataConfig:
     prompt_version: str = "v1"
     history_steps: int = 4  # state-action pairs shown with step and nav samples
     history_frames: int = 2  # extra past RGB frames with step and nav samples
+    # steps between those frames (history.frame_steps; the policy's model.rgb_frame_stride; 1: consecutive)
+    frame_stride: int = 1
     episode_frames: int = 6  # RGB frames sampled across the episode for episode samples
     nav_max_cm: float = 300.0  # a nav sample merges identical primitives up to this much
     nav_max_deg: float = 90.0
@@ -111,6 +113,9 @@ class DataConfig:
             raise ValueError(f"data.mix weights must be >= 0 with at least one > 0, got {self.mix}")
         if self.step_facts not in ("observable", "privileged"):
             raise ValueError(f"data.step_facts must be observable or privileged, got {self.step_facts!r}")
+        from ..history import check_frame_stride
+
+        check_frame_stride(self.frame_stride, "data.frame_stride")
 
 
 # `mobilevla data generate --record NAME`: train-split episodes per task family (QUARD and G1: in

@@ -21,7 +21,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable
 
-from ..history import trajectory_history
+from ..history import frame_steps, trajectory_history
 from ..schema import object_list
 from ..trajectory import Trajectory, frame_paths
 from ..types import NavCommand
@@ -258,8 +258,11 @@ def _existing(folder: Path, paths: list[str]) -> list[str]:
     return [p for p in paths if (folder / p).exists()]
 
 
-def _step_frames(folder: Path, t: Trajectory, i: int, history_frames: int) -> dict[str, list[str]]:
-    idx = [t.steps[j].step_index for j in range(max(0, i - history_frames), i + 1)]
+def _step_frames(folder: Path, t: Trajectory, i: int, history_frames: int, stride: int = 1) -> dict[str, list[str]]:
+    """The frames of step ``i``'s sample: the RGB frames the policy sees there (``history_frames``
+    past ones, ``stride`` steps apart, as ``history.frame_steps`` picks them; the first step's
+    once for those before it), and the current depth and points."""
+    idx = [t.steps[j].step_index for j in sorted(set(frame_steps(i, history_frames + 1, stride)))]
     frames: dict[str, list[str]] = {}
     rgb = _existing(folder, [frame_paths(k)["rgb"] for k in idx])
     if rgb and rgb[-1] == frame_paths(t.steps[i].step_index)["rgb"]:
@@ -381,7 +384,8 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
             raise ValueError(f"{folder / 'trajectory.json'}: extras.{kind}[{k}].step_index {lab.step_index} is not a step of the trajectory")
         before: list[str] = []  # the frames before step i, as that step's sample has them
         if i > 0 and cfg.history_frames > 0:
-            before = _step_frames(folder, t, i - 1, cfg.history_frames - 1).get("rgb", [])
+            steps = sorted(set(frame_steps(i, cfg.history_frames + 1, cfg.frame_stride)))[:-1]
+            before = _existing(folder, [frame_paths(t.steps[j].step_index)["rgb"] for j in steps])
         paths = frames_of(k)
         frames = {m: _existing(folder, [paths[m]]) for m in ("rgb", "depth", "point")}
         if frames["rgb"]:
@@ -426,7 +430,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
             continue
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
-            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
+            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
             facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(),
             objects=_objects(s, cfg), **common,
         ))
@@ -445,7 +449,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         facts["nav_command"] = cmd.text()
         out["nav"].append(AnnotationRequest(
             id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,
-            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames),
+            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
             facts=facts, expert_answer=cmd.text(), objects=_objects(s, cfg), **common,
         ))
     for g in out:  # a sample needs at least one observation

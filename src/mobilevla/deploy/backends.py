@@ -22,8 +22,10 @@ from .limits import MAX_HISTORY_ENTRIES, MAX_INSTRUCTION_CHARS, truncate_request
 
 
 def observation_spec(rgb_frames: int | None, image_size: int | None, num_points: int | None, point_channels: int = 3,
-                     depth: bool = True, points: bool = True) -> dict[str, Any]:
+                     depth: bool = True, points: bool = True, frame_stride: int = 1) -> dict[str, Any]:
     spec: dict[str, Any] = {"rgb": {"dtype": "uint8", "shape": [rgb_frames, image_size, image_size, 3], "required": True}}
+    if frame_stride != 1:  # the frames are this many decisions apart (history.frame_steps)
+        spec["rgb"]["frame_stride"] = int(frame_stride)
     if depth:
         spec["depth"] = {"dtype": "float32", "shape": [rgb_frames, image_size, image_size], "required": False}
     if points:
@@ -134,7 +136,7 @@ class MobileVLABackend:
         c = self._model_cfg()
         spec = observation_spec(
             getattr(c, "rgb_frames", None), getattr(c, "image_size", None), getattr(c, "num_points", None),
-            getattr(c, "point_channels", 3),
+            getattr(c, "point_channels", 3), frame_stride=int(getattr(c, "rgb_frame_stride", 1) or 1),
         )
         limits = None
         robot = self.robot or getattr(getattr(getattr(self.policy, "cfg", None), "sim", None), "robot", None)

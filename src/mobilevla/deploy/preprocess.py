@@ -7,10 +7,9 @@ x forward, y left, z up. ``robot_T_camera`` (4x4) places the camera on the robot
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
+from ..history import FrameHistory, check_frame_stride
 from ..types import CameraIntrinsics, Observation
 
 # camera axes (x right, y down, z forward) expressed in the robot frame (x fwd, y left, z up)
@@ -76,8 +75,9 @@ def resize_nearest(img: np.ndarray, h: int, w: int) -> np.ndarray:
 class Preprocessor:
     """Turns each raw sensor observation into what the server's ``observation_spec`` asks for.
 
-    Keeps the last ``T`` RGB (and depth) frames, resizes to the expected size, and builds the
-    point cloud from the newest depth frame when the spec wants points.
+    Keeps ``T`` RGB (and depth) frames, ``frame_stride`` decisions apart (``history.FrameHistory``),
+    resizes to the expected size, and builds the point cloud from the newest depth frame when the
+    spec wants points.
     """
 
     def __init__(self, spec: dict, robot_T_camera: np.ndarray | None = None, seed: int = 0, num_points: int = 0):
@@ -92,12 +92,14 @@ class Preprocessor:
         self.point_channels = pts["shape"][1] if pts and isinstance(pts["shape"][1], int) else 3
         self.want_depth = "depth" in spec
         self.want_points = pts is not None
-        self._rgb: deque = deque(maxlen=self.T)
-        self._depth: deque = deque(maxlen=self.T)
+        # the frames are frame_stride decisions apart, as the data engine picks them (history.frame_steps)
+        stride = spec.get("rgb", {}).get("frame_stride", 1)
+        self._rgb = FrameHistory(self.T, check_frame_stride(stride, "observation_spec.rgb.frame_stride"))
+        self._depth = FrameHistory(self.T, self._rgb.stride)
 
     def reset(self) -> None:
-        self._rgb.clear()
-        self._depth.clear()
+        self._rgb.reset()
+        self._depth.reset()
 
     def __call__(self, obs: Observation) -> dict:
         rgb = obs.rgb[-1]
@@ -112,16 +114,11 @@ class Preprocessor:
             rgb = resize_nearest(rgb, *self.hw)
             if depth is not None:
                 depth = resize_nearest(depth, *self.hw)
-        if not self._rgb:  # first frame of an episode fills the history
-            for _ in range(self.T):
-                self._rgb.append(rgb)
-                self._depth.append(depth)
-        else:
-            self._rgb.append(rgb)
-            self._depth.append(depth)
-        wire: dict = {"rgb": np.stack(list(self._rgb)).astype(np.uint8), "timestamp": float(obs.timestamp)}
+        self._rgb.push(rgb)  # the episode's first frame stands in for the steps before it
+        self._depth.push(depth)
+        wire: dict = {"rgb": np.stack(self._rgb.selected()).astype(np.uint8), "timestamp": float(obs.timestamp)}
         if self.want_depth and depth is not None:
-            wire["depth"] = np.stack(list(self._depth)).astype(np.float32)
+            wire["depth"] = np.stack(self._depth.selected()).astype(np.float32)
         if self.want_points and points is not None:
             p = points[:, : self.point_channels] if points.shape[1] >= self.point_channels else np.pad(points, ((0, 0), (0, self.point_channels - points.shape[1])))
             if self.num_points:

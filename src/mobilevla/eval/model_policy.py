@@ -9,7 +9,8 @@
   ``nav_action`` is the motion it produced, measured from the poses before and after it
   (``types.executed_nav_command``, how the simulator expert labels its steps; before that
   is known, the command the action amounts to);
-* the RGB history is the last ``rgb_frames`` ego frames (the current one last), as the step
+* the RGB history is ``rgb_frames`` ego frames ``rgb_frame_stride`` steps apart (the current one
+  last; ``history.FrameHistory``), as the step
   records' ``observation.rgb.paths`` hold them;
 * the action interface is selectable: ``"decoder"`` (the learned reasoning-conditioned
   decoder) or ``"parsing"`` (deterministic parsing of the answer text, the paper's baseline);
@@ -43,11 +44,10 @@ import dataclasses
 import json
 import math
 import os
-from collections import deque
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..history import StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import FrameHistory, StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..schema import sim_extras
 from ..types import PolicyOutput, TaskAction
 
@@ -147,7 +147,8 @@ class CheckpointPolicy:
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
         self.modalities = tuple(modalities) if modalities is not None else None  # rgb, depth, point
-        self.frames: deque = deque(maxlen=int(self.model.cfg.model.rgb_frames))
+        m = self.model.cfg.model  # the RGB frames the policy sees, as the data engine picks them (history.frame_steps)
+        self.frames = FrameHistory(int(m.rgb_frames), int(getattr(m, "rgb_frame_stride", 1)))
         self.history: list[dict[str, Any]] = []
         self.instruction = ""
         self.episode_id = ""
@@ -161,7 +162,7 @@ class CheckpointPolicy:
         # the episode's robot: the model acts with that robot's behaviors only (MobileVLAPolicy.act_batch)
         self.robot = getattr(episode, "robot", None) or getattr(getattr(episode, "spec", None), "robot", None)
         self.instruction = episode_instruction(episode)
-        self.frames.clear()
+        self.frames.reset()
         self.history = []
         self.t = 0
         self._pose = None
@@ -200,8 +201,8 @@ class CheckpointPolicy:
         from ..types import Observation
 
         for f in observation.rgb:
-            self.frames.append(f)
-        rgb = np.stack(list(self.frames))  # (T, H, W, 3), the current frame last
+            self.frames.push(f)
+        rgb = np.stack(self.frames.selected())  # (T, H, W, 3), the current frame last
         keep = self.modalities
         depth = None
         if observation.depth is not None and (keep is None or "depth" in keep):

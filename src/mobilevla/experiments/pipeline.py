@@ -98,7 +98,12 @@ class Pipeline:
         from ..data.config import DataConfig, TeacherConfig
 
         return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m),
-                          object_list=self.p.perception == "object_list")
+                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride())
+
+    def frame_stride(self) -> int:
+        """The policy's RGB frame stride (model.rgb_frame_stride), which its step records must share."""
+        cfg, _ = build_config(self.p, self.v)
+        return int(cfg.model.rgb_frame_stride)
 
     def data(self, traj: dict[str, Any]) -> Path:
 
@@ -109,7 +114,8 @@ class Pipeline:
         # the folder is named by the teacher's layout and claim range, as its version is
         # ("template-v3-goal-check" -> data-goal-check/, "template-v3-claim3m" -> data-claim3m/)
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
-                              + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else ""))
+                              + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
+                              + (f"-stride{stride}" if (stride := self.frame_stride()) != 1 else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -122,6 +128,8 @@ class Pipeline:
         inputs = {"mix": p.mix, "step_facts": p.step_facts, "teacher": teacher.version}
         if p.perception == "object_list":
             inputs["object_list"] = True
+        if stride != 1:
+            inputs["frame_stride"] = stride
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:

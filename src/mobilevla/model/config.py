@@ -59,6 +59,7 @@ class ModelConfig:
     rgb_projector: str = "mlp"  # mlp | navila_downsample (NaVILA's 2x2 downsample + MLP)
     freeze_encoders: bool = False  # the full preset freezes them, as the paper does
     rgb_frames: int = 2  # RGB history frames (current frame last)
+    rgb_frame_stride: int = 1  # steps between those frames (history.frame_steps; 1: consecutive steps)
     rgb_tokens: int = 16  # token budgets per modality (after pooling / projection); rgb is per frame
     depth_tokens: int = 8
     point_tokens: int = 8

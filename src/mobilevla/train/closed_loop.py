@@ -7,7 +7,7 @@ step the prompts of the rollouts still running are sampled in one batched genera
 frozen decoder turns each candidate's reasoning states into the action the env executes,
 and the simulator expert (``sim.expert.ExpertPolicy``) labels the visited state, the target
 of the paper's step rewards. The prompt is built as the evaluation's checkpoint policy builds
-it: the last ``rgb_frames`` ego frames, the depth and points of the current step, and the
+it: ``rgb_frames`` ego frames ``rgb_frame_stride`` steps apart (``history.frame_steps``), the depth and points of the current step, and the
 last ``history_steps`` state-action pairs whose ``nav_action`` is the motion each step
 produced (``history.prompt_history``).
 
@@ -31,14 +31,13 @@ clipped surrogate, k3 KL to pi_ref, per-decision 1/L_j averaging over all decisi
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
 import torch
 
-from ..history import history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import FrameHistory, history_entry, known_pose, nav_text, pose_list, prompt_history
 from ..schema import sim_extras
 from ..types import Observation, TaskAction
 from .grpo_math import combine_rewards, group_advantages
@@ -87,8 +86,8 @@ class PromptLane:
     """The prompt state of one rollout: RGB history, state-action history, the last pose."""
 
     def __init__(self, rgb_frames: int, history_steps: int, forward_step_m: float = 0.25, turn_step_deg: float = 15.0,
-                 control_period_s: float = 0.25):
-        self.frames: deque = deque(maxlen=int(rgb_frames))
+                 control_period_s: float = 0.25, frame_stride: int = 1):
+        self.frames = FrameHistory(int(rgb_frames), int(frame_stride))  # as the data engine picks them
         self.history: list[dict[str, Any]] = []
         self.history_steps = int(history_steps)
         self.forward_step_m, self.turn_step_deg, self.control_period_s = forward_step_m, turn_step_deg, control_period_s
@@ -98,8 +97,8 @@ class PromptLane:
     def prepare(self, observation: Observation, info: dict[str, Any]) -> tuple[Observation, Any]:
         """(observation with the RGB history, history entries or None) for the processor."""
         for f in observation.rgb:
-            self.frames.append(f)
-        rgb = np.stack(list(self.frames))  # (T, H, W, 3), the current frame last
+            self.frames.push(f)
+        rgb = np.stack(self.frames.selected())  # (T, H, W, 3), the current frame last
         depth = None if observation.depth is None else np.repeat(observation.depth[-1:], len(rgb), axis=0)
         obs = Observation(rgb=rgb, depth=depth, points=observation.points, intrinsics=observation.intrinsics,
                           pose=observation.pose, points_frame=observation.points_frame, extras=sim_extras(info))
@@ -123,7 +122,7 @@ def _action(velocity, behavior) -> TaskAction:
 class _Rollout:
     """One rollout being played: env, expert, prompt lane, and the decisions made so far."""
 
-    def __init__(self, env, ep, cl, rgb_frames: int, max_steps: int):
+    def __init__(self, env, ep, cl, rgb_frames: int, max_steps: int, frame_stride: int = 1):
         from ..sim.expert import ExpertPolicy
         from ..tasks.suites import after_reset
 
@@ -135,7 +134,7 @@ class _Rollout:
         self.expert = ExpertPolicy(env, visible_stop_m=cl.expert_visible_stop_m or None, face_turn_frac=cl.expert_face_turn_frac)
         self.expert.reset()
         c = env.config
-        self.lane = PromptLane(rgb_frames, cl.history_steps, c.forward_step_m, c.turn_step_deg, c.control_period_s)
+        self.lane = PromptLane(rgb_frames, cl.history_steps, c.forward_step_m, c.turn_step_deg, c.control_period_s, frame_stride)
         self.limit = ep.max_steps if max_steps <= 0 else min(ep.max_steps, max_steps)
         self.rows: list[int] = []  # rows of this rollout's decisions in the collected step batches
         self.done = self.limit <= 0
@@ -232,7 +231,7 @@ class ClosedLoopGroups:
         if any(ep.robot != "go2" for ep in eps):
             raise ValueError("closed-loop GRPO plays go2 VLN episodes")
         t0 = time.perf_counter()
-        plays = [_Rollout(env, ep, self.cl, policy.cfg.model.rgb_frames, self.cl.max_steps)
+        plays = [_Rollout(env, ep, self.cl, policy.cfg.model.rgb_frames, self.cl.max_steps, policy.cfg.model.rgb_frame_stride)
                  for env, ep in zip(self.envs(len(eps) * N), [ep for ep in eps for _ in range(N)])]
         start_poses = [pose_list(p.obs, p.info) for p in plays]
         exs: list[dict[str, Any]] = []

@@ -196,7 +196,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # (model.history_format=nav: 33.7 against 43.2, p = 3.4e-5, worse;
 # docs/experiments/2026-12-22-history-without-step-index.md), nor a turn on the spot kept in its
 # direction (model.turn_commitment=true, decoding only: 43.0 against 43.2, p = 1;
-# docs/experiments/2026-12-22-turn-commitment.md).
+# docs/experiments/2026-12-22-turn-commitment.md), nor the two RGB frames one second apart
+# (model.rgb_frame_stride=4: 44.3 against 43.2, p = 0.65;
+# docs/experiments/2026-12-22-frames-one-second-apart.md).
 PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),

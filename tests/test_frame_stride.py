@@ -10,6 +10,7 @@ from collections import deque
 
 import numpy as np
 import pytest
+import torch
 
 from mobilevla.history import FrameHistory, check_frame_stride, frame_steps
 
@@ -82,3 +83,26 @@ def test_the_server_advertises_the_stride_and_the_robot_side_sends_those_frames(
     assert sent == [frame_steps(t, T, 4) for t in range(9)]
     pre.reset()
     assert [int(f[0, 0, 0]) for f in pre(Observation(rgb=np.full((1, S, S, 3), 7, np.uint8)))["rgb"]] == [7] * T
+
+
+def test_each_robot_run_starts_with_no_frames_of_the_run_before(tmp_path):
+    from mobilevla.deploy.backends import MobileVLABackend
+    from mobilevla.deploy.client import PolicyClient
+    from mobilevla.deploy.config import RuntimeConfig, ServerConfig
+    from mobilevla.deploy.robots import make_controller
+    from mobilevla.deploy.runtime import RobotRuntime
+    from mobilevla.deploy.server import run_server_in_thread
+    from mobilevla.deploy.testing import build_tiny_checkpoint
+
+    backend = MobileVLABackend.from_checkpoint(str(build_tiny_checkpoint(tmp_path / "s4", overrides=["model.rgb_frame_stride=4"])))
+    pol = backend.policy  # made to walk whatever it sees, so that no run ends at a stop
+    head = pol.decoder.beh_head if hasattr(pol.decoder, "beh_head") else pol.decoder.joint_head
+    k = pol.vocab.names.index("locomotion") + (0 if hasattr(pol.decoder, "beh_head") else 3)
+    with torch.no_grad():
+        head[-1].bias[k] = 1e4
+    with run_server_in_thread(backend, ServerConfig(port=0)) as h:
+        rt = RobotRuntime(make_controller("sim", robot="go2"), PolicyClient(h.url), "walk to the door",
+                          RuntimeConfig(control_rate_hz=0, max_steps=6))
+        assert rt.run().steps == 6 and len(rt.preprocessor._rgb) == 5  # (2 - 1) * 4 + 1 frames kept
+        rt.config = RuntimeConfig(control_rate_hz=0, max_steps=2)
+        assert rt.run().steps == 2 and len(rt.preprocessor._rgb) == 2  # only this run's

@@ -189,6 +189,8 @@ class RobotRuntime:
         last_pose = None
         self.stop_rule = None  # a new run: no stop pending (set at connect time, kept across reconnects)
         self.turn_rule = None  # and no turn under way
+        if self.preprocessor is not None:  # nor the frames of an earlier run
+            self.preprocessor.reset()
         self.controller.connect()
         self.watchdog = Watchdog(cfg.watchdog_s, self.controller.stop).start()
         try:

@@ -258,11 +258,17 @@ def _existing(folder: Path, paths: list[str]) -> list[str]:
     return [p for p in paths if (folder / p).exists()]
 
 
+def _rgb_steps(t: Trajectory, i: int, history_frames: int, stride: int = 1) -> list[int]:
+    """The step indices of the RGB frames of step ``i``'s sample, oldest first: ``history_frames``
+    past ones, ``stride`` steps apart, as ``history.frame_steps`` picks them (the first step's
+    once for those before it), then step ``i``'s own."""
+    return [t.steps[j].step_index for j in sorted(set(frame_steps(i, history_frames + 1, stride)))]
+
+
 def _step_frames(folder: Path, t: Trajectory, i: int, history_frames: int, stride: int = 1) -> dict[str, list[str]]:
-    """The frames of step ``i``'s sample: the RGB frames the policy sees there (``history_frames``
-    past ones, ``stride`` steps apart, as ``history.frame_steps`` picks them; the first step's
-    once for those before it), and the current depth and points."""
-    idx = [t.steps[j].step_index for j in sorted(set(frame_steps(i, history_frames + 1, stride)))]
+    """The frames of step ``i``'s sample: its RGB frames (``_rgb_steps``) and the current depth
+    and points."""
+    idx = _rgb_steps(t, i, history_frames, stride)
     frames: dict[str, list[str]] = {}
     rgb = _existing(folder, [frame_paths(k)["rgb"] for k in idx])
     if rgb and rgb[-1] == frame_paths(t.steps[i].step_index)["rgb"]:
@@ -384,8 +390,7 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
             raise ValueError(f"{folder / 'trajectory.json'}: extras.{kind}[{k}].step_index {lab.step_index} is not a step of the trajectory")
         before: list[str] = []  # the frames before step i, as that step's sample has them
         if i > 0 and cfg.history_frames > 0:
-            steps = sorted(set(frame_steps(i, cfg.history_frames + 1, cfg.frame_stride)))[:-1]
-            before = _existing(folder, [frame_paths(t.steps[j].step_index)["rgb"] for j in steps])
+            before = _existing(folder, [frame_paths(k)["rgb"] for k in _rgb_steps(t, i, cfg.history_frames, cfg.frame_stride)[:-1]])
         paths = frames_of(k)
         frames = {m: _existing(folder, [paths[m]]) for m in ("rgb", "depth", "point")}
         if frames["rgb"]:

@@ -114,16 +114,16 @@ class RobotRuntime:
         if n is None:
             n = check_stop_confirmations(meta.get("stop_confirmations", 0),
                                          f"{getattr(self.client, 'url', 'server')}: the server's stop_confirmations")
+        rate = self.config.control_rate_hz
+        period = 1.0 / rate if rate > 0 else 0.25
         if self.stop_rule is None or self.stop_rule.confirmations != n:  # a reconnect keeps the pending stop
-            rate = self.config.control_rate_hz
-            self.stop_rule = StopConfirmation(n, control_period_s=1.0 / rate if rate > 0 else 0.25)
+            self.stop_rule = StopConfirmation(n, control_period_s=period)
         commit = self.config.turn_commitment
         if commit is None:
             commit = check_turn_commitment(meta.get("turn_commitment", False),
                                            f"{getattr(self.client, 'url', 'server')}: the server's turn_commitment")
         if self.turn_rule is None or self.turn_rule.enabled != commit:  # a reconnect keeps the turn under way
-            rate = self.config.control_rate_hz
-            self.turn_rule = TurnCommitment(commit, control_period_s=1.0 / rate if rate > 0 else 0.25)
+            self.turn_rule = TurnCommitment(commit, control_period_s=period)
         if self.preprocessor is None:
             self.preprocessor = Preprocessor(
                 meta.get("observation_spec", {}), self.controller.robot_T_camera, self.config.seed, self.config.num_points

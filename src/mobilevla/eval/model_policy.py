@@ -137,18 +137,17 @@ class CheckpointPolicy:
         self.control_period_s = float(control_period_s)
         self.forward_step_m = float(forward_step_m)
         self.turn_step_deg = float(turn_step_deg)
+        m = self.model.cfg.model
         # a stop obeyed only when confirmed (history.StopConfirmation); None: the checkpoint config's
-        confirmations = self.model.cfg.model.stop_confirmations if stop_confirmations is None else stop_confirmations
+        confirmations = m.stop_confirmations if stop_confirmations is None else stop_confirmations
         self.stop_rule = StopConfirmation(confirmations, self.forward_step_m, self.control_period_s)
         # a turn on the spot that keeps its direction (history.TurnCommitment); None: the checkpoint config's
-        commit = getattr(self.model.cfg.model, "turn_commitment", False) if turn_commitment is None else turn_commitment
-        self.turn_rule = TurnCommitment(commit, self.control_period_s)
+        self.turn_rule = TurnCommitment(m.turn_commitment if turn_commitment is None else turn_commitment, self.control_period_s)
         self._pose = None  # the pose at the previous decision (None: unknown)
         self.trace_dir = Path(trace_dir) if trace_dir else None
         self.save_frames = bool(save_frames)
         self.modalities = tuple(modalities) if modalities is not None else None  # rgb, depth, point
-        m = self.model.cfg.model  # the RGB frames the policy sees, as the data engine picks them (history.frame_steps)
-        self.frames = FrameHistory(int(m.rgb_frames), int(getattr(m, "rgb_frame_stride", 1)))
+        self.frames = FrameHistory(m.rgb_frames, m.rgb_frame_stride)  # as the data engine picks them (history.frame_steps)
         self.history: list[dict[str, Any]] = []
         self.instruction = ""
         self.episode_id = ""

@@ -26,6 +26,7 @@ is imported at module level (torch, mujoco and the rest load inside the stages).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -98,8 +99,9 @@ class Pipeline:
         from ..data.config import DataConfig, TeacherConfig
 
         return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m),
-                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride())
+                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride)
 
+    @functools.cached_property
     def frame_stride(self) -> int:
         """The policy's RGB frame stride (model.rgb_frame_stride), which its step records must share."""
         cfg, _ = build_config(self.p, self.v)
@@ -115,7 +117,7 @@ class Pipeline:
         # ("template-v3-goal-check" -> data-goal-check/, "template-v3-claim3m" -> data-claim3m/)
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
-                              + (f"-stride{stride}" if (stride := self.frame_stride()) != 1 else ""))
+                              + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources

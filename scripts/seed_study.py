@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         for split, eps in sets.items():
             d = out / f"{run.name}{args.tag}-{split}"
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
-            run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, image_size=p.image_size,
+            run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch,
                            trace=False, progress=False, **({"threads": args.threads} if args.threads > 0 else {}),
                            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob),
                                                  ("stop_confirmations", args.stop_confirmations),

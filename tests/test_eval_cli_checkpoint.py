@@ -66,3 +66,21 @@ def test_eval_run_checkpoint_bad_goal_claim_floor_is_a_clear_error(ckpt, tmp_pat
                        capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "goal_claim_min_prob must be in [0, 1), got 1.5" in r.stderr, r.stderr[-2000:]
     assert not (out / "episodes.jsonl").exists() or not (out / "episodes.jsonl").read_text().strip()
+
+
+def test_eval_run_checkpoint_renders_at_the_checkpoints_image_size(tmp_path):
+    """Without --image-size the simulator renders at the size the checkpoint was trained on
+    (its model.image_size), not a fixed 64 px that the processor would have to resize."""
+    ck = build_tiny_checkpoint(tmp_path / "ck48", overrides=["model.image_size=48"])
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "eval", "run", "--checkpoint", str(ck), "--suite", "r2r",
+                        "--episodes", "1", "--max-steps", "1", "--batch", "1", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "config.json").read_text())["image_size"] == 48
+    out2 = tmp_path / "run32"
+    r = subprocess.run([sys.executable, "-m", "mobilevla.cli", "eval", "run", "--checkpoint", str(ck), "--suite", "r2r",
+                        "--episodes", "1", "--max-steps", "1", "--batch", "1", "--image-size", "32", "--out", str(out2)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out2 / "config.json").read_text())["image_size"] == 32

@@ -74,7 +74,8 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     r.add_argument("--data", default=None, help="R2R-CE/RxR-CE episode file to run instead of generated episodes")
     r.add_argument("--max-steps", type=int, default=None, help="override the suite's step limit")
     r.add_argument("--render", action="store_true", help="render RGB-D observations (model policies need them)")
-    r.add_argument("--image-size", type=int, default=64, help="square image size when rendering")
+    r.add_argument("--image-size", type=int, default=None,
+                   help="square image size when rendering (default: the checkpoint's model.image_size; 64 otherwise)")
     from ..executor import add_cli_arguments
 
     add_cli_arguments(r)
@@ -177,7 +178,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         data=args.data,
         max_steps=args.max_steps,
         render=args.render,
-        image_size=args.image_size,
+        image_size=64 if args.image_size is None else args.image_size,
     )
     try:
         metrics = run_suite(cfg, progress=True, episodes=args.episode_list, executor=_executor(args))

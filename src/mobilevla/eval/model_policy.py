@@ -333,7 +333,7 @@ def run_checkpoint(
     workers: int = 1,
     seed: int = 0,
     max_steps: int | None = None,
-    image_size: int = 64,
+    image_size: int | None = None,
     trace: bool = True,
     save_frames: bool = True,
     progress: bool = False,
@@ -360,6 +360,10 @@ def run_checkpoint(
         check_stop_confirmations(options["stop_confirmations"])
     if options.get("turn_commitment") is not None:
         check_turn_commitment(options["turn_commitment"])
+    if image_size is None:
+        from ..model.checkpoint import read_policy_config
+
+        image_size = int(read_policy_config(checkpoint).model.image_size)
     out = Path(out)
     opts: dict[str, Any] = {"checkpoint": str(checkpoint), "action_interface": action_interface, **options}
     if trace:

@@ -109,15 +109,16 @@ def test_override_changes_preset_fields_and_refuses_unknown_ones():
         override_experiment(PRESETS["quick"], ["no-equals-sign"])
 
 
-def test_study_is_quick_with_longer_vision_pretraining_and_sft_and_headlines_come_from_the_test_split():
+def test_study_is_quick_with_longer_sft_and_headlines_come_from_the_test_split():
     from dataclasses import asdict
 
     from mobilevla.experiments.presets import PRESETS
     from mobilevla.experiments.ablations import ablation_presets
 
     q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
-    assert {k for k in q if q[k] != s[k]} == {"name", "vision_pretrain_steps", "sft_action_steps"}
-    assert s["vision_pretrain_steps"] == 3 * q["vision_pretrain_steps"] and s["dagger_rounds"] == 0
+    assert {k for k in q if q[k] != s[k]} == {"name", "sft_action_steps"}
+    assert q["vision_pretrain_steps"] == s["vision_pretrain_steps"] == 2400 and s["dagger_rounds"] == 0
+    assert PRESETS["medium"].vision_pretrain_steps == 800  # the ablation tables' size, as they were measured
     assert s["sft_action_steps"] == 3 * q["sft_action_steps"]
     assert PRESETS["quick"].eval_split == "test" and PRESETS["quick"].eval_episodes >= 200
     assert all(p.eval_split == "val_unseen" for p in ablation_presets().values())  # choices on val_unseen

@@ -148,7 +148,12 @@ PRESETS: dict[str, ExperimentConfig] = {
         # poses, and the tiny encoders are pretrained on the simulator's object labels before SFT
         expert_visible_stop_m=2.0,
         expert_stop_views=4,
-        vision_pretrain_steps=800,
+        # 2400 vision pretraining steps, not 800: seed-mean SR 26.8 against 17.8 on the first 200
+        # val_unseen episodes, exact McNemar on the 600 (seed, episode) pairs 101 / 47, p = 1e-5
+        # (docs/experiments/2026-12-17-longer-vision-pretraining.md; retrained on 2026-12-23 with
+        # the same result, docs/experiments/2026-12-23-quick-with-2400-vision-steps-three-seeds.md);
+        # the training stages then take 11-13 min on an idle 2-core machine
+        vision_pretrain_steps=2400,
         sft_long_steps=200,
         sft_action_steps=2000,
         batch_size=8,
@@ -171,12 +176,10 @@ PRESETS: dict[str, ExperimentConfig] = {
     ),
 }
 
-# The longer recipe (at most 2 hours on 2 cores, stage times summed): quick with the tiny
-# encoders' vision pretraining three times longer (2400 steps instead of 800) and SFT stage 2
-# three times as long (6000 steps instead of 2000), each chosen on val_unseen over three training
-# seeds by a rule written before its runs. Vision: seed-mean SR 26.8 against quick's 17.8 on the
-# same 200 episodes, exact McNemar on the 600 (seed, episode) pairs p = 1e-5
-# (docs/experiments/2026-12-17-longer-vision-pretraining.md); SFT stage 2 at 4000 steps: 37.0
+# The longer recipe (at most 2 hours on 2 cores, stage times summed): quick with SFT stage 2
+# three times as long (6000 steps instead of 2000), chosen on val_unseen over three training
+# seeds by a rule written before its runs (quick's 2400 vision pretraining steps were chosen the
+# same way, first for this recipe); SFT stage 2 at 4000 steps: 37.0
 # against 26.8, p = 1e-5 (docs/experiments/2026-12-18-longer-action-sft.md); at 6000 steps: 43.2
 # against 37.0, p = 0.007 (docs/experiments/2026-12-18-sft-stage2-6000.md); 12000 steps gave no
 # more (43.7 against 43.2, p = 0.89; docs/experiments/2026-12-18-sft-stage2-12000.md), and a
@@ -199,11 +202,12 @@ PRESETS: dict[str, ExperimentConfig] = {
 # docs/experiments/2026-12-22-turn-commitment.md), nor the two RGB frames one second apart
 # (model.rgb_frame_stride=4: 44.3 against 43.2, p = 0.65;
 # docs/experiments/2026-12-22-frames-one-second-apart.md).
-PRESETS["study"] = replace(PRESETS["quick"], name="study", vision_pretrain_steps=2400, sft_action_steps=6000)
+PRESETS["study"] = replace(PRESETS["quick"], name="study", sft_action_steps=6000)
 
-# quick's model and settings at about 40% of its training (48 train episodes, SFT-2 800 steps),
-# without the QUARD / G1 baselines and the HTML pages: the ablation tables' middle size
-PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, sft_long_steps=120,
+# quick's model and settings at about 40% of its training (48 train episodes, 800 vision
+# pretraining and 800 SFT-2 steps), without the QUARD / G1 baselines and the HTML pages: the
+# ablation tables' middle size
+PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, vision_pretrain_steps=800, sft_long_steps=120,
                             sft_action_steps=800, quard_per_task=0, g1_per_task=0, html_pages=0)
 
 # One policy for every task family and both embodiments: study's recipe on its 400 R2R-style
@@ -224,8 +228,8 @@ PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", v
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
-    "study": "quick with 2400 vision pretraining and 6000 SFT-2 steps instead of 800 and 2000, at most 2 h",
-    "medium": "quick with 48 training episodes and 800 SFT-2 steps, for the ablation tables",
+    "study": "quick with 6000 SFT-2 steps instead of 2000, at most 2 h",
+    "medium": "quick with 48 training episodes, 800 vision pretraining and 800 SFT-2 steps, for the ablation tables",
     "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
     "multitask-smoke": "multitask at test size",
 }

@@ -178,7 +178,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         data=args.data,
         max_steps=args.max_steps,
         render=args.render,
-        image_size=64 if args.image_size is None else args.image_size,
+        image_size=RunConfig.image_size if args.image_size is None else args.image_size,
     )
     try:
         metrics = run_suite(cfg, progress=True, episodes=args.episode_list, executor=_executor(args))

@@ -283,3 +283,37 @@ def test_object_list_written_on_every_granularity_when_asked(tmp_path):
     strip = [dict(r, observation={m: v for m, v in r["observation"].items() if m != "objects"}) for r in recs]
     assert [json.dumps(r, sort_keys=True) for r in strip] == [json.dumps(json.loads(l), sort_keys=True)
                                                              for l in plain.dataset.read_text().splitlines()]
+
+
+def test_instruction_part_layout_opens_with_the_sentence_being_carried_out(tmp_path):
+    from types import SimpleNamespace
+
+    from mobilevla.data.config import TeacherConfig
+    from mobilevla.data.requests import plan_requests
+    from mobilevla.data.teachers import build_teacher
+    from mobilevla.data.template_teacher import PART_SUFFIX, TEMPLATE_VERSION
+
+    teacher = build_teacher(TeacherConfig(instruction_part=True))
+    assert teacher.version == TEMPLATE_VERSION + PART_SUFFIX
+    facts = {"room": "office", "objects": [], "obstacle_ahead_m": 2.0, "instruction_part": "Turn left at the gray lamp.",
+             "action": {"vx": 0.0, "vy": 0.0, "omega": 1.6, "behavior": "locomotion"}}
+    req = SimpleNamespace(id="ep-step-0000", granularity="step", facts=facts, targets=["lamp", "chair"],
+                          instruction="Turn left at the gray lamp. Stop next to the red chair.",
+                          expert_answer='{"velocity":[0.0,0.0,1.6],"behavior":"locomotion"}')
+    text = teacher.annotate(req).text
+    assert text.startswith("<think>Now: turn left at the gray lamp. ") and text.split("</think>")[0].endswith("left on the spot.")
+    facts.pop("instruction_part")
+    with pytest.raises(ValueError, match="ep-step-0000: the instruction-part layout needs the fact instruction_part"):
+        teacher.annotate(req)
+
+    # the engine: the parts of each episode (DataConfig.instruction_parts) become that fact, the
+    # goal's sentence at the stop; without parts for an episode the fact is absent
+    src = load_sources([_trajs(tmp_path / "t", 2)])
+    parts = {"ep0": [["Walk forward past the box.", 0.5], ["Stop next to the door.", 0.0]]}
+    reqs = plan_requests(src, DataConfig(mix={"step": 1.0}, instruction_parts=parts))  # every step sample
+    steps = {s.step_index: s for s in src[0].traj.steps}  # ep0: 2.5 m to go, down to the stop
+    ep0 = [r for r in reqs if r.episode_id == "ep0"]
+    want = {r.id: "Stop next to the door." if steps[r.step_index].distance_to_goal_m <= 0.5 or r.facts["action"]["behavior"] == "stop"
+            else "Walk forward past the box." for r in ep0}
+    assert len(set(want.values())) == 2 and {r.id: r.facts["instruction_part"] for r in ep0} == want
+    assert all("instruction_part" not in r.facts for r in reqs if r.episode_id == "ep1")

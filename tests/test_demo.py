@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import os
 import subprocess
 import sys
@@ -154,3 +155,17 @@ def test_goal_claim_weight_reaches_both_sft_stages_and_only_them():
     cfg, ov = build_config(replace(p, goal_claim_weight=10.0), Variant("base"))
     assert cfg.sft.goal_claim_weight == 10.0
     assert "sft.goal_claim_weight=10.0" in sft_only(ov)  # keys the SFT stages, so they are trained anew
+
+
+def test_experiment_workers_default_to_one_process_per_core_for_the_simulator_only():
+    from mobilevla.experiments.presets import PRESETS, ExperimentConfig
+
+    p = PRESETS["quick"]
+    assert p.workers is None
+    assert p.stage_workers("sim") == max(1, os.cpu_count() or 1) and p.stage_workers("model") == 1
+    fixed = replace(p, workers=3)
+    assert fixed.stage_workers("sim") == fixed.stage_workers("model") == 3
+    with pytest.raises(ValueError, match="stage must be"):
+        p.stage_workers("eval")
+    with pytest.raises(ValueError, match="experiment field workers"):
+        ExperimentConfig(name="bad", workers=0)

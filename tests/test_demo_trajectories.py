@@ -21,14 +21,14 @@ def test_expert_rollouts_are_the_same_files_with_spawned_workers(tmp_path):
     from mobilevla.experiments.episodes import expert_options, record_trajectories, train_episodes
     from mobilevla.experiments.presets import PRESETS
 
-    p = replace(PRESETS["quick"], vln_train={"r2r": 3})
+    p = replace(PRESETS["quick"], vln_train={"r2r": 6})  # two tasks of at most 4 episodes: two processes
     one = record_trajectories(p, tmp_path / "one", progress=False, workers=1)
     two = record_trajectories(p, tmp_path / "two", progress=False, workers=2)
     names = [Path(f).name for f in one["trajectories"]]
-    assert names == ["r2r-r2r-1", "r2r-r2r-2", "r2r-r2r-3"] == [Path(f).name for f in two["trajectories"]]
-    assert one["steps"] == two["steps"] > 3 and one["expert_success"] == two["expert_success"]
+    assert names == [f"r2r-r2r-{k}" for k in range(1, 7)] == [Path(f).name for f in two["trajectories"]]
+    assert one["steps"] == two["steps"] > 6 and one["expert_success"] == two["expert_success"]
     a, b = _files(tmp_path / "one"), _files(tmp_path / "two")
-    assert len(a) > 3 * 4 and a.keys() == b.keys()
+    assert len(a) > 6 * 4 and a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []
 
     suite, ep = train_episodes(p)[0]  # the expert with the experiment's options, called directly

@@ -167,6 +167,26 @@ def test_act_reproduces_the_trained_output(trained):
         pol.action_interface = "decoder"
 
 
+def test_stopping_after_the_reasoning_decides_the_same_action_with_fewer_tokens(trained):
+    """The decoder reads the reasoning's states only: generation that stops at </think> gives the
+    same reasoning, action and behavior probabilities as the full output, without the answer."""
+    pol, _ = trained
+    obs, ins = [_obs(0), _obs(1), _obs(2)], [INSTR] * 3
+    full = pol.act_batch(obs, ins)
+    short = pol.act_batch(obs, ins, write_answer=False)
+    for f, s in zip(full, short):
+        assert f.raw == TARGET and f.answer  # the fixture writes the whole record
+        assert s.raw == TARGET[: TARGET.index("</think>") + len("</think>")]
+        assert s.reasoning == f.reasoning and s.answer == "" and s.well_formed
+        assert s.action == f.action and s.behavior_probs == f.behavior_probs
+    pol.action_interface = "parsing"
+    try:
+        with pytest.raises(ValueError, match="write_answer=False needs the decoder"):
+            pol.act_batch(obs, ins, write_answer=False)
+    finally:
+        pol.action_interface = "decoder"
+
+
 def test_generation_states_equal_teacher_forcing(trained):
     """No second pass: states kept while generating = the teacher-forced states."""
     pol, batch = trained

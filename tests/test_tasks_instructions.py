@@ -92,3 +92,27 @@ def test_discrete_follower_makes_dense_reference_locations():
     assert actions.count(2) == 6 and actions.count(3) == 6
     pts = resample(PATH, 0.25)
     assert pts[0] == (1.0, 1.0) and pts[-1] == (9.0, 3.0)
+
+
+@pytest.mark.parametrize("style", ["r2r", "rxr"])
+def test_instruction_parts_are_its_sentences_in_route_order(style):
+    from mobilevla.tasks.instructions import current_part
+
+    smap = hand_map()
+    ins = generate_instruction(smap, PATH, 0.0, style=style, seed=3)
+    texts = [t for t, _ in ins.parts]
+    assert " ".join(texts) == ins.text  # the same text, sentence by sentence
+    left = [m for _, m in ins.parts]
+    assert all(m >= 0 for m in left) and left[-1] == 0.0
+    route = sum(leg.length for leg in analyse(PATH, 0.0)[0])  # 5 m east, 2 north, 3 east
+    assert route == pytest.approx(10.0)
+    if style == "r2r":  # walk (until 1 m before the turn), turn left at the chair, turn right at the fridge, stop
+        assert texts[0].startswith("Walk forward") and "Turn left at the blue chair." in texts and texts[-1].startswith("Stop next to")
+        assert current_part(ins.parts, route) == texts[0]
+        assert current_part(ins.parts, route - 4.5) == "Turn left at the blue chair."  # half a metre before the turn
+        assert current_part(ins.parts, route - 5.2) == "Turn left at the blue chair."  # 0.2 m into the next leg
+        assert current_part(ins.parts, 2.0) == texts[-1]  # past the last turn, on the way to the goal
+    else:  # the description of the start is carried out before the first step
+        assert texts[0].startswith("You are starting") and current_part(ins.parts, route) == texts[1]
+    assert current_part(ins.parts, route, at_goal=True) == texts[-1]
+    assert current_part([], 3.0) is None

@@ -43,6 +43,10 @@ class TeacherConfig:
     # template teacher: the goal is claimed in view only this close, in metres (None: wherever the
     # simulator lists it, out to its 6 m view range; data.template_teacher)
     goal_claim_range_m: float | None = None
+    # template teacher: each step / nav rationale opens with the instruction's sentence being
+    # carried out ("Now: turn left at the white shelf."; tasks.instructions.current_part), from
+    # the episodes' instruction parts (DataConfig.instruction_parts)
+    instruction_part: bool = False
 
     def __post_init__(self) -> None:
         check_goal_claim_range(self.goal_claim_range_m, "teacher.goal_claim_range_m")
@@ -103,6 +107,10 @@ class DataConfig:
     # Write the simulator's object list of each step / nav sample's current frame into its
     # record (observation.objects, schema.objects), for the model.perception=object_list variant.
     object_list: bool = False
+    # per trajectory episode id, its instruction's sentences with the route fraction by which
+    # each is carried out (tasks.instructions.Instruction.parts; the generated suites'
+    # info["instruction_parts"]): step and nav samples then carry the current one as a fact
+    instruction_parts: dict[str, list] = field(default_factory=dict)
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -373,10 +373,11 @@ def _episode_facts(t: Trajectory, max_cm: float, max_deg: float) -> dict[str, An
 
 
 def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: DataConfig, kind: str, frames_of,
-                   common: dict[str, Any]) -> list[AnnotationRequest]:
+                   common: dict[str, Any], with_part=lambda facts, label: facts) -> list[AnnotationRequest]:
     """Step samples for the extra views in ``t.extras[kind]`` ("stop_views" / "decoy_views"): each
     view's label has the ``step_index`` of the trajectory step whose history and earlier frames
-    it takes; its own frame replaces that step's."""
+    it takes; its own frame replaces that step's. ``with_part(facts, label)``: the facts' last
+    touch (the instruction's current sentence, ``_candidates``)."""
     from ..schema import format_step_answer
     from ..trajectory import step_label_from_dict
 
@@ -398,7 +399,8 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
         out.append(AnnotationRequest(
             id=f"{src.key}-{name}-{k:02d}", granularity="step", step_index=lab.step_index,
             history=_history(t, i, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
-            facts=_label_facts(t, lab, cfg.step_facts), expert_answer=format_step_answer(lab.action), expert_action=lab.action.to_dict(),
+            facts=with_part(_label_facts(t, lab, cfg.step_facts), lab), expert_answer=format_step_answer(lab.action),
+            expert_action=lab.action.to_dict(),
             objects=_objects(lab, cfg), **common,
         ))
     return out
@@ -419,6 +421,17 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
     out: dict[str, list[AnnotationRequest]] = {g: [] for g in GRANULARITY_ORDER}
     if not t.steps:
         return out
+    parts = cfg.instruction_parts.get(t.episode_id)
+
+    def with_part(facts: dict[str, Any], s) -> dict[str, Any]:
+        """The instruction's sentence being carried out at step label ``s``
+        (tasks.instructions.current_part; the goal's sentence at the stop)."""
+        if parts:
+            from ..tasks.instructions import current_part
+
+            facts["instruction_part"] = current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop")
+        return facts
+
     # episode
     k = max(1, cfg.episode_frames)
     picks = sorted({round(j * (len(t.steps) - 1) / max(1, k - 1)) for j in range(k)})
@@ -436,8 +449,8 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
             history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
-            facts=_step_facts(t, i, cfg.step_facts), expert_answer=format_step_answer(s.action), expert_action=s.action.to_dict(),
-            objects=_objects(s, cfg), **common,
+            facts=with_part(_step_facts(t, i, cfg.step_facts), s), expert_answer=format_step_answer(s.action),
+            expert_action=s.action.to_dict(), objects=_objects(s, cfg), **common,
         ))
     # stop views (sim.expert.StopViews): the final stop seen from other poses, with its history;
     # decoy views (sim.expert.DecoyViews): other objects close ahead, with the nearest step's history
@@ -446,11 +459,11 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         from ..sim.expert import decoy_view_frames, stop_view_frames
 
         for kind, frames_of in (("stop_views", stop_view_frames), ("decoy_views", decoy_view_frames)):
-            out["step"].extend(_view_requests(src, t, folder, cfg, kind, frames_of, common))
+            out["step"].extend(_view_requests(src, t, folder, cfg, kind, frames_of, common, with_part))
     # nav
     for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg, targets_only=True):
         s = t.steps[i]
-        facts = _step_facts(t, i, cfg.step_facts)
+        facts = with_part(_step_facts(t, i, cfg.step_facts), s)
         facts["nav_command"] = cmd.text()
         out["nav"].append(AnnotationRequest(
             id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,

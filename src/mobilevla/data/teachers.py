@@ -243,7 +243,7 @@ def build_teacher(tcfg, *, prompt_version: str = "v1", cache_path: str | os.Path
                   behaviors: tuple[str, ...] | None = None) -> Teacher:
     """A teacher from a ``TeacherConfig``; ``cache_path`` is used when ``tcfg.cache`` is empty."""
     if tcfg.kind == "template":
-        return TemplateTeacher(goal_check=tcfg.goal_check, goal_claim_range_m=tcfg.goal_claim_range_m)
+        return TemplateTeacher(goal_check=tcfg.goal_check, goal_claim_range_m=tcfg.goal_claim_range_m, instruction_part=tcfg.instruction_part)
     cache = None
     if tcfg.cache != "off":
         path = tcfg.cache or cache_path

@@ -34,6 +34,13 @@ TEMPLATE_VERSION = "template-v3"  # v2: says whether the goal object is in view;
 # read off the image before anything else is said: without it, 54 of a policy's 103 stops far from
 # the goal claimed an object of the goal's category in another colour (tools/stop_claims.py).
 GOAL_CHECK_VERSION = TEMPLATE_VERSION + "-goal-check"
+# The instruction's part (``TeacherConfig.instruction_part``): a step / nav rationale opens with the
+# sentence of the instruction being carried out ("Now: turn left at the white shelf."; the
+# request's fact ``instruction_part``, tasks.instructions.current_part). Why: the first action turns
+# the side the instruction's first sentence names in 130 of 196 val_unseen episodes, and the policy
+# turned that side at its first step in 52-73% of them (chance is 50%): the turn was not read off the
+# text. Written first, the sentence is copied from the instruction and the decision from it.
+PART_SUFFIX = "-part"
 # The claim range (``TeacherConfig.goal_claim_range_m``): the goal is claimed in view only within
 # that distance; beyond it the claim is "not" and the goal's place follows ("The goal is not close
 # yet: the beige chair is 4.5 m ahead to the left"). Why: with the simulator's 6 m view range, 29%
@@ -207,12 +214,13 @@ class TemplateTeacher:
     name = "template"
     concurrency = 1
 
-    def __init__(self, goal_check: bool = False, goal_claim_range_m: float | None = None):
+    def __init__(self, goal_check: bool = False, goal_claim_range_m: float | None = None, instruction_part: bool = False):
         check_goal_claim_range(goal_claim_range_m, "goal_claim_range_m")
         self.goal_check = goal_check  # the goal-check layout (GOAL_CHECK_VERSION)
         self.claim_range_m = goal_claim_range_m  # the goal is claimed in view only this close (None: wherever seen)
+        self.instruction_part = instruction_part  # open with the instruction's current sentence (PART_SUFFIX)
         self.version = (GOAL_CHECK_VERSION if goal_check else TEMPLATE_VERSION) + (
-            f"-claim{goal_claim_range_m:g}m" if goal_claim_range_m is not None else "")
+            f"-claim{goal_claim_range_m:g}m" if goal_claim_range_m is not None else "") + (PART_SUFFIX if instruction_part else "")
 
     def annotate(self, request) -> TeacherReply:
         rng = _rng(request.id)
@@ -227,6 +235,12 @@ class TemplateTeacher:
             parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f, self.claim_range_m),
                      _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
         if g != "episode":
+            if self.instruction_part:
+                part = f.get("instruction_part")
+                if not part:
+                    raise ValueError(f"{request.id}: the instruction-part layout needs the fact instruction_part "
+                                     "(DataConfig.instruction_parts has no parts for this episode)")
+                parts.insert(0, "Now: " + part[0].lower() + part[1:])
             if g == "step":
                 parts.append(_decision(rng, f["action"]))
             else:

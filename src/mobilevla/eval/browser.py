@@ -126,7 +126,7 @@ def run_metrics(records: Sequence[Mapping[str, Any]], gt: Mapping[str, Any] | No
 # --------------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=32)
+@lru_cache(maxsize=512)  # a run's episodes cycle through its scenes: one map per scene, not per episode
 def _scene_map(seed: int, options: str) -> dict[str, Any]:
     from ..sim.scenes import generate_scene
 
@@ -217,10 +217,10 @@ def draw_bev(path: str | os.PathLike, semantic_map: Mapping[str, Any] | None, ex
         star = [(gx + (m * 1.6 if k % 2 == 0 else m * 0.7) * math.sin(k * math.pi / 5),
                  gy - (m * 1.6 if k % 2 == 0 else m * 0.7) * math.cos(k * math.pi / 5)) for k in range(10)]
         d.polygon(star, fill=(44, 160, 44, 255), outline=(0, 80, 0, 255))
-    img = img.resize((max(1, w // ss), max(1, h // ss)), Image.LANCZOS)
+    img = img.reduce(ss)  # the mean of each ss x ss block (a box filter: the anti-aliasing)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    img.save(path, optimize=True)
+    img.save(path, compress_level=6)
     return path
 
 

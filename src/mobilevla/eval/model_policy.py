@@ -100,6 +100,7 @@ class CheckpointPolicy:
         goal_claim_min_prob: float | None = None,
         stop_confirmations: int | None = None,
         turn_commitment: bool | None = None,
+        write_answer: bool | None = None,
         control_period_s: float = 0.25,
         forward_step_m: float = 0.25,
         turn_step_deg: float = 15.0,
@@ -114,7 +115,7 @@ class CheckpointPolicy:
             raise ValueError("CheckpointPolicy needs checkpoint=DIR (or model=a MobileVLAPolicy)")
         self._opts = dict(action_interface=action_interface, history_steps=history_steps, sample=sample, temperature=temperature,
                           max_new_tokens=max_new_tokens, goal_claim_min_prob=goal_claim_min_prob, stop_confirmations=stop_confirmations,
-                          turn_commitment=turn_commitment,
+                          turn_commitment=turn_commitment, write_answer=write_answer,
                           control_period_s=control_period_s, forward_step_m=forward_step_m,
                           turn_step_deg=turn_step_deg, trace_dir=trace_dir,
                           save_frames=save_frames, modalities=modalities)
@@ -129,6 +130,12 @@ class CheckpointPolicy:
         self.sample = bool(sample)
         self.temperature = float(temperature)
         self.max_new_tokens = max_new_tokens
+        # the answer text after </think>: the parsing interface reads it; the decoder reads the
+        # reasoning's states only, so by default its generation stops at </think> (same actions,
+        # about a fifth fewer tokens; the traces' answers are then empty)
+        self.write_answer = action_interface != "decoder" if write_answer is None else bool(write_answer)
+        if not self.write_answer and action_interface != "decoder":
+            raise ValueError("write_answer=False needs action_interface='decoder' (the parsing interface reads the answer)")
         self.goal_claim_min_prob = goal_claim_min_prob  # None: the checkpoint config's (generation.GoalClaimRule)
         if goal_claim_min_prob:  # a bad floor (out of [0, 1), or words the tokenizer splits) fails here, before any episode
             from ..model.generation import GoalClaimRule
@@ -219,7 +226,7 @@ class CheckpointPolicy:
         return obs, self.instruction, hist
 
     def gen_kwargs(self) -> dict[str, Any]:
-        kw: dict[str, Any] = {}
+        kw: dict[str, Any] = {"write_answer": self.write_answer}
         if self.max_new_tokens:
             kw["max_new_tokens"] = int(self.max_new_tokens)
         if self.goal_claim_min_prob is not None:

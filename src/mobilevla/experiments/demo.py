@@ -29,7 +29,7 @@ def add_parser(subparsers: argparse._SubParsersAction, name: str) -> argparse.Ar
     add_experiment_argument(p, "quick")
     p.add_argument("--out", default=None, help="run folder (default runs/demo-<experiment>)")
     p.add_argument("--seed", type=int, default=None, help="training seed (default 0)")
-    p.add_argument("--workers", type=int, default=None, help="worker processes for the simulator stages (expert rollouts, DAgger rollouts, evaluation)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for every simulator stage (expert rollouts, DAgger rollouts, evaluation); default: one per core for the expert rollouts and the baselines, the model in this process")
     p.add_argument("--quiet", action="store_true", help="no per-step progress bars")
     add_set_argument(p, "dagger_rounds=1", dest="set", what="change a field of the experiment (JSON values)")
     p.add_argument("--override", dest="set", action=DeprecatedAlias, new="--set", append=True)

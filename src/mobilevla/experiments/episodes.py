@@ -29,6 +29,19 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: ExperimentConfig, offse
                                   id_prefix=f"{suite}-")
 
 
+def instruction_parts(p: ExperimentConfig) -> dict[str, list]:
+    """Per training episode id of the experiment's VLN suites, its instruction's sentences with
+    the route fraction by which each is carried out (``tasks.instructions.Instruction.parts``),
+    for the data engine (``DataConfig.instruction_parts``)."""
+    from ..tasks.vln_suite import generate_vln_suite
+
+    out: dict[str, list] = {}
+    for suite, n in p.vln_train.items():
+        eps, _ = generate_vln_suite(suite, "train", n, vln_options(p))
+        out.update({f"{suite}-{e.episode_id}": e.info["instruction_parts"] for e in eps})
+    return out
+
+
 def train_episodes(p: ExperimentConfig) -> list[tuple[str, Any]]:
     """``(suite, EvalEpisode)`` of the experiment's training episodes: its VLN suites
     (``vln_train``), ``quard_train_per_task`` episodes of each QUARD task and
@@ -63,7 +76,7 @@ def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, execu
     one trajectory folder each under ``folder`` (a folder already recorded is kept); returns the
     folders, their success count and steps, and per task family the episodes and successes.
     ``executor`` (``mobilevla.executor``, default local) and ``workers`` (default the
-    experiment's ``workers``) spread the recordings, a few episodes per task; an episode's
+    experiment's ``stage_workers("sim")``) spread the recordings, a few episodes per task; an episode's
     recording does not depend on which process makes it."""
     from ..data.simsource import close_process_pools
     from ..executor import as_executor, iter_chunks, map_unordered
@@ -72,10 +85,11 @@ def record_trajectories(p: ExperimentConfig, folder: Path, progress: bool, execu
     items = train_episodes(p)
     names = [trajectory_folder_name(suite, ep) for suite, ep in items]
     todo = [(suite, ep, name) for (suite, ep), name in zip(items, names) if not (folder / name / "trajectory.json").exists()]
-    workers = p.workers if workers is None else int(workers)
+    workers = p.stage_workers("sim") if workers is None else int(workers)
     ex = as_executor(executor)
-    in_process = ex.kind == "local" and workers <= 1
-    chunks = iter_chunks(todo, 1 if in_process else 4)
+    per_task = 4
+    in_process = ex.kind == "local" and (workers <= 1 or len(todo) <= per_task)  # one task: no process to spawn
+    chunks = iter_chunks(todo, 1 if in_process else per_task)
     done = 0
     try:
         for recorded in map_unordered(_record_chunk, chunks, workers=workers, executor=ex,
@@ -114,4 +128,4 @@ def _record_chunk(chunk: list[tuple[str, Any, str]], out_dir: str, image_size: i
     return [name for _, _, name in chunk]
 
 
-__all__ = ["vln_options", "tiny_vln_episodes", "record_trajectories", "trajectory_folder_name", "train_episodes", "expert_options"]
+__all__ = ["vln_options", "tiny_vln_episodes", "instruction_parts", "record_trajectories", "trajectory_folder_name", "train_episodes", "expert_options"]

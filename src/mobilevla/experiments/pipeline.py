@@ -34,7 +34,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from .episodes import record_trajectories, tiny_vln_episodes
+from .episodes import instruction_parts, record_trajectories, tiny_vln_episodes
 from .presets import ExperimentConfig
 from .stages import Stages, key_of
 from .variants import Variant, build_config, rewrite_rationale, sft_only, without_display
@@ -98,8 +98,13 @@ class Pipeline:
         """The data engine's config of this experiment (its rationale facts and teacher layout)."""
         from ..data.config import DataConfig, TeacherConfig
 
-        return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts, teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m),
-                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride)
+        parts = {}
+        if self.p.instruction_part:
+            parts = instruction_parts(self.p)
+        return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts,
+                          teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m,
+                                                instruction_part=self.p.instruction_part),
+                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts)
 
     @functools.cached_property
     def frame_stride(self) -> int:
@@ -112,7 +117,7 @@ class Pipeline:
         from ..data.template_teacher import TEMPLATE_VERSION, TemplateTeacher
 
         p = self.p
-        teacher = TemplateTeacher(goal_check=p.goal_check, goal_claim_range_m=p.goal_claim_range_m)
+        teacher = TemplateTeacher(goal_check=p.goal_check, goal_claim_range_m=p.goal_claim_range_m, instruction_part=p.instruction_part)
         # the folder is named by the teacher's layout and claim range, as its version is
         # ("template-v3-goal-check" -> data-goal-check/, "template-v3-claim3m" -> data-claim3m/)
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
@@ -220,7 +225,7 @@ class Pipeline:
                 folders = record_policy_rollouts(ckpt, eps, d / "trajectories", beta=beta, seed=p.seed, batch=p.eval_batch,
                                                  image_size=p.image_size, visible_stop_m=p.expert_visible_stop_m,
                                                  face_turn_frac=p.expert_face_turn_frac, max_steps=p.model_max_steps,
-                                                 progress=self.progress, executor=self.executor, workers=p.workers)
+                                                 progress=self.progress, executor=self.executor, workers=p.stage_workers("model"))
                 res = generate(load_sources(folders), d / "data", self._data_config(mix={"step": 1.0}, seed=p.seed + r),
                                progress=self.progress)
                 from ..trajectory import Trajectory
@@ -277,7 +282,7 @@ class Pipeline:
                 from ..eval.model_policy import run_checkpoint
 
                 m = run_checkpoint(ckpt, suite=suite, split=p.eval_split, out=d, episodes=eps, action_interface=iface,
-                                   workers=p.workers, seed=fold, max_steps=max_steps, image_size=p.image_size,
+                                   workers=p.stage_workers("model"), seed=fold, max_steps=max_steps, image_size=p.image_size,
                                    save_frames=fold == 0, progress=self.progress, modalities=self.v.modalities,
                                    batch=p.eval_batch, executor=self.executor)
                 return {"metrics": m}
@@ -287,7 +292,9 @@ class Pipeline:
             def fn(d: Path, eps=eps, policy=policy, fold=fold) -> dict[str, Any]:
                 from ..eval.runner import RunConfig, run_suite
 
-                cfg = RunConfig(policy=policy, suite=eps[0].suite, split=p.eval_split, out=str(d), workers=1, seed=fold,
+                # a few episodes play faster here than a process starts (QUARD, G1 baselines)
+                workers = p.stage_workers("sim") if len(eps) >= 16 else 1
+                cfg = RunConfig(policy=policy, suite=eps[0].suite, split=p.eval_split, out=str(d), workers=workers, seed=fold,
                                 image_size=p.image_size)
                 return {"metrics": run_suite(cfg, episodes=eps, executor=self.executor)}
             plan.append((policy, tag, fold, fn))

@@ -58,6 +58,9 @@ class ExperimentConfig:
     # the template teacher claims the goal in view only this close, in metres
     # (data.TeacherConfig.goal_claim_range_m; None: wherever the simulator lists it, out to 6 m)
     goal_claim_range_m: float | None = None
+    # the template teacher opens each step / nav rationale with the instruction's sentence being
+    # carried out (data.TeacherConfig.instruction_part; "Now: turn left at the white shelf.")
+    instruction_part: bool = False
     # granularities whose rationale the training data keeps (None: all; []: the paper's No-CoT,
     # every rationale replaced by one constant sentence, answers and action targets unchanged)
     cot_granularities: list[str] | None = None
@@ -107,7 +110,12 @@ class ExperimentConfig:
     model_max_steps: int | None = 8  # cap the model's steps (smoke); None: the suite's budget
     interfaces: tuple[str, ...] = ("decoder", "parsing")
     parsing_folds: int = 1  # the parsing interface is evaluated on the first folds only (time)
-    workers: int = 1
+    # worker processes for the simulator stages. None: the expert's recordings and the baselines'
+    # evaluation use one process per core (an episode's files and outcome do not depend on which
+    # process plays it), and the model's evaluation and DAgger rollouts stay in this process, whose
+    # torch threads already keep a 2-core machine busy (two processes measured no faster,
+    # benchmarks/RESULTS.md); N: every simulator stage in N processes
+    workers: int | None = None
     eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
     html_pages: int = 4
     seed: int = 0
@@ -120,6 +128,19 @@ class ExperimentConfig:
         from ..data.config import check_goal_claim_range
 
         check_goal_claim_range(self.goal_claim_range_m, "experiment field goal_claim_range_m")
+        if self.workers is not None and int(self.workers) < 1:
+            raise ValueError(f"experiment field workers must be >= 1 or null, got {self.workers!r}")
+
+    def stage_workers(self, stage: str) -> int:
+        """Processes for a simulator stage: ``"sim"`` (the expert's recordings, the baselines) or
+        ``"model"`` (the model's evaluation, DAgger rollouts); see the field ``workers``."""
+        if stage not in ("sim", "model"):
+            raise ValueError(f"stage must be 'sim' or 'model', got {stage!r}")
+        if self.workers is not None:
+            return int(self.workers)
+        import os
+
+        return max(1, os.cpu_count() or 1) if stage == "sim" else 1
 
 
 # The experiments' model is the tiny config preset (hidden 128, 2 layers, 1.4M parameters), with

@@ -30,7 +30,7 @@ class GenerationOutput:
     hidden: torch.Tensor  # (B, T, d) last-layer state at each generated token (0 where not computed)
     obs_hidden: torch.Tensor  # (B, N_obs, d) last-layer states at the observation tokens (prefill)
     obs_mask: torch.Tensor  # (B, N_obs) bool (all True: every row has every observation slot)
-    finished: torch.Tensor  # (B,) bool, stopped at </answer> or eos before max_new_tokens
+    finished: torch.Tensor  # (B,) bool, stopped at </answer> (</think> with stop_after_reasoning) or eos before max_new_tokens
     prompt_lengths: torch.Tensor  # (B,) prompt tokens per row (without left padding)
     timing_ms: dict[str, float] = field(default_factory=dict)
     claims_floored: int = 0  # goal claims " in" written as " not" by the confidence floor (GoalClaimRule)
@@ -54,9 +54,14 @@ class StopSpec:
         self.think = single_token_id(tok, THINK)
         self.end_think = single_token_id(tok, END_THINK)
 
-    def hit(self, rows: list[list[int]], last: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: the row just produced a stop."""
+    def hit(self, rows: list[list[int]], last: torch.Tensor, after_reasoning: bool = False) -> torch.Tensor:
+        """(B,) bool: the row just produced a stop; ``after_reasoning``: ``</think>`` stops too."""
         hit = last == self.eos
+        if after_reasoning:
+            if self.end_think is not None:
+                hit = hit | (last == self.end_think)
+            else:
+                hit = hit | torch.tensor([END_THINK in self.tok.decode(r[-8:]) for r in rows], dtype=torch.bool, device=last.device)
         if self.single is not None:
             return hit | (last == self.single)
         for b, r in enumerate(rows):
@@ -168,8 +173,12 @@ def generate(
     fast_compile: bool | None = None,
     fast_dtype: torch.dtype | None = None,
     goal_claim_min_prob: float = 0.0,
+    stop_after_reasoning: bool = False,
 ) -> GenerationOutput:
     """``goal_claim_min_prob`` > 0: the goal claim's confidence floor (``GoalClaimRule``).
+    ``stop_after_reasoning``: each row stops at ``</think>`` (the answer is not written): the
+    reasoning tokens and their states are the same as with the answer, because every token
+    depends only on the tokens before it; for the action decoder, which reads those states only.
     ``num_repeats`` = N > 1: the B prompts are prefilled once and each is continued by N
     rows (output row b*N + j, as ``repeat_interleave``): the same result as generating from
     the prompts repeated N times, without N-fold prefill. ``fast_compile`` / ``fast_dtype``
@@ -237,11 +246,11 @@ def generate(
                 valid[:, t] = True
             ids[:, t], lps[:, t] = nxt, lp
             T = t + 1
-            if stop.single is None:
+            if stop.single is None or (stop_after_reasoning and stop.end_think is None):
                 for b in range(B):
                     if not done[b]:
                         rows[b].append(int(nxt[b]))
-            hit = stop.hit(rows, nxt)
+            hit = stop.hit(rows, nxt, True) if stop_after_reasoning else stop.hit(rows, nxt)
             if any_done:
                 hit &= ~done
             done |= hit

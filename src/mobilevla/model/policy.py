@@ -37,7 +37,7 @@ from .generation import GenerationOutput, StopSpec, generate
 from .parsing import parse_action
 from .processor import IGNORE, MobileVLAProcessor
 from .projector import ModalityProjector
-from .tokenizer import load_tokenizer, train_tokenizer
+from .tokenizer import END_THINK, THINK, load_tokenizer, train_tokenizer
 
 STAGES = ("long_sft", "action_sft", "grpo", "inference")
 MODS = ("rgb", "depth", "point")
@@ -306,11 +306,12 @@ class MobileVLAPolicy(nn.Module):
     # ------------------------------------------------------------------ generation
     @torch.no_grad()
     def generate(self, batch: dict[str, torch.Tensor], max_new_tokens: int | None = None, sample: bool = False, temperature: float = 1.0, top_p: float = 1.0, generator: torch.Generator | None = None, num_repeats: int = 1,
-                 goal_claim_min_prob: float | None = None) -> GenerationOutput:
+                 goal_claim_min_prob: float | None = None, stop_after_reasoning: bool = False) -> GenerationOutput:
         """``batch`` from ``processor.collate(..., padding_side="left")`` without targets.
         ``num_repeats`` = N: each prompt is encoded and prefilled once and continued by N rows.
         ``goal_claim_min_prob``: the goal claim's confidence floor (``generation.GoalClaimRule``;
-        None: the model config's ``goal_claim_min_prob``)."""
+        None: the model config's ``goal_claim_min_prob``). ``stop_after_reasoning``: stop each row
+        at ``</think>`` (``generation.generate``)."""
         t0 = time.perf_counter()
         embeds = self.embed_inputs(batch)
         t1 = time.perf_counter()
@@ -319,6 +320,7 @@ class MobileVLAPolicy(nn.Module):
             max_new_tokens=max_new_tokens or self.cfg.model.max_new_tokens, sample=sample, temperature=temperature,
             top_p=top_p, generator=generator, stop=self.stop, num_repeats=num_repeats,
             goal_claim_min_prob=self.cfg.model.goal_claim_min_prob if goal_claim_min_prob is None else goal_claim_min_prob,
+            stop_after_reasoning=stop_after_reasoning,
         )
         g.timing_ms = {"encode": (t1 - t0) * 1e3, **g.timing_ms}
         return g
@@ -355,12 +357,15 @@ class MobileVLAPolicy(nn.Module):
 
     @torch.inference_mode()
     def act_batch(self, observations: Sequence[Observation], instructions: Sequence[str], histories: Sequence[Any] | None = None, sample: bool = False, granularity: str = "step",
-                  embodiments: Sequence[str | None] | None = None, **gen_kwargs) -> list[PolicyOutput]:
+                  embodiments: Sequence[str | None] | None = None, write_answer: bool = True, **gen_kwargs) -> list[PolicyOutput]:
         """One decision per row. ``embodiments``: each row's robot (``sim.robots`` name), else the
         observation's ``extras["embodiment"]``; the action's behavior is then one that robot has
         (the decoder's logits of the others are masked out; the parsing interface reads another
         robot's behavior as an unknown one, ``model.parsing``: stop unless the answer holds a
-        navigation command); None: unrestricted."""
+        navigation command); None: unrestricted. ``write_answer`` False (decoder interface only):
+        generation stops at ``</think>``; the action is the same (the decoder reads the reasoning
+        states only), the output's ``answer`` is empty and ``well_formed`` says whether the
+        reasoning was closed; about a fifth fewer tokens per decision."""
         if len(observations) != len(instructions):
             raise ValueError(f"act_batch: {len(observations)} observations but {len(instructions)} instructions")
         if embodiments is not None and len(embodiments) != len(observations):
@@ -375,6 +380,8 @@ class MobileVLAPolicy(nn.Module):
         if self.action_interface not in ("decoder", "parsing"):
             raise ValueError(f"action_interface must be 'decoder' or 'parsing', got {self.action_interface!r}")
         use_decoder = self.action_interface == "decoder"
+        if not write_answer and not use_decoder:
+            raise ValueError("act_batch: write_answer=False needs the decoder interface (the parsing interface reads the answer)")
         exs = [self.processor.encode(o, i, h, granularity=granularity) for o, i, h in zip(observations, instructions, histories)]
         t1 = time.perf_counter()
         n = len(exs)
@@ -394,7 +401,7 @@ class MobileVLAPolicy(nn.Module):
             if L is not None:
                 rows += [rows[-1]] * (rows_per_call - len(rows))
             batch = self.processor.collate(rows, padding_side="left", pad_to=L)
-            g = self.generate(batch, sample=sample, **gen_kwargs)
+            g = self.generate(batch, sample=sample, stop_after_reasoning=not write_answer, **gen_kwargs)
             for k, v in g.timing_ms.items():
                 timing_parts[k] = timing_parts.get(k, 0.0) + v
             td = time.perf_counter()
@@ -413,6 +420,8 @@ class MobileVLAPolicy(nn.Module):
         outs = []
         for b, raw in enumerate(texts):
             reasoning, answer, ok = split_output(raw)
+            if not write_answer:
+                ok = raw.strip().startswith(THINK) and raw.strip().endswith(END_THINK)
             if use_decoder:
                 k = int(probs[b].argmax())
                 action = TaskAction(float(vel[b, 0]), float(vel[b, 1]), float(vel[b, 2]), self.vocab.name(k))

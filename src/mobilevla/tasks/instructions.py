@@ -22,13 +22,16 @@ import math
 import random
 import re
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 from .pathgeom import Leg, Turn, analyse, distance_to_leg, side_of
 
 TURN_LANDMARK_M = 2.0
 PASS_LANDMARK_M = 1.8
 GOAL_LANDMARK_M = 2.0
+TURN_DONE_M = 0.5  # a turn's sentence is carried out this far into the leg after it
+WALK_DONE_M = 1.0  # a walk's sentence this far before its leg ends (the turn's sentence takes over)
+GOAL_PART_M = 3.0  # the goal's sentence takes over this far from the end of the route
 
 
 @dataclass(frozen=True)
@@ -83,6 +86,10 @@ class Instruction:
     style: str
     landmarks: list[str] = field(default_factory=list)  # object ids named, in order
     goal_landmark: str | None = None  # the object id the goal is "next to", if the text names one
+    # each sentence with the metres of route still ahead once it is carried out (``current_part``):
+    # a turn half a metre into the leg after it, a walk a metre before its leg ends (3 m on the
+    # last leg), at most half-way along a short leg; the goal's sentences at the goal (0)
+    parts: list[tuple[str, float]] = field(default_factory=list)
 
     @property
     def words(self) -> int:
@@ -156,6 +163,9 @@ def generate_instruction(
     goal = tuple(map(float, path_xy[-1][:2]))
     used: list[str] = []
     sentences: list[str] = []
+    until: list[float] = []  # per sentence: the metres along the route at which it is carried out
+    total = sum(leg.length for leg in legs)
+    starts = [sum(leg.length for leg in legs[:i]) for i in range(len(legs))]
     turn_at = {t.index: t for t in turns}
     goal_room = smap.room_at(goal)
     start_room = smap.room_at(path_xy[0])
@@ -169,6 +179,7 @@ def generate_instruction(
             s += f", with the {_name(near)} {rel}"
             used.append(near.object_id)
         sentences.append(s + ".")
+        until.append(0.0)  # carried out before the first step
 
     for i, leg in enumerate(legs):
         t = turn_at.get(i)
@@ -187,6 +198,7 @@ def generate_instruction(
                 else:
                     s = rng.choice(("Then", "Now", "Here")) + f" {_turn_phrase(t)}"
             sentences.append(s + ".")
+            until.append(starts[i] + min(TURN_DONE_M, leg.length / 2))
         passed = _passed(objs, leg, exclude=used)
         rooms = _rooms_along(smap, leg)
         new_room = rooms[-1] if len(rooms) > 1 else None
@@ -200,6 +212,7 @@ def generate_instruction(
                 s += f" and go into the {new_room.type}"
             if s != verb or i == 0:
                 sentences.append(s + ".")
+                until.append(starts[i] + max(leg.length / 2, leg.length - (GOAL_PART_M if i == len(legs) - 1 else WALK_DONE_M)))
         else:
             metres = max(1, int(round(leg.length)))
             verb = "Walk forward" if i == 0 else rng.choice(("Keep walking straight", "Continue forward", "Go straight ahead"))
@@ -210,6 +223,7 @@ def generate_instruction(
             if new_room is not None:
                 s += f", and go from the {rooms[0].type} into the {new_room.type}"
             sentences.append(s + ".")
+            until.append(starts[i] + max(leg.length / 2, leg.length - (GOAL_PART_M if i == len(legs) - 1 else WALK_DONE_M)))
 
     end_lm = _nearest(objs, goal, GOAL_LANDMARK_M, exclude=used) or _nearest(objs, goal, GOAL_LANDMARK_M)
     if style == "r2r":
@@ -236,7 +250,22 @@ def generate_instruction(
             sentences.append(lines[j].format(_name(o)))
             used.append(o.object_id)
         sentences.append("Stop once you are standing there, that is the end of the route.")
-    return Instruction(" ".join(sentences), style, used, end_lm.object_id if end_lm is not None else None)
+    until += [total] * (len(sentences) - len(until))  # the goal's sentences: carried out at the goal
+    return Instruction(" ".join(sentences), style, used, end_lm.object_id if end_lm is not None else None,
+                       parts=[(t, max(0.0, total - u)) for t, u in zip(sentences, until)])
+
+
+def current_part(parts: Sequence[Sequence[Any]], remaining_m: float, at_goal: bool = False) -> str | None:
+    """The sentence of ``parts`` (``Instruction.parts``: ``(sentence, metres left once carried
+    out)``) being carried out ``remaining_m`` from the goal along the route: the first one not yet
+    carried out; ``at_goal`` (the stop): the last one. None without parts."""
+    if not parts:
+        return None
+    if not at_goal:
+        for text, left_m in parts:
+            if float(remaining_m) > float(left_m):
+                return str(text)
+    return str(parts[-1][0])
 
 
 def _relative(obj_xy, at_xy, yaw) -> str:

@@ -125,7 +125,8 @@ def _one_episode(suite: str, split: str, k: int, seed: int, opt: VLNSuiteOptions
         instruction=ins.text,
         reference_path=[(float(p[0]), float(p[1]), 0.0) for p in path],
         geodesic_distance=round(float(d), 4),
-        info={"style": ins.style, "landmarks": ins.landmarks, "goal_landmark": ins.goal_landmark, "scene_options": scene_options(opt), "robot": opt.robot},
+        info={"style": ins.style, "landmarks": ins.landmarks, "goal_landmark": ins.goal_landmark, "scene_options": scene_options(opt), "robot": opt.robot,
+              "instruction_parts": [[t, round(u, 4)] for t, u in ins.parts]},
         instruction_extra=extra,
     )
     return ep, gt_entry(poses, actions)

@@ -27,7 +27,7 @@ import shutil
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -328,7 +328,10 @@ def save_plan(out: Path, plan: list[AnnotationRequest], cfg: DataConfig) -> None
     """Keep the plan and config so review import and ``finalize_dir`` need no trajectories."""
     from ..configuration import to_dict
 
-    atomic_write_text(out / "work" / "plan.jsonl", "".join(json.dumps(asdict(r), separators=(",", ":")) + "\n" for r in plan))
+    # the requests' fields are plain JSON values: read them as they are (asdict deep-copies each one)
+    names = [f.name for f in fields(AnnotationRequest)]
+    atomic_write_text(out / "work" / "plan.jsonl",
+                      "".join(json.dumps({k: getattr(r, k) for k in names}, separators=(",", ":")) + "\n" for r in plan))
     atomic_write_text(out / "work" / "config.json", json.dumps(to_dict(cfg), indent=1))
 
 

@@ -16,6 +16,7 @@ Deterministic fixes (``fixes.py``) run first and are recorded with the record.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections import Counter
@@ -199,13 +200,21 @@ def _stated_direction(think: str) -> set[str]:
     return said
 
 
+@functools.lru_cache(maxsize=4096)
+def _other_colors(cat: str, colors: tuple[str, ...]) -> re.Pattern:
+    """``<colour> <cat>`` for the colours of ``COLORS`` that the scene's ``cat`` does not have (a
+    never-matching pattern when it has them all); the colour is group 1."""
+    other = [c for c in COLORS if c not in colors]
+    return re.compile(rf"\b({'|'.join(other)})\s+{re.escape(cat)}" if other else r"(?!x)x")
+
+
 def _auto_verify(req: AnnotationRequest, think: str, answer: str, act: TaskAction | None, qc: QCConfig) -> None:
     # (iii) visual consistency: a colour named with a scene category must be one it has.
     low = think.lower()
     for cat, colors in req.scene_colors.items():
+        named = {m.group(1) for m in _other_colors(cat, tuple(colors)).finditer(low)}  # one search for every other colour
         for col in COLORS:
-            pat = rf"\b{col}\s+{re.escape(cat)}"
-            if col not in colors and re.search(pat, low) and not re.search(pat, req.instruction.lower()):
+            if col in named and not re.search(rf"\b{col}\s+{re.escape(cat)}", req.instruction.lower()):
                 raise _Reject("manual", "visual inconsistency", f"names a {col} {cat}; the scene's {cat} is {'/'.join(colors)}")
     if req.granularity == "step" and act is not None and req.expert_action is not None:
         exp = TaskAction.from_dict(req.expert_action)

@@ -5,7 +5,8 @@ call per step) beside one episode at a time (``batch=1``), on the same episodes 
     python benchmarks/bench_eval.py --checkpoint runs/demo-quick/grpo-*/final [--episodes N] [--rows refill32,chunks32,plain1]
 
 Rows: lockstep with 32 and 16 slots, each refilled with the next episode as its episode ends
-(the runner's default); lockstep in chunks of 32 played to their end one after another (no
+(the runner's default: generation stops at </think>, the decoder reads the reasoning only), the
+same writing the answer text too (``answer32``, what the evaluation did before); lockstep in chunks of 32 played to their end one after another (no
 refill: a chunk's last calls carry few live episodes); one episode at a time with the
 batch-invariant call (16 rows per call, the row's result independent of the batch) and with a
 plain one-row call (``invariant_rows = 0``: the baseline, whose actions may differ in the last
@@ -27,16 +28,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-ROWS = {  # name: (label, batch, invariant_rows (None: the default), refill)
-    "refill32": ("lockstep, 32 slots refilled", 32, None, True),
-    "refill16": ("lockstep, 16 slots refilled", 16, None, True),
-    "chunks32": ("lockstep, chunks of 32, no refill", 32, None, False),
-    "invariant1": ("one episode at a time, batch-invariant call", 1, None, True),
-    "plain1": ("one episode at a time, plain one-row call", 1, 0, True),
+ROWS = {  # name: (label, batch, invariant_rows (None: the default), refill, write_answer (None: the default))
+    "refill32": ("lockstep, 32 slots refilled", 32, None, True, None),
+    "answer32": ("lockstep, 32 slots refilled, answer text written", 32, None, True, True),
+    "refill16": ("lockstep, 16 slots refilled", 16, None, True, None),
+    "chunks32": ("lockstep, chunks of 32, no refill", 32, None, False, None),
+    "invariant1": ("one episode at a time, batch-invariant call", 1, None, True, None),
+    "plain1": ("one episode at a time, plain one-row call", 1, 0, True, None),
 }
 
 
-def run(ckpt: str, eps, batch: int, invariant_rows: int | None, refill: bool, out: Path) -> dict:
+def run(ckpt: str, eps, batch: int, invariant_rows: int | None, refill: bool, out: Path, write_answer: bool | None = None) -> dict:
     from mobilevla.eval import model_policy
     from mobilevla.model.policy import INVARIANT_ROWS
 
@@ -44,7 +46,8 @@ def run(ckpt: str, eps, batch: int, invariant_rows: int | None, refill: bool, ou
     pol.invariant_rows = INVARIANT_ROWS if invariant_rows is None else invariant_rows
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    m = model_policy.run_checkpoint(ckpt, out=out, episodes=eps, batch=batch, trace=False, image_size=64, refill=refill)
+    m = model_policy.run_checkpoint(ckpt, out=out, episodes=eps, batch=batch, trace=False, image_size=64, refill=refill,
+                                    write_answer=write_answer)
     wall = time.perf_counter() - t0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     steps = sum(r["steps"] for r in rows)
@@ -70,8 +73,8 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench-eval-"))
     res = []
     for key in names:
-        name, batch, inv, refill = ROWS[key]
-        r = run(args.checkpoint, eps, batch, inv, refill, tmp / key)
+        name, batch, inv, refill, answer = ROWS[key]
+        r = run(args.checkpoint, eps, batch, inv, refill, tmp / key, answer)
         res.append((name, r))
         print(f"{name}: {r['decisions']} decisions in {r['wall']:.1f} s = {r['dps']:.2f}/s", file=sys.stderr, flush=True)
     shutil.rmtree(tmp, ignore_errors=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 import os
 import subprocess
 import sys
@@ -117,9 +118,12 @@ def test_study_is_quick_with_longer_sft_and_headlines_come_from_the_test_split()
     from mobilevla.experiments.ablations import ablation_presets
 
     q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
-    assert {k for k in q if q[k] != s[k]} == {"name", "sft_action_steps"}
+    # study keeps the rationale it was measured with until the instruction part is measured on it
+    assert {k for k in q if q[k] != s[k]} == {"name", "sft_action_steps", "instruction_part"}
+    assert q["instruction_part"] and not s["instruction_part"]
     assert q["vision_pretrain_steps"] == s["vision_pretrain_steps"] == 2400 and s["dagger_rounds"] == 0
-    assert PRESETS["medium"].vision_pretrain_steps == 800  # the ablation tables' size, as they were measured
+    # the ablation tables' size, as they were measured
+    assert PRESETS["medium"].vision_pretrain_steps == 800 and not PRESETS["medium"].instruction_part
     assert s["sft_action_steps"] == 3 * q["sft_action_steps"]
     assert PRESETS["quick"].eval_split == "test" and PRESETS["quick"].eval_episodes >= 200
     assert all(p.eval_split == "val_unseen" for p in ablation_presets().values())  # choices on val_unseen
@@ -169,3 +173,17 @@ def test_experiment_workers_default_to_one_process_per_core_for_the_simulator_on
         p.stage_workers("eval")
     with pytest.raises(ValueError, match="experiment field workers"):
         ExperimentConfig(name="bad", workers=0)
+
+
+def test_the_instruction_part_reaches_the_data_engine_for_every_training_episode():
+    from mobilevla.experiments.pipeline import Pipeline
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.tasks.instructions import current_part
+
+    p = replace(PRESETS["quick"], vln_train={"r2r": 5})
+    cfg = Pipeline(p, Path("unused"))._data_config(mix=dict(p.mix), seed=0)
+    assert cfg.teacher.instruction_part and sorted(cfg.instruction_parts) == [f"r2r-{k}" for k in range(1, 6)]
+    for parts in cfg.instruction_parts.values():
+        assert parts[-1][0].startswith("Stop") and current_part(parts, 0.0, at_goal=True) == parts[-1][0]
+    off = Pipeline(replace(p, instruction_part=False), Path("unused"))._data_config(mix=dict(p.mix), seed=0)
+    assert not off.teacher.instruction_part and off.instruction_parts == {}

@@ -107,7 +107,7 @@ class DataConfig:
     # Write the simulator's object list of each step / nav sample's current frame into its
     # record (observation.objects, schema.objects), for the model.perception=object_list variant.
     object_list: bool = False
-    # per trajectory episode id, its instruction's sentences with the route fraction by which
+    # per trajectory episode id, its instruction's sentences with the metres of route left once
     # each is carried out (tasks.instructions.Instruction.parts; the generated suites'
     # info["instruction_parts"]): step and nav samples then carry the current one as a fact
     instruction_parts: dict[str, list] = field(default_factory=dict)

@@ -31,7 +31,7 @@ def tiny_vln_episodes(suite: str, split: str, n: int, p: ExperimentConfig, offse
 
 def instruction_parts(p: ExperimentConfig) -> dict[str, list]:
     """Per training episode id of the experiment's VLN suites, its instruction's sentences with
-    the route fraction by which each is carried out (``tasks.instructions.Instruction.parts``),
+    the metres of route left once each is carried out (``tasks.instructions.Instruction.parts``),
     for the data engine (``DataConfig.instruction_parts``)."""
     from ..tasks.vln_suite import generate_vln_suite
 

@@ -113,8 +113,8 @@ class ExperimentConfig:
     # worker processes for the simulator stages. None: the expert's recordings and the baselines'
     # evaluation use one process per core (an episode's files and outcome do not depend on which
     # process plays it), and the model's evaluation and DAgger rollouts stay in this process, whose
-    # torch threads already keep a 2-core machine busy (two processes measured no faster,
-    # benchmarks/RESULTS.md); N: every simulator stage in N processes
+    # torch threads already keep a 2-core machine busy (two processes of one thread measured no
+    # faster: 108 s against 112 s for 64 episodes); N: every simulator stage in N processes
     workers: int | None = None
     eval_batch: int = 16  # episodes played in lockstep by one batched model call per step
     html_pages: int = 4
@@ -175,6 +175,11 @@ PRESETS: dict[str, ExperimentConfig] = {
         # the same result, docs/experiments/2026-12-23-quick-with-2400-vision-steps-three-seeds.md);
         # the training stages then take 11-13 min on an idle 2-core machine
         vision_pretrain_steps=2400,
+        # every step / nav rationale opens with the instruction's sentence being carried out
+        # ("Now: turn left at the black counter."): seed-mean SR 36.5 against 26.8 on the first 200
+        # val_unseen episodes, exact McNemar on the 600 pairs 131 / 73, p = 6e-5
+        # (docs/experiments/2026-12-23-instruction-part-rationale.md)
+        instruction_part=True,
         sft_long_steps=200,
         sft_action_steps=2000,
         batch_size=8,
@@ -223,12 +228,14 @@ PRESETS: dict[str, ExperimentConfig] = {
 # docs/experiments/2026-12-22-turn-commitment.md), nor the two RGB frames one second apart
 # (model.rgb_frame_stride=4: 44.3 against 43.2, p = 0.65;
 # docs/experiments/2026-12-22-frames-one-second-apart.md).
-PRESETS["study"] = replace(PRESETS["quick"], name="study", sft_action_steps=6000)
+# Study keeps the rationale it was measured with (instruction_part off) until the instruction
+# part is measured on it.
+PRESETS["study"] = replace(PRESETS["quick"], name="study", sft_action_steps=6000, instruction_part=False)
 
 # quick's model and settings at about 40% of its training (48 train episodes, 800 vision
-# pretraining and 800 SFT-2 steps), without the QUARD / G1 baselines and the HTML pages: the
-# ablation tables' middle size
-PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, vision_pretrain_steps=800, sft_long_steps=120,
+# pretraining and 800 SFT-2 steps, the rationale without the instruction part, as its tables were
+# measured), without the QUARD / G1 baselines and the HTML pages: the ablation tables' middle size
+PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 48}, vision_pretrain_steps=800, instruction_part=False, sft_long_steps=120,
                             sft_action_steps=800, quard_per_task=0, g1_per_task=0, html_pages=0)
 
 # One policy for every task family and both embodiments: study's recipe on its 400 R2R-style
@@ -249,7 +256,7 @@ PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", v
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
-    "study": "quick with 6000 SFT-2 steps instead of 2000, at most 2 h",
+    "study": "quick with 6000 SFT-2 steps instead of 2000 and the rationale without the instruction part, at most 2 h",
     "medium": "quick with 48 training episodes, 800 vision pretraining and 800 SFT-2 steps, for the ablation tables",
     "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
     "multitask-smoke": "multitask at test size",

@@ -14,6 +14,7 @@ semantic map (``mobilevla.tasks.instructions``).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -79,10 +80,17 @@ def generate_vln_suite(
     gt: dict[str, dict[str, Any]] = {}
     for k in range(offset, offset + n):
         seed = episode_scene_seed(split, k, opt)
-        ep, entry = _one_episode(suite, split, k, seed, opt)
+        ep, entry = copy.deepcopy(_cached_episode(suite, split, k, seed, opt))  # the caller's own copy
         episodes.append(ep)
         gt[ep.episode_id] = entry
     return episodes, gt
+
+
+@lru_cache(maxsize=4096)
+def _cached_episode(suite: str, split: str, k: int, seed: int, opt: VLNSuiteOptions):
+    """``_one_episode``, once per process: the demo asks for its training episodes when it records
+    them and again for their instructions' parts (``experiments.episodes.instruction_parts``)."""
+    return _one_episode(suite, split, k, seed, opt)
 
 
 def episode_scene_seed(split: str, k: int, opt: VLNSuiteOptions) -> int:

@@ -28,7 +28,7 @@ class NeverStop:
         self.single, self.eos, self.seqs, self.tok = -1, -1, [], real.tok
         self.reasoning_mask = real.reasoning_mask
 
-    def hit(self, rows, last):
+    def hit(self, rows, last, after_reasoning=False):
         return torch.zeros_like(last, dtype=torch.bool)
 
 

@@ -250,7 +250,7 @@ def generate(
                 for b in range(B):
                     if not done[b]:
                         rows[b].append(int(nxt[b]))
-            hit = stop.hit(rows, nxt, True) if stop_after_reasoning else stop.hit(rows, nxt)
+            hit = stop.hit(rows, nxt, stop_after_reasoning)
             if any_done:
                 hit &= ~done
             done |= hit

@@ -167,6 +167,10 @@ def generate_instruction(
     total = sum(leg.length for leg in legs)
     starts = [sum(leg.length for leg in legs[:i]) for i in range(len(legs))]
     turn_at = {t.index: t for t in turns}
+
+    def walk_done(i: int) -> float:  # where leg i's walk sentence is carried out (metres along the route)
+        last = GOAL_PART_M if i == len(legs) - 1 else WALK_DONE_M
+        return starts[i] + max(legs[i].length / 2, legs[i].length - last)
     goal_room = smap.room_at(goal)
     start_room = smap.room_at(path_xy[0])
 
@@ -212,7 +216,7 @@ def generate_instruction(
                 s += f" and go into the {new_room.type}"
             if s != verb or i == 0:
                 sentences.append(s + ".")
-                until.append(starts[i] + max(leg.length / 2, leg.length - (GOAL_PART_M if i == len(legs) - 1 else WALK_DONE_M)))
+                until.append(walk_done(i))
         else:
             metres = max(1, int(round(leg.length)))
             verb = "Walk forward" if i == 0 else rng.choice(("Keep walking straight", "Continue forward", "Go straight ahead"))
@@ -223,7 +227,7 @@ def generate_instruction(
             if new_room is not None:
                 s += f", and go from the {rooms[0].type} into the {new_room.type}"
             sentences.append(s + ".")
-            until.append(starts[i] + max(leg.length / 2, leg.length - (GOAL_PART_M if i == len(legs) - 1 else WALK_DONE_M)))
+            until.append(walk_done(i))
 
     end_lm = _nearest(objs, goal, GOAL_LANDMARK_M, exclude=used) or _nearest(objs, goal, GOAL_LANDMARK_M)
     if style == "r2r":

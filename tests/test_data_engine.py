@@ -317,3 +317,27 @@ def test_instruction_part_layout_opens_with_the_sentence_being_carried_out(tmp_p
             else "Walk forward past the box." for r in ep0}
     assert len(set(want.values())) == 2 and {r.id: r.facts["instruction_part"] for r in ep0} == want
     assert all("instruction_part" not in r.facts for r in reqs if r.episode_id == "ep1")
+
+
+def test_history_parts_name_the_sentence_each_past_step_was_carrying_out(tmp_path):
+    """With DataConfig.history_parts each history entry carries the sentence its own step's
+    rationale names (the fact instruction_part of that step), so the prompt shows the policy
+    where on the route it was a step ago; without it the entries are as before."""
+    from mobilevla.data.requests import plan_requests
+    from mobilevla.history import part_phrase
+
+    src = load_sources([_trajs(tmp_path / "t", 1)])
+    parts = {"ep0": [["Walk forward past the box.", 0.5], ["Stop next to the door.", 0.0]]}
+    with_parts = plan_requests(src, DataConfig(mix={"step": 1.0}, instruction_parts=parts, history_parts=True))
+    plain = plan_requests(src, DataConfig(mix={"step": 1.0}, instruction_parts=parts))
+    named = {r.step_index: r.facts["instruction_part"] for r in with_parts if r.id.startswith(f"{src[0].key}-step-")}
+    seen = 0
+    for r, q in zip(with_parts, plain):
+        assert r.id == q.id
+        assert [{k: v for k, v in e.items() if k != "part"} for e in r.history] == q.history
+        assert all("part" not in e for e in q.history)
+        for e in r.history:
+            if e["step"] in named:  # a step with its own sample: the sentence its rationale names
+                assert e["part"] == part_phrase(named[e["step"]])
+                seen += 1
+    assert seen > 0 and len({e["part"] for r in with_parts for e in r.history}) == 2

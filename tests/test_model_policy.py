@@ -261,8 +261,15 @@ def test_history_format_nav_writes_only_the_executed_commands():
     assert proc.history_text(hist) == "History (step 5): move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
     assert proc.history_text([{k: v for k, v in hist[0].items() if k != "step"}]) == "History: move forward 20 cm\n"
     assert proc.history_text(None) == ""
+    # nav_step_part: + the sentence the last step was carrying out (its entry's part)
+    parted = [dict(hist[0], part="walk past the sofa."), dict(hist[1], part="turn left at the lamp.")]
+    assert proc.history_text(parted) == "History (step 5): move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
+    proc.cfg.history_format = "nav_step_part"
+    assert proc.history_text(parted) == "History (step 5; now: turn left at the lamp.): move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
+    assert proc.history_text(hist) == "History (step 5): move forward 20 cm; locomotion (0.00, 0.00, 0.80)\n"
     proc.cfg.history_format = "json"
     assert proc.history_text(hist).startswith('History: [{"step":3,"pose":[1.0,2.0,0.1]')
+    assert proc.history_text(parted) == proc.history_text(hist)  # the authors' pairs have no part
     cfg.model.history_format = "yaml"
     with pytest.raises(ValueError, match="history_format"):
         MobileVLAPolicy.build(cfg)

@@ -3,7 +3,7 @@
 A history entry is one state-action pair as the training records hold it::
 
     {"step": k, "pose": [x, y, yaw], "action": {"velocity": [vx, vy, omega], "behavior": b},
-     "nav_action": "move forward 25 cm"}
+     "nav_action": "move forward 25 cm", "part": "turn left at the black counter."}
 
 (velocities and pose rounded to 2 decimals). ``nav_action`` is the motion the step produced,
 measured from the poses before and after it (``types.executed_nav_command``), which is how the
@@ -12,11 +12,17 @@ action amounts to. The data engine builds entries from a recorded trajectory
 (``trajectory_history``), the evaluation's checkpoint policy and the robot runtime from what
 the robot executed (``history_entry``), so the model sees the same history in training and
 closed loop.
+
+``part`` (optional) is the instruction's sentence that was being carried out at that step, as
+the step's rationale names it ("Now: turn left at the black counter."): in the data engine the
+route's (``tasks.instructions.current_part``), in closed loop the policy's own
+(``reasoning_part``). Only ``model.history_format=nav_step_part`` shows it in the prompt.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections import deque
 from typing import Any, Sequence
 
@@ -27,19 +33,44 @@ def _r(x: float, n: int = 2) -> float:
     return round(float(x), n) + 0.0
 
 
-def history_entry(step: int, pose: Sequence[float], action: TaskAction, nav_action: str | None = None) -> dict[str, Any]:
-    """One state-action pair as the data engine writes it into a step sample's ``history``."""
+PART_PREFIX = "Now: "  # a step rationale's opening, before the instruction's sentence being carried out
+_PART_RE = re.compile(r"^\s*(?:<think>\s*)?" + re.escape(PART_PREFIX) + r"([^.]+\.)")
+
+
+def part_phrase(sentence: str) -> str:
+    """An instruction sentence as a rationale and the history name it: its first letter lower case
+    ("Turn left at the black counter." -> "turn left at the black counter.")."""
+    s = str(sentence).strip()
+    return s[:1].lower() + s[1:]
+
+
+def reasoning_part(reasoning: str | None) -> str | None:
+    """The instruction's sentence a step rationale (or a completion that opens with
+    ``<think>``) says is being carried out, its opening ``"Now: <sentence>."``; None when it does
+    not open so."""
+    m = _PART_RE.match(reasoning or "")
+    return m.group(1).strip() if m else None
+
+
+def history_entry(step: int, pose: Sequence[float], action: TaskAction, nav_action: str | None = None,
+                  part: str | None = None) -> dict[str, Any]:
+    """One state-action pair as the data engine writes it into a step sample's ``history``
+    (``part``: the instruction's sentence being carried out at that step, if known)."""
     d = action.to_dict()
     d["velocity"] = [_r(v) for v in d["velocity"]]
     h: dict[str, Any] = {"step": int(step), "pose": [_r(v) for v in pose], "action": d}
     if nav_action:
         h["nav_action"] = nav_action
+    if part:
+        h["part"] = str(part)
     return h
 
 
-def trajectory_history(steps: Sequence[Any], i: int, n: int) -> list[dict[str, Any]]:
-    """The ``n`` entries before step ``i`` of a trajectory's ``StepLabel`` list."""
-    return [history_entry(s.step_index, s.pose.to_list(), s.action, s.nav_action) for s in steps[max(0, i - n):i]]
+def trajectory_history(steps: Sequence[Any], i: int, n: int, part_of: Any = None) -> list[dict[str, Any]]:
+    """The ``n`` entries before step ``i`` of a trajectory's ``StepLabel`` list; ``part_of(label)``
+    (optional) names each entry's ``part``."""
+    return [history_entry(s.step_index, s.pose.to_list(), s.action, s.nav_action, part_of(s) if part_of else None)
+            for s in steps[max(0, i - n):i]]
 
 
 def nav_text(action: TaskAction, control_period_s: float = 0.25, turn_step_deg: float = 15.0) -> str | None:
@@ -240,6 +271,6 @@ class FrameHistory:
         return [self.buffer[max(0, n - 1 - k * self.stride)] for k in range(self.frames - 1, -1, -1)]
 
 
-__all__ = ["history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history",
+__all__ = ["PART_PREFIX", "part_phrase", "reasoning_part", "history_entry", "trajectory_history", "nav_text", "known_pose", "pose_list", "prompt_history",
            "StopConfirmation", "check_stop_confirmations", "TurnCommitment", "check_turn_commitment",
            "frame_steps", "check_frame_stride", "FrameHistory"]

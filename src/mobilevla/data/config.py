@@ -111,6 +111,9 @@ class DataConfig:
     # each is carried out (tasks.instructions.Instruction.parts; the generated suites'
     # info["instruction_parts"]): step and nav samples then carry the current one as a fact
     instruction_parts: dict[str, list] = field(default_factory=dict)
+    # step and nav samples' history entries also carry the sentence each past step's rationale
+    # named (history.history_entry's "part"), for model.history_format=nav_step_part
+    history_parts: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -250,8 +250,8 @@ def _objects(s, cfg: DataConfig) -> dict[str, Any] | None:
     return object_list(s.objects_in_view, s.room) if cfg.object_list else None
 
 
-def _history(t: Trajectory, i: int, n: int) -> list[dict[str, Any]]:
-    return trajectory_history(t.steps, i, n)
+def _history(t: Trajectory, i: int, n: int, part_of=None) -> list[dict[str, Any]]:
+    return trajectory_history(t.steps, i, n, part_of)
 
 
 def _existing(folder: Path, paths: list[str]) -> list[str]:
@@ -373,11 +373,12 @@ def _episode_facts(t: Trajectory, max_cm: float, max_deg: float) -> dict[str, An
 
 
 def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: DataConfig, kind: str, frames_of,
-                   common: dict[str, Any], with_part=lambda facts, label: facts) -> list[AnnotationRequest]:
+                   common: dict[str, Any], with_part=lambda facts, label: facts, part_of=None) -> list[AnnotationRequest]:
     """Step samples for the extra views in ``t.extras[kind]`` ("stop_views" / "decoy_views"): each
     view's label has the ``step_index`` of the trajectory step whose history and earlier frames
     it takes; its own frame replaces that step's. ``with_part(facts, label)``: the facts' last
-    touch (the instruction's current sentence, ``_candidates``)."""
+    touch (the instruction's current sentence, ``_candidates``); ``part_of(label)``: the history
+    entries' sentence (``history.trajectory_history``)."""
     from ..schema import format_step_answer
     from ..trajectory import step_label_from_dict
 
@@ -398,7 +399,7 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
             frames["rgb"] = before + frames["rgb"]
         out.append(AnnotationRequest(
             id=f"{src.key}-{name}-{k:02d}", granularity="step", step_index=lab.step_index,
-            history=_history(t, i, cfg.history_steps), frames={m: f for m, f in frames.items() if f},
+            history=_history(t, i, cfg.history_steps, part_of), frames={m: f for m, f in frames.items() if f},
             facts=with_part(_label_facts(t, lab, cfg.step_facts), lab), expert_answer=format_step_answer(lab.action),
             expert_action=lab.action.to_dict(),
             objects=_objects(lab, cfg), **common,
@@ -432,6 +433,15 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
             facts["instruction_part"] = current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop")
         return facts
 
+    part_of = None
+    if parts and cfg.history_parts:
+        from ..history import part_phrase
+        from ..tasks.instructions import current_part
+
+        def part_of(s) -> str:
+            """A history entry's sentence: the one its step's rationale names."""
+            return part_phrase(current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop"))
+
     # episode
     k = max(1, cfg.episode_frames)
     picks = sorted({round(j * (len(t.steps) - 1) / max(1, k - 1)) for j in range(k)})
@@ -448,7 +458,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
             continue
         out["step"].append(AnnotationRequest(
             id=f"{src.key}-step-{s.step_index:04d}", granularity="step", step_index=s.step_index,
-            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
+            history=_history(t, i, cfg.history_steps, part_of), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
             facts=with_part(_step_facts(t, i, cfg.step_facts), s), expert_answer=format_step_answer(s.action),
             expert_action=s.action.to_dict(), objects=_objects(s, cfg), **common,
         ))
@@ -459,7 +469,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         from ..sim.expert import decoy_view_frames, stop_view_frames
 
         for kind, frames_of in (("stop_views", stop_view_frames), ("decoy_views", decoy_view_frames)):
-            out["step"].extend(_view_requests(src, t, folder, cfg, kind, frames_of, common, with_part))
+            out["step"].extend(_view_requests(src, t, folder, cfg, kind, frames_of, common, with_part, part_of))
     # nav
     for i, cmd in nav_segments(t, cfg.nav_max_cm, cfg.nav_max_deg, targets_only=True):
         s = t.steps[i]
@@ -467,7 +477,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         facts["nav_command"] = cmd.text()
         out["nav"].append(AnnotationRequest(
             id=f"{src.key}-nav-{s.step_index:04d}", granularity="nav", step_index=s.step_index,
-            history=_history(t, i, cfg.history_steps), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
+            history=_history(t, i, cfg.history_steps, part_of), frames=_step_frames(folder, t, i, cfg.history_frames, cfg.frame_stride),
             facts=facts, expert_answer=cmd.text(), objects=_objects(s, cfg), **common,
         ))
     for g in out:  # a sample needs at least one observation

@@ -22,6 +22,7 @@ import hashlib
 import random
 from typing import Any
 
+from ..history import PART_PREFIX, part_phrase
 from ..schema import format_output
 from .config import check_goal_claim_range
 from .teacher_base import TeacherReply
@@ -240,7 +241,7 @@ class TemplateTeacher:
                 if not part:
                     raise ValueError(f"{request.id}: the instruction-part layout needs the fact instruction_part "
                                      "(DataConfig.instruction_parts has no parts for this episode)")
-                parts.insert(0, "Now: " + part[0].lower() + part[1:])
+                parts.insert(0, PART_PREFIX + part_phrase(part))
             if g == "step":
                 parts.append(_decision(rng, f["action"]))
             else:

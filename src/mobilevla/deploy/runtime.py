@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from ..history import StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history, reasoning_part
 from ..types import TaskAction
 from .client import AuthError, ConnectionLost, InferReply, PolicyClient, ServerError
 from .config import RuntimeConfig
@@ -238,7 +238,8 @@ class RobotRuntime:
                     self.controller.send_command(action)
                 t_tx = time.perf_counter()
                 self.watchdog.feed()
-                history.append(history_entry(result.steps, pose_list(obs), action, nav_text(action, period or 0.25)))
+                history.append(history_entry(result.steps, pose_list(obs), action, nav_text(action, period or 0.25),
+                                             reasoning_part(reply.reasoning)))
                 del history[:-16]
                 t_hand = time.perf_counter()
                 rec = LatencyRecord.from_parts(

@@ -47,7 +47,7 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
-from ..history import FrameHistory, StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import FrameHistory, StopConfirmation, TurnCommitment, check_stop_confirmations, check_turn_commitment, history_entry, known_pose, nav_text, pose_list, prompt_history, reasoning_part
 from ..schema import sim_extras
 from ..types import PolicyOutput, TaskAction
 
@@ -251,7 +251,7 @@ class CheckpointPolicy:
         pose = pose_list(observation, info)
         if self.trace_dir is not None:
             self._write_trace(out, pose, observation)
-        self.history.append(history_entry(self.t, pose, action, nav_text(action, self.control_period_s)))
+        self.history.append(history_entry(self.t, pose, action, nav_text(action, self.control_period_s), reasoning_part(out.reasoning)))
         self.t += 1
         return out
 

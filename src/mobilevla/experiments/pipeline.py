@@ -104,13 +104,21 @@ class Pipeline:
         return DataConfig(mix=mix, seed=seed, step_facts=self.p.step_facts,
                           teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m,
                                                 instruction_part=self.p.instruction_part),
-                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts)
+                          object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts,
+                          history_parts=self.history_format == "nav_step_part" and self.p.instruction_part)
 
     @functools.cached_property
     def frame_stride(self) -> int:
         """The policy's RGB frame stride (model.rgb_frame_stride), which its step records must share."""
         cfg, _ = build_config(self.p, self.v)
         return int(cfg.model.rgb_frame_stride)
+
+    @functools.cached_property
+    def history_format(self) -> str:
+        """The policy's history format (model.history_format): nav_step_part needs the records'
+        history entries to carry their sentences (DataConfig.history_parts)."""
+        cfg, _ = build_config(self.p, self.v)
+        return str(cfg.model.history_format)
 
     def data(self, traj: dict[str, Any]) -> Path:
 
@@ -122,7 +130,8 @@ class Pipeline:
         # ("template-v3-goal-check" -> data-goal-check/, "template-v3-claim3m" -> data-claim3m/)
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
-                              + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else ""))
+                              + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else "")
+                              + ("-history-parts" if (hparts := self.history_format == "nav_step_part" and p.instruction_part) else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -137,6 +146,8 @@ class Pipeline:
             inputs["object_list"] = True
         if stride != 1:
             inputs["frame_stride"] = stride
+        if hparts:
+            inputs["history_parts"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:

@@ -136,18 +136,26 @@ class MobileVLAProcessor:
         each pair's executed command (``History: move forward 20 cm; turn left 15 degrees``),
         about a seventh of the tokens and without world-frame poses; ``nav_step`` adds the index
         of the step being decided, i.e. the time since the instruction was given
-        (``History (step 12): ...``), which the last few commands alone do not show."""
+        (``History (step 12): ...``), which the last few commands alone do not show;
+        ``nav_step_part`` adds the instruction's sentence the last step was carrying out, its
+        entry's ``part`` (``History (step 12; now: turn left at the black counter.): ...``): where
+        on the route the policy is, carried from one step to the next. ``json`` leaves ``part``
+        out (the authors' pairs have none)."""
         if history is None or history == [] or history == "":
             return ""
         fmt = getattr(self.cfg, "history_format", "json")
         if isinstance(history, str):
             h = history
-        elif fmt in ("nav", "nav_step") and isinstance(history, list) and all(isinstance(e, dict) for e in history):
+        elif fmt in ("nav", "nav_step", "nav_step_part") and isinstance(history, list) and all(isinstance(e, dict) for e in history):
             h = "; ".join(_nav_of(e) for e in history)
             last = history[-1].get("step")
-            if fmt == "nav_step" and isinstance(last, (int, float)) and not isinstance(last, bool):
-                return f"History (step {int(last) + 1}): {h}\n"
+            if fmt != "nav" and isinstance(last, (int, float)) and not isinstance(last, bool):
+                part = history[-1].get("part") if fmt == "nav_step_part" else None
+                now = f"; now: {part}" if isinstance(part, str) and part else ""
+                return f"History (step {int(last) + 1}{now}): {h}\n"
         elif fmt in HISTORY_FORMATS:
+            if isinstance(history, list):
+                history = [{k: v for k, v in e.items() if k != "part"} if isinstance(e, dict) else e for e in history]
             h = json.dumps(history, ensure_ascii=False, separators=(",", ":"))
         else:
             raise ValueError(f"model.history_format must be one of {list(HISTORY_FORMATS)}, got {fmt!r}")
@@ -308,7 +316,7 @@ class MobileVLAProcessor:
         return out
 
 
-HISTORY_FORMATS = ("json", "nav", "nav_step")
+HISTORY_FORMATS = ("json", "nav", "nav_step", "nav_step_part")
 PROMPT_LAYOUTS = ("instruction_last", "history_last")
 
 

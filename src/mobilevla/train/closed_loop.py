@@ -37,7 +37,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from ..history import FrameHistory, history_entry, known_pose, nav_text, pose_list, prompt_history
+from ..history import FrameHistory, history_entry, known_pose, nav_text, pose_list, prompt_history, reasoning_part
 from ..schema import sim_extras
 from ..types import Observation, TaskAction
 from .grpo_math import combine_rewards, group_advantages
@@ -107,8 +107,10 @@ class PromptLane:
         self._pose = pose
         return obs, hist
 
-    def record(self, action: TaskAction, observation: Observation, info: dict[str, Any]) -> None:
-        self.history.append(history_entry(self.t, pose_list(observation, info), action, nav_text(action, self.control_period_s)))
+    def record(self, action: TaskAction, observation: Observation, info: dict[str, Any], reasoning: str | None = None) -> None:
+        """The decision taken (``reasoning``: its rationale or completion, for the entry's ``part``)."""
+        self.history.append(history_entry(self.t, pose_list(observation, info), action, nav_text(action, self.control_period_s),
+                                          reasoning_part(reasoning)))
         self.t += 1
 
 
@@ -145,8 +147,8 @@ class _Rollout:
         obs, hist = self.lane.prepare(self.obs, self.info)
         return processor.encode(obs, self.ep.instruction, hist, action=target, granularity="step")
 
-    def apply(self, action: TaskAction) -> None:
-        self.lane.record(action, self.obs, self.info)
+    def apply(self, action: TaskAction, reasoning: str | None = None) -> None:
+        self.lane.record(action, self.obs, self.info, reasoning)
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
         self.done = terminated or truncated or len(self.infos) - 1 >= self.limit
@@ -245,7 +247,7 @@ class ClosedLoopGroups:
                              max_new_tokens=g.max_new_tokens, generator=generator, batched=True, action_source=g.action_source)
             for j, p in enumerate(live):
                 p.rows.append(len(exs) + j)
-                p.apply(_action(r.pred_velocity[j], r.pred_behavior[j]))
+                p.apply(_action(r.pred_velocity[j], r.pred_behavior[j]), r.texts[j])
             exs += r.examples
             parts["ids"].append(r.completion_ids)
             parts["mask"].append(r.completion_mask)

@@ -28,6 +28,8 @@ def test_history_entry_matches_the_data_engine():
     step = StepLabel(step_index=3, pose=Pose2D(1.2345, -0.5, 0.7071), action=a, nav_action="move forward 25 cm")
     traj = SimpleNamespace(steps=[step, step])
     assert history_entry(3, [1.2345, -0.5, 0.7071], a, "move forward 25 cm") == _history(traj, 1, 4)[0]
+    part = "turn left at the lamp."
+    assert history_entry(3, [1.2345, -0.5, 0.7071], a, "move forward 25 cm", part) == _history(traj, 1, 4, lambda s: part)[0]
 
 
 def test_episode_instruction():
@@ -72,6 +74,26 @@ def test_checkpoint_policy_act_history_and_trace(tiny_ckpt, tmp_path, iface):
     pol.reset(ep)
     pol.act(_obs(0), {"pose": Pose2D(0, 0, 0), "episode_id": "r2r-1"})
     assert len(read_traces(tmp_path)["r2r-1"]) == 1
+
+
+def test_the_policy_s_own_sentence_goes_into_its_next_prompt(tiny_ckpt):
+    """The sentence a decision's rationale names ("Now: ...") is its history entry's part, and
+    with model.history_format=nav_step_part the next prompt shows it, as the training records do."""
+    pol = CheckpointPolicy(seed=0, checkpoint=str(tiny_ckpt), history_steps=2)
+    pol.reset(SimpleNamespace(episode_id="r2r-1", instruction="Turn left at the lamp. Stop next to the sofa."))
+    go = TaskAction(0.0, 0.0, 1.6, "locomotion")
+    info = {"pose": Pose2D(0.0, 0.0, 0.0), "episode_id": "r2r-1"}
+    pol.prepare(_obs(0), info)
+    pol.finish(PolicyOutput("Now: turn left at the lamp. So I turn left on the spot.", "", go), _obs(0), info)
+    pol.finish(PolicyOutput("I turn left.", "", go), _obs(1), info)  # no sentence named: no part
+    assert pol.history[0]["part"] == "turn left at the lamp." and "part" not in pol.history[1]
+    _, _, hist = pol.prepare(_obs(1), info)
+    proc = pol.model.processor
+    proc.cfg.history_format = "nav_step_part"
+    try:
+        assert proc.history_text(hist[:1]).startswith("History (step 1; now: turn left at the lamp.): turn left")
+    finally:
+        proc.cfg.history_format = "nav_step"
 
 
 @pytest.mark.slow

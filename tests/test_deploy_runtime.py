@@ -3,6 +3,7 @@ MuJoCo simulator (in-process and through ``mobilevla robot run --robot sim``), e
 naming the simulated robot (a Go2 never gets the G1's grasp back), safety on scripted commands, the server killed mid-episode (the watchdog stops the robot) and
 reconnection with backoff."""
 
+import dataclasses
 import json
 import math
 import os
@@ -233,6 +234,24 @@ def test_requests_carry_the_history_in_the_training_data_form():
     # the same keys and shapes as a training sample's history
     t = SimpleNamespace(steps=[StepLabel(k, Pose2D(*e["pose"]), TaskAction.from_dict(e["action"]), e["nav_action"]) for k, e in enumerate(last)])
     assert [set(x) for x in _history(t, 3, 3)] == [set(e) for e in last]
+
+
+class _NamesItsSentence(_HistoryLog):
+    """A scripted backend whose rationale names the instruction's sentence being carried out."""
+
+    def infer_batch(self, observations, instructions, histories, robots=None):
+        outs = super().infer_batch(observations, instructions, histories, robots)
+        return [dataclasses.replace(o, reasoning="Now: walk past the sofa. So I walk forward.") for o in outs]
+
+
+def test_the_sentence_a_reply_names_travels_in_the_next_requests_history():
+    """The runtime keeps the sentence each reply's rationale named ("Now: ...") as its history
+    entry's part, as the evaluation does (model.history_format=nav_step_part shows it)."""
+    backend = _NamesItsSentence([TaskAction(0.8, 0.0, 0.0)])
+    with run_server_in_thread(backend, ServerConfig(port=0)) as h:
+        ctl = make_controller("sim", robot="go2", end_on_stop=False)
+        RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=3, history_steps=2)).run()
+    assert [[e["part"] for e in x] for x in backend.histories[1:]] == [["walk past the sofa."]] * 1 + [["walk past the sofa."] * 2]
 
 
 class _FixedMetadata(ScriptedBackend):

@@ -15,7 +15,7 @@ from . import protocol as P
 
 MAX_INSTRUCTION_CHARS = 4096  # R2R/RxR instructions are well under 3000 characters
 MAX_HISTORY_ENTRIES = 32  # the robot runtime sends 4 (runtime.history_steps)
-MAX_HISTORY_ENTRY_BYTES = 4096  # one entry, packed: step, pose, action, nav_action
+MAX_HISTORY_ENTRY_BYTES = 4096  # one entry, packed: step, pose, action, nav_action, part
 
 
 def check_text_fields(msg: dict[str, Any], max_instruction_chars: int, max_history_entries: int,

@@ -118,9 +118,9 @@ def test_study_is_quick_with_longer_sft_and_headlines_come_from_the_test_split()
     from mobilevla.experiments.ablations import ablation_presets
 
     q, s = asdict(PRESETS["quick"]), asdict(PRESETS["study"])
-    # study keeps the rationale it was measured with until the instruction part is measured on it
-    assert {k for k in q if q[k] != s[k]} == {"name", "sft_action_steps", "instruction_part"}
-    assert q["instruction_part"] and not s["instruction_part"]
+    # the same recipe: only SFT stage 2's length differs
+    assert {k for k in q if q[k] != s[k]} == {"name", "sft_action_steps"}
+    assert q["instruction_part"] and s["instruction_part"]
     assert q["vision_pretrain_steps"] == s["vision_pretrain_steps"] == 2400 and s["dagger_rounds"] == 0
     # the ablation tables' size, as they were measured
     assert PRESETS["medium"].vision_pretrain_steps == 800 and not PRESETS["medium"].instruction_part
@@ -185,5 +185,8 @@ def test_the_instruction_part_reaches_the_data_engine_for_every_training_episode
     assert cfg.teacher.instruction_part and sorted(cfg.instruction_parts) == [f"r2r-{k}" for k in range(1, 6)]
     for parts in cfg.instruction_parts.values():
         assert parts[-1][0].startswith("Stop") and current_part(parts, 0.0, at_goal=True) == parts[-1][0]
+    assert not cfg.history_parts  # the records' history entries carry no sentence with nav_step
     off = Pipeline(replace(p, instruction_part=False), Path("unused"))._data_config(mix=dict(p.mix), seed=0)
     assert not off.teacher.instruction_part and off.instruction_parts == {}
+    hist = replace(p, model_overrides=["model.history_format=nav_step_part"])
+    assert Pipeline(hist, Path("unused"))._data_config(mix=dict(p.mix), seed=0).history_parts

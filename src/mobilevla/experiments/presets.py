@@ -228,9 +228,9 @@ PRESETS: dict[str, ExperimentConfig] = {
 # docs/experiments/2026-12-22-turn-commitment.md), nor the two RGB frames one second apart
 # (model.rgb_frame_stride=4: 44.3 against 43.2, p = 0.65;
 # docs/experiments/2026-12-22-frames-one-second-apart.md).
-# Study keeps the rationale it was measured with (instruction_part off) until the instruction
-# part is measured on it.
-PRESETS["study"] = replace(PRESETS["quick"], name="study", sft_action_steps=6000, instruction_part=False)
+# With quick's instruction part (every step rationale opens with the sentence being carried out):
+# 50.5 against 43.2, p = 0.0023 (docs/experiments/2026-12-23-instruction-part-rationale.md).
+PRESETS["study"] = replace(PRESETS["quick"], name="study", sft_action_steps=6000)
 
 # quick's model and settings at about 40% of its training (48 train episodes, 800 vision
 # pretraining and 800 SFT-2 steps, the rationale without the instruction part, as its tables were
@@ -245,7 +245,8 @@ PRESETS["medium"] = replace(PRESETS["quick"], name="medium", vln_train={"r2r": 4
 # and G1 (10 trials per task) beside random, forward-only and the oracle on the same episodes
 PRESETS["multitask"] = replace(PRESETS["study"], name="multitask", vln_train={"r2r": 400, "rxr": 100}, quard_train_per_task=25,
                                g1_train_per_task=10, sft_long_steps=400, sft_action_steps=4000, rxr_episodes=200,
-                               quard_per_task=25, quard_model=True, g1_per_task=10, g1_model=True)
+                               quard_per_task=25, quard_model=True, g1_per_task=10, g1_model=True,
+                               instruction_part=False)  # as measured; QUARD and G1 instructions have no route sentences
 
 # multitask at test size: every task family in training and evaluation, a few episodes each
 PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", vln_train={"r2r": 2, "rxr": 1},

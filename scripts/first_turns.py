@@ -16,10 +16,11 @@ are policies' runs on the same episodes (``episodes.jsonl`` of ``mobilevla eval 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 from pathlib import Path
+
+from mobilevla.io import iter_jsonl
 
 
 def load(run: Path) -> dict[str, dict]:
@@ -27,12 +28,13 @@ def load(run: Path) -> dict[str, dict]:
     if not f.exists():
         raise SystemExit(f"{f}: no such file (expected an evaluation run folder)")
     out = {}
-    for i, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
-        try:
-            r = json.loads(line)
+    try:
+        for where, r in iter_jsonl(f):
+            if not isinstance(r, dict) or "episode_id" not in r:
+                raise ValueError(f"{where}: not an episode record (no episode_id)")
             out[str(r["episode_id"])] = r
-        except (json.JSONDecodeError, KeyError) as e:
-            raise SystemExit(f"{f}:{i}: not an episode record ({e})") from None
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     return out
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import statistics
 import sys
 from pathlib import Path
@@ -28,6 +27,7 @@ from pathlib import Path
 from mobilevla.experiments.episodes import vln_options
 from mobilevla.experiments.presets import PRESETS
 from mobilevla.history import reasoning_part
+from mobilevla.io import iter_jsonl
 from mobilevla.tasks.instructions import GOAL_PART_M, current_part
 from mobilevla.tasks.vln_suite import generate_vln_suite
 
@@ -47,10 +47,13 @@ def track(run: Path, parts: dict[str, list]) -> tuple[collections.Counter, list[
     endings: collections.Counter = collections.Counter()
     far_first: list[float] = []
     agree = total = 0
-    for n, line in enumerate(f.read_text(encoding="utf-8").splitlines(), 1):
-        r = json.loads(line)
-        if r.get("episode_id") not in parts:
-            raise SystemExit(f"{f}:{n}: episode {r.get('episode_id')!r} is not one of the split's first {len(parts)}")
+    try:
+        records = list(iter_jsonl(f))
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    for where, r in records:
+        if not isinstance(r, dict) or r.get("episode_id") not in parts:
+            raise SystemExit(f"{where}: not an episode of the split's first {len(parts)}")
         p = parts[r["episode_id"]]
         named = [reasoning_part(t) or "" for t in r["reasoning"]]
         dist = r["geodesic_distances"]

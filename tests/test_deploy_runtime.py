@@ -251,7 +251,8 @@ def test_the_sentence_a_reply_names_travels_in_the_next_requests_history():
     with run_server_in_thread(backend, ServerConfig(port=0)) as h:
         ctl = make_controller("sim", robot="go2", end_on_stop=False)
         RobotRuntime(ctl, PolicyClient(h.url), "go", RuntimeConfig(control_rate_hz=0, max_steps=3, history_steps=2)).run()
-    assert [[e["part"] for e in x] for x in backend.histories[1:]] == [["walk past the sofa."]] * 1 + [["walk past the sofa."] * 2]
+    said = "walk past the sofa."
+    assert [[e["part"] for e in x] for x in backend.histories[1:]] == [[said], [said, said]]
 
 
 class _FixedMetadata(ScriptedBackend):

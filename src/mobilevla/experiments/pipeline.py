@@ -105,20 +105,24 @@ class Pipeline:
                           teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m,
                                                 instruction_part=self.p.instruction_part),
                           object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts,
-                          history_parts=self.history_format == "nav_step_part" and self.p.instruction_part)
+                          history_parts=self.history_parts)
 
     @functools.cached_property
+    def _model_config(self):
+        """The policy's model config, which its step records must match."""
+        cfg, _ = build_config(self.p, self.v)
+        return cfg.model
+
+    @property
     def frame_stride(self) -> int:
         """The policy's RGB frame stride (model.rgb_frame_stride), which its step records must share."""
-        cfg, _ = build_config(self.p, self.v)
-        return int(cfg.model.rgb_frame_stride)
+        return int(self._model_config.rgb_frame_stride)
 
-    @functools.cached_property
-    def history_format(self) -> str:
-        """The policy's history format (model.history_format): nav_step_part needs the records'
-        history entries to carry their sentences (DataConfig.history_parts)."""
-        cfg, _ = build_config(self.p, self.v)
-        return str(cfg.model.history_format)
+    @property
+    def history_parts(self) -> bool:
+        """Whether the records' history entries carry their sentences (DataConfig.history_parts):
+        model.history_format=nav_step_part shows them, with the instruction part on."""
+        return self._model_config.history_format == "nav_step_part" and self.p.instruction_part
 
     def data(self, traj: dict[str, Any]) -> Path:
 
@@ -131,7 +135,7 @@ class Pipeline:
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
                               + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else "")
-                              + ("-history-parts" if (hparts := self.history_format == "nav_step_part" and p.instruction_part) else ""))
+                              + ("-history-parts" if self.history_parts else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -146,7 +150,7 @@ class Pipeline:
             inputs["object_list"] = True
         if stride != 1:
             inputs["frame_stride"] = stride
-        if hparts:
+        if self.history_parts:
             inputs["history_parts"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])

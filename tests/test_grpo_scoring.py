@@ -87,3 +87,67 @@ def test_update_equal_across_scoring_modes(setup):
             assert stats[k] == pytest.approx(ref_stats[k], rel=1e-3, abs=1e-6), (mode, sb, k)
         for n, d in delta.items():
             torch.testing.assert_close(d, ref_delta[n], atol=1e-5, rtol=1e-3, msg=f"{mode} score_batch={sb}: {n}")
+
+
+def test_decoder_anchor_loss_by_hand():
+    from mobilevla.train.grpo_math import decoder_anchor_loss
+
+    v = torch.tensor([[0.5, 0.0, 0.2], [0.0, 0.0, 0.0]])
+    logits = torch.tensor([[0.0, 0.0], [1.0, -1.0]])
+    loss, stats = decoder_anchor_loss(v, logits, v.clone(), logits.clone())
+    assert float(loss) == 0.0 and stats["anchor_beh_kl"] == 0.0
+    ref_v = torch.tensor([[0.3, 0.1, -0.2], [0.0, 0.0, 0.0]])
+    ref_logits = torch.tensor([[0.0, 0.0], [-1.0, 1.0]])
+    loss, stats = decoder_anchor_loss(v, logits, ref_v, ref_logits, lambda_omega=0.5)
+    # row 0: L1 0.2 + 0.1 + 0.5 * 0.4 = 0.5, KL 0; row 1: KL(p_ref || p) with p = (s, 1 - s), p_ref = (1 - s, s)
+    s = torch.sigmoid(torch.tensor(2.0))
+    kl1 = float((1 - s) * torch.log((1 - s) / s) + s * torch.log(s / (1 - s)))
+    assert stats["anchor_loc"] == pytest.approx(0.25, abs=1e-6)
+    assert stats["anchor_beh_kl"] == pytest.approx(kl1 / 2, rel=1e-5)
+    assert float(loss) == pytest.approx(0.25 + kl1 / 2, rel=1e-5)
+
+
+def test_decoder_anchor_pulls_the_decoder_actions_back_to_the_reference(setup):
+    """With zero advantages and no KL the anchor is the whole loss: one step from a perturbed
+    policy brings the frozen decoder's actions on the scored rows closer to pi_ref's, and moves
+    only the backbone's trainable weights (the decoder stays frozen)."""
+    from mobilevla.train.grpo import frozen_reference
+    from mobilevla.train.grpo_math import decoder_anchor_loss
+    from mobilevla.train.scoring import completion_logprobs_and_actions, grpo_update
+    from mobilevla.train.sft import make_accelerator
+
+    pol, seqs, _ = setup
+    ref = frozen_reference(pol)
+    model = copy.deepcopy(pol)
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in model.parameters():
+            if p.requires_grad:
+                p.add_(torch.randn(p.shape, generator=gen) * 0.05)
+
+    def anchor_now():
+        model.eval()
+        with torch.no_grad():
+            _, v, b = completion_logprobs_and_actions(model, seqs, 0, len(seqs))
+            _, rv, rb = completion_logprobs_and_actions(ref, seqs, 0, len(seqs))
+        return float(decoder_anchor_loss(v, b, rv, rb)[0])
+
+    with torch.no_grad():
+        _, v0, b0 = completion_logprobs_and_actions(ref, seqs, 0, len(seqs))
+        _, v1, b1 = completion_logprobs_and_actions(copy.deepcopy(ref), seqs, 0, len(seqs))
+    assert float(decoder_anchor_loss(v1, b1, v0, b0)[0]) == 0.0  # the same weights act the same
+    before = anchor_now()
+    assert before > 0
+    g = load_config(overrides=MICRO + ["grpo.beta=0", "grpo.decoder_anchor=1.0", "grpo.epochs_per_batch=1",
+                                        "grpo.max_grad_norm=0", "grpo.score_batch=5"]).grpo
+    frozen = {n: p.detach().clone() for n, p in model.decoder.named_parameters()}
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    stats = grpo_update(model, ref, seqs, torch.zeros(len(seqs)), g, torch.optim.SGD(params, lr=0.002), make_accelerator(False), params)
+    assert stats["anchor"] == pytest.approx(before, rel=1e-4)  # measured before the step, on the same rows
+    assert {"anchor_beh_kl", "anchor_loc"} <= stats.keys()
+    assert anchor_now() < before
+    assert all(torch.equal(p, frozen[n]) for n, p in model.decoder.named_parameters())
+    g0 = load_config(overrides=MICRO + ["grpo.beta=0", "grpo.epochs_per_batch=1", "grpo.max_grad_norm=0"]).grpo
+    assert "anchor" not in grpo_update(copy.deepcopy(model), ref, seqs, torch.zeros(len(seqs)), g0,
+                                       torch.optim.SGD(params, lr=0.2), make_accelerator(False), params)

@@ -88,6 +88,11 @@ class GRPOConfig:
     beta: float = 0.04  # KL to the frozen reference (k3 estimator)
     clip_eps: float = 0.2
     epochs_per_batch: int = 1  # optimisation epochs per rollout batch; >1 lets the clipped ratio act
+    # Not in the paper. Weight of the decoder anchor: on every scored row the frozen decoder's
+    # action from the policy's states is pulled to its action from pi_ref's states (behavior KL +
+    # velocity L1), so the policy changes its actions through the text it writes, not by moving
+    # the states the frozen decoder reads. 0 = off (the paper). Scores the rows the repeated way.
+    decoder_anchor: float = 0.0
     lambda_mov: float = 1.0
     lambda_beh: float = 1.0
     lambda_fmt: float = 0.2

@@ -206,7 +206,7 @@ def train_grpo(
         ref_dir = out_dir / "reference"
         policy = load_policy(cfg, resume, None)
         ref = load_policy(cfg, ref_dir, None) if ref_dir.exists() else None
-        if ref is None and obj.reference and g.beta != 0.0:
+        if ref is None and obj.reference and (g.beta != 0.0 or g.decoder_anchor > 0):
             raise FileNotFoundError(f"cannot resume {resume}: the frozen reference {ref_dir} is missing")
     else:
         if policy is None:
@@ -217,7 +217,7 @@ def train_grpo(
     policy.set_stage("grpo")
     policy.train()
     policy.to(acc.device)
-    if ref is None and obj.reference and g.beta != 0.0:
+    if ref is None and obj.reference and (g.beta != 0.0 or g.decoder_anchor > 0):
         ref = frozen_reference(policy)
         if main:
             out_dir.mkdir(parents=True, exist_ok=True)

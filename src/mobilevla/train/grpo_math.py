@@ -181,7 +181,24 @@ def grpo_loss(
     return loss, stats
 
 
+def decoder_anchor_loss(velocity: torch.Tensor, behavior_logits: torch.Tensor, ref_velocity: torch.Tensor,
+                        ref_behavior_logits: torch.Tensor, lambda_omega: float = 0.5) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean over rows of KL(p_ref || p_theta) of the behavior head plus the velocity distance
+    |v - v_ref|_1 + lambda_omega |omega - omega_ref| (the action loss's form).
+
+    velocity, ref_velocity: (M, 3); behavior_logits, ref_behavior_logits: (M, K). Zero exactly
+    when the decoder acts the same on both sets of states."""
+    logp = behavior_logits.float().log_softmax(-1)
+    ref_logp = ref_behavior_logits.float().log_softmax(-1)
+    kl = (ref_logp.exp() * (ref_logp - logp)).sum(-1)  # (M,)
+    v, rv = velocity.float(), ref_velocity.float()
+    loc = (v[:, :2] - rv[:, :2]).abs().sum(-1) + lambda_omega * (v[:, 2] - rv[:, 2]).abs()  # (M,)
+    loss = (kl + loc).mean()
+    return loss, {"anchor": float(loss.detach()), "anchor_beh_kl": float(kl.detach().mean()), "anchor_loc": float(loc.detach().mean())}
+
+
 __all__ = [
+    "decoder_anchor_loss",
     "selective_log_softmax",
     "rewards_to_tensor",
     "combine_rewards",

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 import torch
 import torch.nn.functional as F
 
-from .grpo_math import grpo_loss
+from .grpo_math import decoder_anchor_loss, grpo_loss
 from .rollout import gather_completion, scoring_batch
 
 SCORING = ("shared", "repeated", "sequential")
@@ -131,6 +131,22 @@ def completion_logprobs(model, seqs: Sequences, start: int, stop: int, mode: str
     return F.pad(lp, (0, T - w))
 
 
+def completion_logprobs_and_actions(model, seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rows ``start .. stop - 1`` scored the ``repeated`` way, with the decoder run on each
+    row's teacher-forced states (H_obs and the completion's reasoning tokens, as it acts):
+    ((m, T) log-probs, (m, 3) velocity, (m, K) behavior logits)."""
+    policy = getattr(model, "module", model)
+    mask = seqs.completion_mask[start:stop]
+    T = mask.shape[1]
+    w = max(1, int(mask.sum(-1).max()))
+    ids, mask = seqs.completion_ids[start:stop, :w], mask[:, :w]
+    batch, pos = scoring_batch(policy.processor, seqs.examples[start:stop], ids, mask, seqs.reasoning_mask[start:stop, :w])
+    out = model(batch, run_decoder=False)
+    dec = policy.decoder(*policy.decoder_inputs(out["hidden"], batch))
+    lp = gather_completion(out["token_logprobs"], pos, mask)
+    return F.pad(lp, (0, T - w)), dec.velocity.float(), dec.behavior_logits.float()
+
+
 def score_all(model, seqs: Sequences, chunks: Sequence[tuple[int, int]], mode: str) -> torch.Tensor:
     """(M, T) log-probs of every row, without gradients."""
     with torch.no_grad():
@@ -146,12 +162,22 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
     log-probs: ratio 1). Each epoch accumulates the gradient over the forward chunks, then
     takes one optimizer step. ``scoring`` overrides ``gcfg.scoring``."""
     mode = scoring or gcfg.scoring
-    if mode == "shared" and (acc.num_processes > 1 or seqs.group_size == 1):
-        mode = "repeated"  # the DDP wrapper's forward carries the gradient sync; nothing to share
+    anchor = float(getattr(gcfg, "decoder_anchor", 0.0))
+    if mode == "shared" and (acc.num_processes > 1 or seqs.group_size == 1 or anchor > 0):
+        mode = "repeated"  # the DDP wrapper's forward carries the gradient sync; nothing to share; the anchor's decoder pass
     M = len(seqs)
     chunks = row_chunks(M, seqs.group_size, mode, gcfg.score_batch)
     mask = seqs.completion_mask
-    ref_logp = score_all(ref, seqs, chunks, mode) if gcfg.beta != 0.0 else None
+    ref_logp, ref_act = None, None
+    if anchor > 0:
+        if ref is None:
+            raise ValueError("grpo.decoder_anchor > 0 needs the frozen reference policy")
+        with torch.no_grad():
+            scored = [completion_logprobs_and_actions(ref, seqs, a, b) for a, b in chunks]
+        ref_logp = torch.cat([s[0] for s in scored]) if gcfg.beta != 0.0 else None
+        ref_act = [(s[1], s[2]) for s in scored]
+    elif gcfg.beta != 0.0:
+        ref_logp = score_all(ref, seqs, chunks, mode)
     old_logp = None
     if gcfg.epochs_per_batch > 1:  # pi_old: the policy that sampled, re-scored by teacher forcing
         was_training = model.training
@@ -162,14 +188,22 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
     clip_fracs = []
     for _ in range(gcfg.epochs_per_batch):
         optimizer.zero_grad(set_to_none=True)
-        parts = []
-        for a, b in chunks:
+        parts, anchor_parts = [], []
+        for c, (a, b) in enumerate(chunks):
             with acc.autocast():
-                lp = completion_logprobs(model, seqs, a, b, mode)  # (m, T)
+                if ref_act is not None:
+                    lp, vel, beh = completion_logprobs_and_actions(model, seqs, a, b)  # (m, T), (m, 3), (m, K)
+                else:
+                    lp = completion_logprobs(model, seqs, a, b, mode)  # (m, T)
                 old = lp.detach() if old_logp is None else old_logp[a:b].to(lp.device)
                 ref_c = ref_logp[a:b].to(lp.device) if ref_logp is not None else None
                 loss_c, _ = grpo_loss(lp, old, ref_c, advantages[a:b].to(lp.device), mask[a:b].to(lp.device),
                                       clip_eps=gcfg.clip_eps, beta=gcfg.beta)
+                if ref_act is not None:
+                    rv, rb = ref_act[c]
+                    anchor_c, astats = decoder_anchor_loss(vel, beh, rv.to(vel.device), rb.to(beh.device))
+                    loss_c = loss_c + anchor * anchor_c
+                    anchor_parts.append((b - a, astats))
             acc.backward(loss_c * ((b - a) / M))  # chunks weighted by their rows: the gradient of the M-row loss
             parts.append(lp.detach())
         logp = torch.cat(parts)  # (M, T)
@@ -180,6 +214,9 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
             stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
         optimizer.step()
         clip_fracs.append(stats["clip_frac"])
+        for key in ("anchor", "anchor_beh_kl", "anchor_loc"):  # the row-weighted mean over the chunks
+            if anchor_parts:
+                stats[key] = sum(n * st[key] for n, st in anchor_parts) / M
         with torch.no_grad():  # how far pi_theta has moved from pi_old on this batch (0 in the first epoch)
             m = mask.to(logp.device).bool()
             ratio = (logp - old)[m].exp()
@@ -191,4 +228,4 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
     return stats
 
 
-__all__ = ["SCORING", "LENGTH_BUCKETS", "Sequences", "row_chunks", "shared_prefix_logprobs", "completion_logprobs", "score_all", "grpo_update"]
+__all__ = ["SCORING", "LENGTH_BUCKETS", "Sequences", "row_chunks", "shared_prefix_logprobs", "completion_logprobs", "completion_logprobs_and_actions", "score_all", "grpo_update"]

@@ -328,3 +328,41 @@ def test_a_checkpoint_saved_before_prompt_layout_loads_with_the_older_order(tmp_
     old = MobileVLAPolicy.from_pretrained(tmp_path / "new")
     assert old.cfg.model.prompt_layout == "history_last"
     assert old.processor.prompt_text("Go to the door.", None) == "Mode: step\nInstruction: Go to the door.\n"
+
+
+def test_history_behaviors_tell_a_carrying_g1_from_one_walking_to_the_object(tmp_path):
+    """On the G1 expert's own pick-and-place trajectory (the real simulator, no rendering) a
+    late transport step and an early walking step have the same nav history, as far as the
+    commands go; ``model.history_behaviors`` names the behavior and tells them apart."""
+    from mobilevla.config import load_config
+    from mobilevla.data.plan_expert import record_plan_trajectory
+    from mobilevla.data.simsource import family_episodes
+    from mobilevla.history import trajectory_history
+    from mobilevla.model import MobileVLAPolicy
+    from mobilevla.tasks.suites import make_env
+
+    ep = next(e for e in family_episodes("g1", 12) if e.meta["task"] == "pick_place")
+    env = make_env("g1", 32)
+    try:
+        t = record_plan_trajectory(env, ep, tmp_path / ep.episode_id)
+    finally:
+        env.close()
+    beh = [s.action.behavior for s in t.steps]
+    first_transport = beh.index("transport")
+    fwd = ["move forward 25 cm"] * 4
+
+    def four_forward(i):
+        return [s.nav_action for s in t.steps[i - 4:i]] == fwd
+
+    walking = next(i for i in range(4, first_transport) if four_forward(i))  # walking to the object
+    carrying = next(i for i in range(first_transport + 4, len(beh)) if four_forward(i) and beh[i - 4:i] == ["transport"] * 4)
+    cfg = load_config("tiny", overrides=["model.hidden_size=32", "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64",
+                                         "model.vocab_size=300", "model.history_format=nav"])
+    proc = MobileVLAPolicy.build(cfg).processor
+    h_walk, h_carry = trajectory_history(t.steps, walking, 4), trajectory_history(t.steps, carrying, 4)
+    assert proc.history_text(h_walk) == proc.history_text(h_carry)  # the commands alone do not show the held object
+    proc.cfg.history_behaviors = True
+    assert proc.history_text(h_walk) != proc.history_text(h_carry)
+    assert proc.history_text(h_carry).count("transport: ") == 4 and "transport" not in proc.history_text(h_walk)
+    after_lift = proc.history_text(trajectory_history(t.steps, first_transport, 4))
+    assert "lift: " in after_lift and "grasp: " in after_lift

@@ -71,6 +71,11 @@ class ModelConfig:
     # commands ("move forward 20 cm; turn left 15 degrees"), ~7x fewer tokens, no world poses;
     # nav_step: nav plus the index of the step being decided ("History (step 12): ...")
     history_format: str = "json"
+    # nav formats: name the behavior of every entry that is neither locomotion nor stop before
+    # its command ("transport: move forward 25 cm", "grasp: stop"), as the authors' json pairs
+    # carry it. Without it a G1 walking while it holds an object (transport) and walking to it
+    # (locomotion) have the same history; off: the measured R2R presets (only locomotion and stop).
+    history_behaviors: bool = False
     # Order of the prompt after the observation tokens. instruction_last: mode, history,
     # instruction, so the instruction's goal ("Stop next to the pink chair.") always sits just
     # before the reasoning, whatever the history's length; history_last: mode, instruction,

@@ -140,14 +140,15 @@ class MobileVLAProcessor:
         ``nav_step_part`` adds the instruction's sentence the last step was carrying out, its
         entry's ``part`` (``History (step 12; now: turn left at the black counter.): ...``): where
         on the route the policy is, carried from one step to the next. ``json`` leaves ``part``
-        out (the authors' pairs have none)."""
+        out (the authors' pairs have none). ``model.history_behaviors`` names, in the nav formats, each
+        entry's behavior other than locomotion and stop ("transport: move forward 25 cm")."""
         if history is None or history == [] or history == "":
             return ""
         fmt = getattr(self.cfg, "history_format", "json")
         if isinstance(history, str):
             h = history
         elif fmt in ("nav", "nav_step", "nav_step_part") and isinstance(history, list) and all(isinstance(e, dict) for e in history):
-            h = "; ".join(_nav_of(e) for e in history)
+            h = "; ".join(_nav_of(e, getattr(self.cfg, "history_behaviors", False)) for e in history)
             last = history[-1].get("step")
             if fmt != "nav" and isinstance(last, (int, float)) and not isinstance(last, bool):
                 part = history[-1].get("part") if fmt == "nav_step_part" else None
@@ -320,11 +321,16 @@ HISTORY_FORMATS = ("json", "nav", "nav_step", "nav_step_part")
 PROMPT_LAYOUTS = ("instruction_last", "history_last")
 
 
-def _nav_of(entry: dict[str, Any]) -> str:
-    """One history entry as its executed command: ``nav_action``, else the action itself."""
-    if entry.get("nav_action"):
-        return str(entry["nav_action"])
+def _nav_of(entry: dict[str, Any], behaviors: bool = False) -> str:
+    """One history entry as its executed command: ``nav_action``, else the action itself;
+    ``behaviors``: the command after the entry's behavior when that is neither locomotion nor
+    stop ("transport: move forward 25 cm")."""
     a = entry.get("action") or {}
+    if entry.get("nav_action"):
+        b = a.get("behavior")
+        if behaviors and isinstance(b, str) and b not in ("locomotion", "stop"):
+            return f"{b}: {entry['nav_action']}"
+        return str(entry["nav_action"])
     v = a.get("velocity") or [0.0, 0.0, 0.0]
     return f"{a.get('behavior', 'locomotion')} ({', '.join(f'{float(x):.2f}' for x in v)})"
 

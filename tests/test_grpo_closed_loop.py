@@ -238,6 +238,15 @@ def test_cli_closed_loop(init_ckpt, tmp_path, capsys):
         from mobilevla.train.grpo import train_grpo
 
         train_grpo(load_config(overrides=CL + ["grpo.objective=ppo"]), [], tmp_path / "p", init=init_ckpt)
+    # the decoder anchor: logged per update, with pi_ref stored even without the KL term
+    anchored = sets + ["--set", "grpo.decoder_anchor=1.0", "--set", "grpo.beta=0"]
+    assert main(["train", "grpo", "--out", str(tmp_path / "a"), "--init", str(init_ckpt), *anchored]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["last"]
+    assert last["anchor"] >= 0 and last["anchor"] == pytest.approx(last["anchor_beh_kl"] + last["anchor_loc"], rel=1e-5)
+    assert (tmp_path / "a" / "reference" / "model.safetensors").exists()
+    with pytest.raises(ValueError, match="decoder_anchor"):
+        train_grpo(load_config(overrides=CL + ["grpo.objective=reward_sft", "grpo.mode=offline", "grpo.decoder_anchor=1.0"]), [], tmp_path / "r",
+                   init=init_ckpt)
 
 
 def test_curves_need_a_logged_update(tmp_path):

@@ -192,6 +192,8 @@ def train_grpo(
     if g.mode not in MODES:
         raise ValueError(f"unknown grpo.mode {g.mode!r}; expected one of {list(MODES)}")
     closed = g.mode == "closed_loop"
+    if g.decoder_anchor < 0 or (g.decoder_anchor > 0 and g.objective != "grpo"):
+        raise ValueError(f"grpo.decoder_anchor={g.decoder_anchor} applies to objective grpo with a weight >= 0, not {g.objective!r}")
     if closed and not obj.closed_loop:
         raise ValueError(f"grpo.mode=closed_loop trains with objective grpo, not {g.objective!r}")
     out_dir = Path(out_dir)

@@ -149,5 +149,7 @@ def test_decoder_anchor_pulls_the_decoder_actions_back_to_the_reference(setup):
     assert anchor_now() < before
     assert all(torch.equal(p, frozen[n]) for n, p in model.decoder.named_parameters())
     g0 = load_config(overrides=MICRO + ["grpo.beta=0", "grpo.epochs_per_batch=1", "grpo.max_grad_norm=0"]).grpo
-    assert "anchor" not in grpo_update(copy.deepcopy(model), ref, seqs, torch.zeros(len(seqs)), g0,
-                                       torch.optim.SGD(params, lr=0.2), make_accelerator(False), params)
+    plain = copy.deepcopy(model)
+    plain_params = [p for p in plain.parameters() if p.requires_grad]
+    assert "anchor" not in grpo_update(plain, ref, seqs, torch.zeros(len(seqs)), g0,
+                                       torch.optim.SGD(plain_params, lr=0.2), make_accelerator(False), plain_params)

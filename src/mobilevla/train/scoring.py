@@ -114,20 +114,32 @@ def shared_prefix_logprobs(policy, prompts: Sequence[dict[str, Any]], completion
     return out
 
 
+def _chunk(seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """Rows ``start .. stop - 1`` cut to this chunk's completion width w:
+    ((m, w) ids, (m, w) mask, the padded width T, w)."""
+    mask = seqs.completion_mask[start:stop]
+    w = max(1, int(mask.sum(-1).max()))
+    return seqs.completion_ids[start:stop, :w], mask[:, :w], mask.shape[1], w
+
+
+def _repeated_pass(model, seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, dict[str, Any], dict[str, torch.Tensor]]:
+    """Rows ``start .. stop - 1``, each with its own copy of the prompt, in one forward pass:
+    ((m, T) log-probs, 0 past each completion; the forward's output; its batch)."""
+    ids, mask, T, w = _chunk(seqs, start, stop)
+    policy = getattr(model, "module", model)
+    batch, pos = scoring_batch(policy.processor, seqs.examples[start:stop], ids, mask, seqs.reasoning_mask[start:stop, :w])
+    out = model(batch, run_decoder=False)
+    return F.pad(gather_completion(out["token_logprobs"], pos, mask), (0, T - w)), out, batch
+
+
 def completion_logprobs(model, seqs: Sequences, start: int, stop: int, mode: str) -> torch.Tensor:
     """(stop - start, T) log-probs of rows ``start .. stop - 1`` under ``model`` (a policy or its
     DDP wrapper), scored the ``mode`` way; 0 past each completion."""
-    policy = getattr(model, "module", model)
-    mask = seqs.completion_mask[start:stop]
-    T = mask.shape[1]
-    w = max(1, int(mask.sum(-1).max()))  # this chunk's completion width
-    ids, mask = seqs.completion_ids[start:stop, :w], mask[:, :w]
-    if mode == "shared":
-        G = seqs.group_size
-        lp = shared_prefix_logprobs(policy, seqs.examples[start:stop:G], ids, mask, G)
-    else:
-        batch, pos = scoring_batch(policy.processor, seqs.examples[start:stop], ids, mask, seqs.reasoning_mask[start:stop, :w])
-        lp = gather_completion(model(batch, run_decoder=False)["token_logprobs"], pos, mask)
+    if mode != "shared":
+        return _repeated_pass(model, seqs, start, stop)[0]
+    ids, mask, T, w = _chunk(seqs, start, stop)
+    G = seqs.group_size
+    lp = shared_prefix_logprobs(getattr(model, "module", model), seqs.examples[start:stop:G], ids, mask, G)
     return F.pad(lp, (0, T - w))
 
 
@@ -135,16 +147,10 @@ def completion_logprobs_and_actions(model, seqs: Sequences, start: int, stop: in
     """Rows ``start .. stop - 1`` scored the ``repeated`` way, with the decoder run on each
     row's teacher-forced states (H_obs and the completion's reasoning tokens, as it acts):
     ((m, T) log-probs, (m, 3) velocity, (m, K) behavior logits)."""
+    lp, out, batch = _repeated_pass(model, seqs, start, stop)
     policy = getattr(model, "module", model)
-    mask = seqs.completion_mask[start:stop]
-    T = mask.shape[1]
-    w = max(1, int(mask.sum(-1).max()))
-    ids, mask = seqs.completion_ids[start:stop, :w], mask[:, :w]
-    batch, pos = scoring_batch(policy.processor, seqs.examples[start:stop], ids, mask, seqs.reasoning_mask[start:stop, :w])
-    out = model(batch, run_decoder=False)
     dec = policy.decoder(*policy.decoder_inputs(out["hidden"], batch))
-    lp = gather_completion(out["token_logprobs"], pos, mask)
-    return F.pad(lp, (0, T - w)), dec.velocity.float(), dec.behavior_logits.float()
+    return lp, dec.velocity.float(), dec.behavior_logits.float()
 
 
 def score_all(model, seqs: Sequences, chunks: Sequence[tuple[int, int]], mode: str) -> torch.Tensor:
@@ -162,7 +168,7 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
     log-probs: ratio 1). Each epoch accumulates the gradient over the forward chunks, then
     takes one optimizer step. ``scoring`` overrides ``gcfg.scoring``."""
     mode = scoring or gcfg.scoring
-    anchor = float(getattr(gcfg, "decoder_anchor", 0.0))
+    anchor = float(gcfg.decoder_anchor)
     if mode == "shared" and (acc.num_processes > 1 or seqs.group_size == 1 or anchor > 0):
         mode = "repeated"  # the DDP wrapper's forward carries the gradient sync; nothing to share; the anchor's decoder pass
     M = len(seqs)
@@ -214,9 +220,8 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
             stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
         optimizer.step()
         clip_fracs.append(stats["clip_frac"])
-        for key in ("anchor", "anchor_beh_kl", "anchor_loc"):  # the row-weighted mean over the chunks
-            if anchor_parts:
-                stats[key] = sum(n * st[key] for n, st in anchor_parts) / M
+        if anchor_parts:  # the row-weighted mean over the chunks
+            stats.update({key: sum(n * st[key] for n, st in anchor_parts) / M for key in ("anchor", "anchor_beh_kl", "anchor_loc")})
         with torch.no_grad():  # how far pi_theta has moved from pi_old on this batch (0 in the first epoch)
             m = mask.to(logp.device).bool()
             ratio = (logp - old)[m].exp()

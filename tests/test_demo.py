@@ -140,11 +140,32 @@ def test_stages_after_a_dagger_round_depend_on_its_settings():
     assert dagger_round_keys("sft2", 1, replace(p)) == base  # the same settings reuse the folders
     # a round that differs in any DAgger field, or starts from another checkpoint, ends with
     # another checkpoint key, so the GRPO stage after it is not reused from the other run
-    for other in (replace(p, dagger_beta=0.0), replace(p, dagger_steps=3000), replace(p, dagger_episodes=100)):
+    for other in (replace(p, dagger_beta=0.0), replace(p, dagger_steps=3000), replace(p, dagger_episodes=100),
+                  replace(p, dagger_g1_per_task=2)):
         key, after = dagger_round_keys("sft2", 1, other)
         assert key != base[0] and after != base[1]
     assert dagger_round_keys("other-sft2", 1, p)[1] != base[1]
     assert dagger_round_keys("sft2", 2, p)[1] != base[1]
+
+
+def test_dagger_on_g1_trials_rolls_out_on_every_scenario_and_task():
+    from dataclasses import replace
+
+    from mobilevla.experiments.pipeline import dagger_episodes
+    from mobilevla.experiments.presets import PRESETS
+    from mobilevla.tasks.manipulation import G1_TASKS
+
+    p = replace(PRESETS["multitask"], dagger_rounds=1, dagger_episodes=0, dagger_g1_per_task=2)
+    eps = dagger_episodes(p)
+    pairs = {(e.meta["scenario"], e.meta["task"]) for e in eps}
+    assert pairs == {(sc, t) for sc, ts in G1_TASKS.items() for t in ts} and len(eps) == 2 * len(pairs)
+    assert all(e.suite == "g1" and e.robot == "g1" and e.split == "train" and e.plan for e in eps)
+    both = dagger_episodes(replace(p, dagger_episodes=3))
+    assert [e.suite for e in both[:3]] == ["r2r"] * 3 and both[3:] == eps
+    with pytest.raises(ValueError, match="dagger_episodes or dagger_g1_per_task"):
+        replace(p, dagger_g1_per_task=0)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        replace(p, dagger_g1_per_task=-1)
 
 
 def test_goal_claim_weight_reaches_both_sft_stages_and_only_them():

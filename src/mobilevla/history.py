@@ -67,9 +67,11 @@ def history_entry(step: int, pose: Sequence[float], action: TaskAction, nav_acti
 
 
 def trajectory_history(steps: Sequence[Any], i: int, n: int, part_of: Any = None) -> list[dict[str, Any]]:
-    """The ``n`` entries before step ``i`` of a trajectory's ``StepLabel`` list; ``part_of(label)``
-    (optional) names each entry's ``part``."""
-    return [history_entry(s.step_index, s.pose.to_list(), s.action, s.nav_action, part_of(s) if part_of else None)
+    """The ``n`` entries before step ``i`` of a trajectory's ``StepLabel`` list, each with the
+    command executed at its step (``executed`` where a policy's command ran instead of the
+    labelled one); ``part_of(label)`` (optional) names each entry's ``part``."""
+    return [history_entry(s.step_index, s.pose.to_list(), s.executed if getattr(s, "executed", None) is not None else s.action,
+                          s.nav_action, part_of(s) if part_of else None)
             for s in steps[max(0, i - n):i]]
 
 

@@ -54,6 +54,10 @@ class StepLabel:
     # random command that was executed, not the expert's choice. The step appears in the
     # histories of later steps but is never a training target.
     perturbed: bool = False
+    # policy rollouts (eval.rollouts): the command the policy executed at this step when it was
+    # not ``action`` (the expert's label there); later steps' histories show it, as the policy's
+    # own history does when it runs
+    executed: TaskAction | None = None
 
 
 @dataclass
@@ -103,6 +107,8 @@ def step_label_from_dict(d: dict[str, Any]) -> StepLabel:
     s = dict(d)
     s["pose"] = Pose2D(**s["pose"])
     s["action"] = TaskAction(**s["action"])
+    if s.get("executed") is not None:
+        s["executed"] = TaskAction(**s["executed"])
     s["objects_in_view"] = [ObjectInView(**o) for o in s.get("objects_in_view", [])]
     return StepLabel(**s)
 

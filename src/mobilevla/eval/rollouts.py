@@ -2,13 +2,16 @@
 (DAgger, Ross et al. 2011, as VLN-CE's baselines use it).
 
 A trained checkpoint drives the robot on training episodes; at every visited state the
-privileged expert (``sim.expert.ExpertPolicy``) writes the label it would act on there. With
-probability ``beta`` the expert's command is executed instead of the policy's (VLN-CE's
-``p``; ``beta = 1`` is plain expert data). Each rollout is written as a trajectory folder
-(``mobilevla.trajectory``, ``source = "policy-rollout"``) whose step ``action`` is the expert's
-label and whose ``nav_action`` is the motion actually executed, so the data engine's step
-records pair the states and executed-command history the policy will really see with the
-expert's decision there. Episodes are played in lockstep (one batched model call per step,
+privileged expert writes the label it would act on there: the simulator's expert
+(``sim.expert.ExpertPolicy``) on navigation and QUARD episodes, the G1 plan's oracle labelled by
+``data.plan_expert.PlanLabeller`` on G1 trials (its stages replan from wherever the robot is,
+and a skill stage waits until that skill has run). With probability ``beta`` the expert's
+command is executed instead of the policy's (VLN-CE's ``p``; ``beta = 1`` is plain expert
+data). Each rollout is written as a trajectory folder (``mobilevla.trajectory``,
+``source = "policy-rollout"``) whose step ``action`` is the expert's label, whose
+``nav_action`` is the motion actually executed and whose ``executed`` is the policy's command
+where that one ran, so the data engine's step records pair the states and executed-command
+history (behaviors included) the policy will really see with the expert's decision there. Episodes are played in lockstep (one batched model call per step,
 batch-invariant), and a folder with ``trajectory.json`` is skipped when run again.
 
     from mobilevla.eval.rollouts import record_policy_rollouts
@@ -48,13 +51,15 @@ def record_policy_rollouts(checkpoint: str | Path, episodes: Sequence[Any], out:
     load_checkpoint_policy(checkpoint, "decoder")  # fail early on a bad checkpoint
     folders = [out / episode_stem(e.episode_id) for e in episodes]
     todo = [e for e, f in zip(episodes, folders) if not (f / "trajectory.json").exists()]
+    # one robot per lockstep batch (a batch shares one pool of envs)
+    chunks = [c for robot in sorted({e.robot for e in todo}) for c in iter_chunks([e for e in todo if e.robot == robot], batch)]
     ex = as_executor(executor)
     in_process = ex.kind == "local" and workers <= 1
     opts = dict(checkpoint=str(Path(checkpoint).resolve()), out=str(out.resolve()), beta=beta, seed=seed, image_size=image_size,
                 visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac, max_steps=max_steps, label=str(checkpoint))
     done = 0
     try:
-        for names in map_unordered(_rollout_chunk, iter_chunks(todo, batch), workers=workers, executor=ex, extra=(opts,)):
+        for names in map_unordered(_rollout_chunk, chunks, workers=workers, executor=ex, extra=(opts,)):
             done += len(names)
             if progress:
                 print(f"  policy rollouts {done}/{len(todo)}", file=sys.stderr, flush=True)
@@ -71,7 +76,7 @@ def _rollout_chunk(chunk: Sequence[Any], opts: dict[str, Any]) -> list[str]:
 
     model = load_checkpoint_policy(opts["checkpoint"], "decoder")
     out = Path(opts["out"])
-    envs = _POOL.get("go2", len(chunk), opts["image_size"], True)
+    envs = _POOL.get(chunk[0].robot, len(chunk), opts["image_size"], True)
     lanes = [CheckpointPolicy(seed=opts["seed"], model=model, action_interface="decoder") for _ in chunk]
     pairs = [(e, out / episode_stem(e.episode_id)) for e in chunk]
     _play(envs, lanes, pairs, opts["beta"], opts["seed"], opts["visible_stop_m"], opts["face_turn_frac"], opts["label"],
@@ -92,8 +97,18 @@ class _Lane:
         self.obs, self.info = env.reset(options={"episode": ep.spec})
         after_reset(env)
         policy.reset(ep)
-        self.expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
+        if ep.suite == "g1":  # the trial's plan carried out by the oracle, labelled as the expert labels
+            from ..data.plan_expert import PlanLabeller
+            from ..tasks.oracle import TaskOracle
+
+            oracle = TaskOracle()
+            oracle.bind(env)
+            oracle.reset(ep)
+            self.expert = PlanLabeller(env, oracle)
+        else:
+            self.expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
         self.expert.reset()
+        self.infos = [self.info]
         self.rng = random.Random(f"{seed}:{ep.episode_id}")
         self.beta = beta
         self.limit = ep.max_steps if max_steps is None else min(ep.max_steps, max_steps)
@@ -111,8 +126,11 @@ class _Lane:
         use_expert = self.rng.random() < self.beta
         self.expert_steps += use_expert
         action = expert_action if use_expert else policy_action
+        if not use_expert:
+            label.executed = policy_action
         before = env.pose
         self.obs, _, term, trunc, self.info = env.step(action)
+        self.infos.append(self.info)
         label.nav_action = executed_nav_command(before, env.pose, self.info["action"]["behavior"], cfg.forward_step_m,
                                                 cfg.turn_step_deg).text()
         if expert_action.behavior != "locomotion" and action is expert_action:
@@ -125,14 +143,23 @@ class _Lane:
         from ..tasks.suites import SUCCESS_DISTANCE_M
 
         env, ep, info = self.env, self.ep, self.info
-        success = bool(info["stopped"] and info["geodesic_distance_m"] < SUCCESS_DISTANCE_M)
+        extras: dict[str, Any] = {}
+        if ep.suite == "g1":  # the suite's G1 rule (Nav. and Manip. in the same trial), as the plan's demonstrations store it
+            from ..tasks.suites import score_episode
+
+            score = score_episode(ep, self.infos, env)
+            success = bool(score["success"])
+            extras["g1"] = {k: score[k] for k in ("scenario", "task", "nav_success", "manip_success", "failure", "stages_done")}
+            extras["plan"] = ep.plan
+        else:
+            success = bool(info["stopped"] and info["geodesic_distance_m"] < SUCCESS_DISTANCE_M)
         (self.folder / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
         ref = [tuple(p) for p in ep.spec.reference_path] if ep.spec.reference_path else list(self.expert.reference_path)
         traj = Trajectory(
             episode_id=ep.spec.episode_id, split=ep.spec.split, embodiment=ep.spec.robot, instruction=ep.spec.instruction,
             scene_id=env.scene.scene_id, suite=ep.suite, steps=self.labels, success=success,
             goal_description=goal_description(env, ep.spec), source=SOURCE,
-            extras={**trajectory_extras(env, ep.spec, env.positions, ref, info["geodesic_distance_m"]),
+            extras={**trajectory_extras(env, ep.spec, env.positions, ref, info["geodesic_distance_m"]), **extras,
                     "rollout": {"checkpoint": checkpoint, "beta": self.beta, "expert_steps": self.expert_steps}},
         )
         traj.save(self.folder)

@@ -236,7 +236,7 @@ class Pipeline:
                 from ..data.engine import generate, load_sources
                 from ..eval.rollouts import record_policy_rollouts
 
-                eps = tiny_vln_episodes("r2r", "train", p.dagger_episodes, p)
+                eps = dagger_episodes(p)
                 folders = record_policy_rollouts(ckpt, eps, d / "trajectories", beta=beta, seed=p.seed, batch=p.eval_batch,
                                                  image_size=p.image_size, visible_stop_m=p.expert_visible_stop_m,
                                                  face_turn_frac=p.expert_face_turn_frac, max_steps=p.model_max_steps,
@@ -249,8 +249,10 @@ class Pipeline:
                 return {"dataset": str(res.dataset), "rollouts": len(folders), "rollout_success": ok, "stats": res.stats.get("final", {})}
 
             self.stages.total += 2
-            info = self.stages.run(f"DAgger round {r}: policy rollouts (beta {beta:g}) + expert labels", rdir / "rollouts", roll,
-                                   {"checkpoint": str(ckpt), "beta": beta, "episodes": p.dagger_episodes})
+            what = {"checkpoint": str(ckpt), "beta": beta, "episodes": p.dagger_episodes}
+            if p.dagger_g1_per_task:
+                what["g1_per_task"] = p.dagger_g1_per_task
+            info = self.stages.run(f"DAgger round {r}: policy rollouts (beta {beta:g}) + expert labels", rdir / "rollouts", roll, what)
             extra.append(Path(info["dataset"]))
             cfg, ov = build_config(p, self.v, [f"sft.max_steps={p.dagger_steps}", f"sft.progress={str(self.progress).lower()}"])
 
@@ -376,8 +378,22 @@ def dagger_round_keys(sft_key: str, r: int, p: ExperimentConfig) -> tuple[str, s
     """(the folder key of DAgger round ``r``, the key of the SFT checkpoint it ends with) after the
     SFT checkpoint keyed ``sft_key``. Both depend on every DAgger field, so the later stages (the
     next round, GRPO) of runs that differ only there never share a folder."""
-    key = key_of([sft_key, r, p.dagger_episodes, p.dagger_beta, p.dagger_steps])
+    fields = [sft_key, r, p.dagger_episodes, p.dagger_beta, p.dagger_steps]
+    if p.dagger_g1_per_task:  # keys of runs without G1 rollouts stay as they were
+        fields.append({"g1_per_task": p.dagger_g1_per_task})
+    key = key_of(fields)
     return key, key_of([key, "dagger", r])
+
+
+def dagger_episodes(p: ExperimentConfig) -> list:
+    """The training episodes DAgger rolls the policy out on: the first ``dagger_episodes``
+    R2R-style ones, then the first ``dagger_g1_per_task`` trials of each G1 scenario and task."""
+    eps = tiny_vln_episodes("r2r", "train", p.dagger_episodes, p) if p.dagger_episodes else []
+    if p.dagger_g1_per_task:
+        from ..tasks.suites import build_episodes
+
+        eps += build_episodes("g1", "train", p.dagger_g1_per_task)
+    return eps
 
 
 def write_experiment_config(p: ExperimentConfig, out: Path) -> Path:

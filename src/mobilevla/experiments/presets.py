@@ -85,9 +85,12 @@ class ExperimentConfig:
     # DAgger (eval.rollouts): after SFT stage 2, ``dagger_rounds`` rounds of rolling the current
     # policy out on the first ``dagger_episodes`` training episodes, labelling every visited state
     # with the expert (round r executes the expert's command with probability dagger_beta ** r,
-    # VLN-CE's schedule), and ``dagger_steps`` more SFT stage 2 steps on the aggregated data
+    # VLN-CE's schedule), and ``dagger_steps`` more SFT stage 2 steps on the aggregated data;
+    # ``dagger_g1_per_task``: also the first that many G1 training trials of each scenario and task
+    # (labelled by the plan's oracle; ``dagger_episodes=0`` then rolls out on G1 alone)
     dagger_rounds: int = 0
     dagger_episodes: int = 200
+    dagger_g1_per_task: int = 0
     dagger_beta: float = 0.5
     dagger_steps: int = 1000
     grpo_steps: int = 2
@@ -128,6 +131,11 @@ class ExperimentConfig:
         from ..data.config import check_goal_claim_range
 
         check_goal_claim_range(self.goal_claim_range_m, "experiment field goal_claim_range_m")
+        if self.dagger_episodes < 0 or self.dagger_g1_per_task < 0:
+            raise ValueError(f"experiment fields dagger_episodes and dagger_g1_per_task must be >= 0, got "
+                             f"{self.dagger_episodes} and {self.dagger_g1_per_task}")
+        if self.dagger_rounds > 0 and self.dagger_episodes == 0 and self.dagger_g1_per_task == 0:
+            raise ValueError("experiment field dagger_rounds > 0 needs dagger_episodes or dagger_g1_per_task > 0")
         if self.workers is not None and int(self.workers) < 1:
             raise ValueError(f"experiment field workers must be >= 1 or null, got {self.workers!r}")
 

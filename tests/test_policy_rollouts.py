@@ -1,6 +1,9 @@
 """DAgger's policy rollouts on G1 trials (eval.rollouts): the plan's oracle labels every state,
 and the history of the recorded steps is the one the policy saw."""
 
+import json
+from pathlib import Path
+
 import pytest
 
 pytestmark = pytest.mark.usefixtures("lockstep_ckpt")
@@ -32,6 +35,8 @@ def test_a_g1_rollout_that_always_executes_the_expert_is_the_plans_demonstration
     assert got.success and demo.success and got.extras["g1"] == demo.extras["g1"]
     assert {"reach", "grasp", "lift"} <= {s.action.behavior for s in got.steps}
     assert all(s.executed is None for s in got.steps)  # the expert's command ran at every step
+    steps = json.loads((Path(folder) / "trajectory.json").read_text())["steps"]
+    assert not any("executed" in s for s in steps)  # written as the expert's own files are
 
 
 def test_a_g1_rollout_of_the_policy_keeps_its_commands_in_the_history(lockstep_ckpt, tmp_path):

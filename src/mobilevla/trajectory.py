@@ -76,7 +76,11 @@ class Trajectory:
     version: int = TRAJECTORY_VERSION
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        for s in d["steps"]:  # ``executed`` only where a policy's command ran (the expert's files stay as they were)
+            if s.get("executed") is None:
+                s.pop("executed", None)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Trajectory":

@@ -11,8 +11,9 @@ data). Each rollout is written as a trajectory folder (``mobilevla.trajectory``,
 ``source = "policy-rollout"``) whose step ``action`` is the expert's label, whose
 ``nav_action`` is the motion actually executed and whose ``executed`` is the policy's command
 where that one ran, so the data engine's step records pair the states and executed-command
-history (behaviors included) the policy will really see with the expert's decision there. Episodes are played in lockstep (one batched model call per step,
-batch-invariant), and a folder with ``trajectory.json`` is skipped when run again.
+history (behaviors included) the policy will really see with the expert's decision there.
+Episodes are played in lockstep (one batched model call per step, batch-invariant, one robot
+per batch), and a folder with ``trajectory.json`` is skipped when run again.
 
     from mobilevla.eval.rollouts import record_policy_rollouts
     folders = record_policy_rollouts("runs/x/sft-action-*/final", episodes, "runs/x/dagger-1", beta=0.5)

@@ -4,11 +4,6 @@ and the history of the recorded steps is the one the policy saw."""
 import json
 from pathlib import Path
 
-import pytest
-
-pytestmark = pytest.mark.usefixtures("lockstep_ckpt")
-
-
 def _g1_trial():
     from mobilevla.tasks.suites import build_episodes
 
@@ -41,7 +36,7 @@ def test_a_g1_rollout_that_always_executes_the_expert_is_the_plans_demonstration
 
 def test_a_g1_rollout_of_the_policy_keeps_its_commands_in_the_history(lockstep_ckpt, tmp_path):
     from mobilevla.eval.rollouts import record_policy_rollouts
-    from mobilevla.history import trajectory_history
+    from mobilevla.history import history_entry, trajectory_history
     from mobilevla.trajectory import Trajectory
 
     ep = _g1_trial()
@@ -51,7 +46,6 @@ def test_a_g1_rollout_of_the_policy_keeps_its_commands_in_the_history(lockstep_c
     # the first stage walks to the manipulation site: every label is the oracle's locomotion
     assert {s.action.behavior for s in t.steps} == {"locomotion"}
     hist = trajectory_history(t.steps, 6, 6)
-    assert [h["action"]["behavior"] for h in hist] == [s.executed.behavior for s in t.steps]
-    assert [h["action"]["velocity"] for h in hist] == [[round(v, 2) + 0.0 for v in s.executed.velocity] for s in t.steps]
+    assert hist == [history_entry(s.step_index, s.pose.to_list(), s.executed, s.nav_action) for s in t.steps]
     assert any(s.executed != s.action for s in t.steps)  # the policy's commands, not the labels
     assert not t.success and t.extras["g1"]["nav_success"] is False

@@ -70,7 +70,7 @@ def trajectory_history(steps: Sequence[Any], i: int, n: int, part_of: Any = None
     """The ``n`` entries before step ``i`` of a trajectory's ``StepLabel`` list, each with the
     command executed at its step (``executed`` where a policy's command ran instead of the
     labelled one); ``part_of(label)`` (optional) names each entry's ``part``."""
-    return [history_entry(s.step_index, s.pose.to_list(), s.executed or s.action,
+    return [history_entry(s.step_index, s.pose.to_list(), s.action if s.executed is None else s.executed,
                           s.nav_action, part_of(s) if part_of else None)
             for s in steps[max(0, i - n):i]]
 

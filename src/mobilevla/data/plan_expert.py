@@ -37,6 +37,22 @@ class PlanLabeller(ExpertPolicy):
         return self.oracle.act(None, info)
 
 
+def plan_labeller(env, episode) -> PlanLabeller:
+    """The labeller of ``episode``'s plan on ``env`` (just reset to it), ready for its first step."""
+    oracle = TaskOracle()
+    oracle.bind(env)
+    oracle.reset(episode)
+    labeller = PlanLabeller(env, oracle)
+    labeller.reset()
+    return labeller
+
+
+def g1_extras(episode, score: dict[str, Any]) -> dict[str, Any]:
+    """A G1 trajectory's ``extras``: the suite's outcome (``score_episode``) and the plan."""
+    return {"g1": {k: score[k] for k in ("scenario", "task", "nav_success", "manip_success", "failure", "stages_done")},
+            "plan": episode.plan}
+
+
 def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajectory:
     """Play ``episode`` (a ``tasks.suites.EvalEpisode`` with its plan) with the oracle and write
     the trajectory folder (``mobilevla.trajectory`` format plus ``semantic_map.json``)."""
@@ -48,11 +64,7 @@ def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajecto
         (out / sub).mkdir(parents=True, exist_ok=True)
     obs, info = env.reset(options={"episode": spec})
     after_reset(env)
-    oracle = TaskOracle()
-    oracle.bind(env)
-    oracle.reset(episode)
-    labeller = PlanLabeller(env, oracle)
-    labeller.reset()
+    labeller = plan_labeller(env, episode)
 
     def save(obs, action, label):
         if env.config.render:
@@ -67,11 +79,10 @@ def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajecto
         scene_id=env.scene.scene_id, suite=suite, steps=labels, success=bool(score["success"]),
         goal_description=goal_description(env, spec), source="sim-expert",
         extras={**trajectory_extras(env, spec, list(env.positions), labeller.reference_path, info["geodesic_distance_m"]),
-                "g1": {k: score[k] for k in ("scenario", "task", "nav_success", "manip_success", "failure", "stages_done")},
-                "plan": episode.plan},
+                **g1_extras(episode, score)},
     )
     traj.save(out)
     return traj
 
 
-__all__ = ["PlanLabeller", "record_plan_trajectory"]
+__all__ = ["PlanLabeller", "plan_labeller", "g1_extras", "record_plan_trajectory"]

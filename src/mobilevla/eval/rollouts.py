@@ -99,16 +99,12 @@ class _Lane:
         after_reset(env)
         policy.reset(ep)
         if ep.suite == "g1":  # the trial's plan carried out by the oracle, labelled as the expert labels
-            from ..data.plan_expert import PlanLabeller
-            from ..tasks.oracle import TaskOracle
+            from ..data.plan_expert import plan_labeller
 
-            oracle = TaskOracle()
-            oracle.bind(env)
-            oracle.reset(ep)
-            self.expert = PlanLabeller(env, oracle)
+            self.expert = plan_labeller(env, ep)
         else:
             self.expert = ExpertPolicy(env, visible_stop_m=visible_stop_m, face_turn_frac=face_turn_frac)
-        self.expert.reset()
+            self.expert.reset()
         self.infos = [self.info]
         self.rng = random.Random(f"{seed}:{ep.episode_id}")
         self.beta = beta
@@ -146,12 +142,12 @@ class _Lane:
         env, ep, info = self.env, self.ep, self.info
         extras: dict[str, Any] = {}
         if ep.suite == "g1":  # the suite's G1 rule (Nav. and Manip. in the same trial), as the plan's demonstrations store it
+            from ..data.plan_expert import g1_extras
             from ..tasks.suites import score_episode
 
             score = score_episode(ep, self.infos, env)
             success = bool(score["success"])
-            extras["g1"] = {k: score[k] for k in ("scenario", "task", "nav_success", "manip_success", "failure", "stages_done")}
-            extras["plan"] = ep.plan
+            extras = g1_extras(ep, score)
         else:
             success = bool(info["stopped"] and info["geodesic_distance_m"] < SUCCESS_DISTANCE_M)
         (self.folder / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")

@@ -1,0 +1,83 @@
+"""scripts/g1_study.py on real G1 evaluation logs: the runner plays the oracle, forward-only and
+random on one test trial per scenario and task. The script's rates, failure counts and pooled
+paired counts are checked against the logs themselves, and bad input is refused by name."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    from mobilevla.eval.runner import RunConfig, run_suite
+    from mobilevla.tasks.suites import build_episodes
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    ev = tmp_path_factory.mktemp("g1")
+    eps = build_episodes("g1", "test", 1)
+    for b in ("oracle", "forward", "random"):
+        run_suite(RunConfig(policy=b, suite="g1", split="test", out=str(ev / b), seed=0, image_size=32), episodes=eps)
+    return ev
+
+
+def _study(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "g1_study.py"), *args], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+
+
+def _rows(run: Path) -> dict[str, dict]:
+    return {r["episode_id"]: r for r in map(json.loads, (run / "episodes.jsonl").read_text().splitlines())}
+
+
+def test_g1_study_counts_what_the_logs_hold(tmp_path, logs):
+    out = tmp_path / "summary.json"
+    res = _study("--runs", str(logs / "oracle"), str(logs / "random"), "--baseline", f"forward={logs / 'forward'}",
+                 "--baseline", f"swapped={logs / 'random'},{logs / 'oracle'}", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    s = json.loads(out.read_text())
+    oracle, rnd, fwd = _rows(logs / "oracle"), _rows(logs / "random"), _rows(logs / "forward")
+    o = s["runs"][str(logs / "oracle")]
+    assert o["trials"] == len(oracle) == 12
+    assert o["full"] == sum(r["success"] for r in oracle.values()) and o["full"] >= 11  # the oracle completes the plans
+    assert o["full_ci"][0] <= o["full_pct"] <= o["full_ci"][1]
+    assert o["first_manipulation"]["trials"] == 12  # every plan has a manipulation stage
+    r = s["runs"][str(logs / "random")]
+    assert sum(r["failures"].values()) == len(rnd) - r["full"]
+    assert r["nav_successes"] == sum(x["nav_success"] for x in rnd.values())
+    # one forward-only folder is the baseline of both runs: 24 pairs
+    f = s["baselines"]["forward"]
+    assert f["pairs"] == 24
+    assert f["full"]["only_a"] == sum(oracle[k]["success"] and not fwd[k]["success"] for k in oracle) + sum(
+        rnd[k]["success"] and not fwd[k]["success"] for k in rnd)
+    assert f["nav"]["only_b"] == sum(fwd[k]["nav_success"] and not oracle[k]["nav_success"] for k in oracle) + sum(
+        fwd[k]["nav_success"] and not rnd[k]["nav_success"] for k in rnd)
+    # one baseline folder per run, in order: oracle against random, random against oracle
+    w = s["baselines"]["swapped"]["full"]
+    assert w["only_a"] == w["only_b"] == sum(oracle[k]["success"] != rnd[k]["success"] for k in oracle)
+    assert "pooled against forward (24 pairs)" in res.stdout
+
+
+def test_g1_study_refuses_rows_without_g1_fields_unmatched_trials_and_missing_logs(tmp_path, logs):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    lines = (logs / "forward" / "episodes.jsonl").read_text().splitlines()
+    (bad / "episodes.jsonl").write_text(lines[0] + "\n" + '{"episode_id": "x"}\n')
+    res = _study("--runs", str(bad))
+    assert res.returncode != 0 and f"{bad / 'episodes.jsonl'}:2" in res.stderr and "not a G1 episode row" in res.stderr
+    part = tmp_path / "part"
+    part.mkdir()
+    (part / "episodes.jsonl").write_text("\n".join(lines[:5]) + "\n")
+    res = _study("--runs", str(part), "--baseline", f"forward={logs / 'forward'}")
+    assert res.returncode != 0 and "different trials" in res.stderr
+    res = _study("--runs", str(logs / "oracle"), "--baseline", f"two={logs / 'forward'},{logs / 'random'}")
+    assert res.returncode != 0 and "give 1 or one per --runs entry" in res.stderr
+    res = _study("--runs", str(tmp_path / "nowhere"))
+    assert res.returncode != 0 and "no such file" in res.stderr

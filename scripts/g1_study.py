@@ -48,6 +48,8 @@ def load_run(run: Path) -> dict[str, dict]:
         if missing:
             raise SystemExit(f"g1_study: {log}:{i}: not a G1 episode row (no {', '.join(missing)})")
         rows[r["episode_id"]] = r
+    if not rows:
+        raise SystemExit(f"g1_study: {log}: no episodes logged yet")
     return rows
 
 
@@ -80,7 +82,7 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
             far += i < len(geo) and geo[i] > far_m
     lo, hi = wilson_ci(full, n)
     return {
-        "trials": n, "full": full, "full_pct": 100.0 * full / n if n else 0.0, "full_ci": [100 * lo, 100 * hi],
+        "trials": n, "full": full, "full_pct": 100.0 * full / n, "full_ci": [100 * lo, 100 * hi],
         "nav_successes": sum(bool(r["nav_success"]) for r in rows.values()), "nav_pct": nav,
         "failures": dict(Counter(r.get("failure") for r in rows.values() if not r["success"]).most_common()),
         "behavior_pct": {b: 100.0 * c / decisions for b, c in behaviors.most_common()} if decisions else {},

@@ -81,3 +81,8 @@ def test_g1_study_refuses_rows_without_g1_fields_unmatched_trials_and_missing_lo
     assert res.returncode != 0 and "give 1 or one per --runs entry" in res.stderr
     res = _study("--runs", str(tmp_path / "nowhere"))
     assert res.returncode != 0 and "no such file" in res.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "episodes.jsonl").write_text("")
+    res = _study("--runs", str(empty))
+    assert res.returncode != 0 and "no episodes logged yet" in res.stderr

@@ -59,14 +59,14 @@ def first_manipulation(row: dict) -> int | None:
 
 
 def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
+    from mobilevla.eval.metrics import G1Outcome, g1_rates
     from mobilevla.eval.stats import wilson_ci
 
     n = len(rows)
     full = sum(bool(r["success"]) for r in rows.values())
-    nav = {}
-    for sc in SCENARIOS:
-        rs = [r for r in rows.values() if r["scenario"] == sc]
-        nav[sc] = 100.0 * sum(bool(r["nav_success"]) for r in rs) / len(rs) if rs else None
+    rates = g1_rates(G1Outcome(r["scenario"], r.get("task", ""), bool(r["nav_success"]), bool(r.get("manip_success")), r.get("failure"))
+                     for r in rows.values())
+    nav = {sc: 100.0 * rates[sc]["Nav"] if sc in rates else None for sc in SCENARIOS}
     behaviors = Counter(a.get("behavior") for r in rows.values() for a in r["actions"])
     decisions = sum(behaviors.values())
     firsts, claims, far = [], 0, 0

@@ -4,6 +4,7 @@ and the history of the recorded steps is the one the policy saw."""
 import json
 from pathlib import Path
 
+
 def _g1_trial():
     from mobilevla.tasks.suites import build_episodes
 

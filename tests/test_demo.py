@@ -211,3 +211,8 @@ def test_the_instruction_part_reaches_the_data_engine_for_every_training_episode
     assert not off.teacher.instruction_part and off.instruction_parts == {}
     hist = replace(p, model_overrides=["model.history_format=nav_step_part"])
     assert Pipeline(hist, Path("unused"))._data_config(mix=dict(p.mix), seed=0).history_parts
+    assert not cfg.task_parts  # every quick episode has route parts
+    # with QUARD or G1 episodes in training their task's sentence stands in for the route's
+    mt = replace(PRESETS["multitask"], vln_train={"r2r": 2}, instruction_part=True)
+    assert Pipeline(mt, Path("unused"))._data_config(mix=dict(p.mix), seed=0).task_parts
+    assert not Pipeline(replace(mt, instruction_part=False), Path("unused"))._data_config(mix=dict(p.mix), seed=0).task_parts

@@ -138,3 +138,49 @@ def test_qc_refuses_a_behavior_the_embodiment_does_not_have(engine_run):
         assert (res.failed_stage, res.reason) == ("action", "behavior not available to the embodiment"), (res.reason, res.detail)
         own = '<think>I go on.</think><answer>{"velocity": [0.0, 0.0, 0.0], "behavior": "stop"}</answer>'
         assert check(req, own, {}, vocab=vocab, qc=qc).failed_stage != "action"
+
+
+def test_a_g1_instruction_splits_into_the_pick_and_the_carry():
+    """Every G1 task's instruction as generated: pick is one part; search_pick, pick_place and
+    long_horizon two, the second started by the behavior where the task's phase changes, and
+    each part the instruction's own words (target and support with their colours in the first)."""
+    from mobilevla.tasks.manipulation import g1_instruction_parts
+
+    starts = {"pick": [None], "search_pick": [None, "reach"], "pick_place": [None, "transport"], "long_horizon": [None, "transport"]}
+    for ep in family_episodes("g1", 12):
+        text, task = ep.spec.instruction, ep.meta["task"]
+        parts = g1_instruction_parts(text)
+        assert [s for _, s in parts] == starts[task], (task, parts)
+        assert all(p.endswith(".") and p[0].isupper() for p, _ in parts), parts
+        words = " ".join(p for p, _ in parts).lower().replace(".", "").replace(",", "").replace(";", "").split()
+        assert set(words) <= set(text.lower().replace(".", "").replace(",", "").replace(";", "").split()), (text, parts)
+        name = text.split("up the ")[-1].split(" on the ")[0] if task != "search_pick" else text.split("Find the ")[1].split(";")[0]
+        assert name in parts[0][0], (name, parts)  # the target, with its colour, in the first part
+    assert g1_instruction_parts("Go to the green ball.") == [("Go to the green ball.", None)]
+
+
+def test_task_parts_give_every_step_of_an_episode_without_route_parts_its_sentence(engine_run):
+    """DataConfig.task_parts: a G1 pick-and-place step carries "Pick up the ... ." until the
+    object is carried, then "Place it on the ... ."; a QUARD step (and a VLN one without route
+    parts) its whole instruction; with the instruction-part teacher the rationale opens with it."""
+    from mobilevla.data.config import TeacherConfig
+    from mobilevla.data.requests import plan_requests
+
+    root, _, _ = engine_run
+    src = load_sources([root / "t"])
+    reqs = plan_requests(src, DataConfig(mix={"step": 1.0}, task_parts=True))
+    g1 = sorted((r for r in reqs if r.suite == "g1"), key=lambda r: r.step_index)
+    assert g1 and all("instruction_part" in r.facts for r in reqs)
+    first = next(r.step_index for r in g1 if r.facts["action"]["behavior"] == "transport")
+    pick, place = g1[0].facts["instruction_part"], g1[-1].facts["instruction_part"]
+    assert pick.startswith("Pick up the ") and place.startswith("Place it on the ")
+    assert all(r.facts["instruction_part"] == (pick if r.step_index < first else place) for r in g1 if not r.id.count("view"))
+    for r in reqs:
+        if r.suite != "g1":
+            assert r.facts["instruction_part"] == r.instruction.strip(), r.id
+    assert all("instruction_part" not in r.facts for r in plan_requests(src, DataConfig(mix={"step": 1.0})))
+    res = generate(src, root / "data-parts", DataConfig(task_parts=True, teacher=TeacherConfig(instruction_part=True)), progress=False)
+    recs = [json.loads(line) for line in res.dataset.read_text().splitlines()]
+    g1_steps = [r for r in recs if r["granularity"] == "step" and r["provenance"]["suite"] == "g1"]
+    assert g1_steps and all(r["output"].startswith("<think>Now: ") for r in recs if r["granularity"] in ("step", "nav"))
+    assert {r["output"][len("<think>Now: "):].split(".")[0] + "." for r in g1_steps} == {pick[:1].lower() + pick[1:], place[:1].lower() + place[1:]}

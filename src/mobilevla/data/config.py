@@ -111,6 +111,10 @@ class DataConfig:
     # each is carried out (tasks.instructions.Instruction.parts; the generated suites'
     # info["instruction_parts"]): step and nav samples then carry the current one as a fact
     instruction_parts: dict[str, list] = field(default_factory=dict)
+    # an episode without such parts (QUARD, G1, an imported one) carries its task's sentence as
+    # the fact instead: a G1 trial's by its phase (tasks.manipulation.g1_instruction_parts: the
+    # pick, then the carry), any other its whole instruction
+    task_parts: bool = False
     # step and nav samples' history entries also carry the sentence each past step's rationale
     # named (history.history_entry's "part"), for model.history_format=nav_step_part
     history_parts: bool = False

@@ -407,6 +407,31 @@ def _view_requests(src: SourceTrajectory, t: Trajectory, folder: Path, cfg: Data
     return out
 
 
+def task_parts(t: Trajectory) -> list[tuple[str, str | None]]:
+    """The sentences of an episode without route parts, each with the behavior that starts it
+    (None: from the first step): a G1 trial's pick and carry
+    (tasks.manipulation.g1_instruction_parts), any other's whole instruction."""
+    if t.suite == "g1":
+        from ..tasks.manipulation import g1_instruction_parts
+
+        return g1_instruction_parts(t.instruction)
+    return [(t.instruction.strip(), None)]
+
+
+def task_part_at(phases: list[tuple[str, str | None]], steps, s) -> str:
+    """The sentence of ``phases`` (``task_parts``) carried out at step label ``s`` of a trajectory
+    with ``steps``: the last one whose starting behavior has happened by then; the stop is the last
+    one's (as a route's stop is its goal sentence)."""
+    if s.action.behavior == "stop":
+        return phases[-1][0]
+    k = 0
+    for j, (_, start) in enumerate(phases[1:], 1):
+        first = next((x.step_index for x in steps if x.action.behavior == start), None)
+        if first is not None and s.step_index >= first:
+            k = j
+    return phases[k][0]
+
+
 def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[AnnotationRequest]]:
     from ..schema import format_step_answer
 
@@ -423,24 +448,32 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
     if not t.steps:
         return out
     parts = cfg.instruction_parts.get(t.episode_id)
+    phases = task_parts(t) if cfg.task_parts and not parts else None
 
-    def with_part(facts: dict[str, Any], s) -> dict[str, Any]:
-        """The instruction's sentence being carried out at step label ``s``
-        (tasks.instructions.current_part; the goal's sentence at the stop)."""
+    def sentence_at(s) -> str | None:
+        """The instruction's sentence being carried out at step label ``s``: the route's
+        (tasks.instructions.current_part; the goal's sentence at the stop) or the task's phase."""
         if parts:
             from ..tasks.instructions import current_part
 
-            facts["instruction_part"] = current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop")
+            return current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop")
+        if phases:
+            return task_part_at(phases, t.steps, s)
+        return None
+
+    def with_part(facts: dict[str, Any], s) -> dict[str, Any]:
+        sentence = sentence_at(s)
+        if sentence is not None:
+            facts["instruction_part"] = sentence
         return facts
 
     part_of = None
-    if parts and cfg.history_parts:
+    if (parts or phases) and cfg.history_parts:
         from ..history import part_phrase
-        from ..tasks.instructions import current_part
 
         def part_of(s) -> str:
             """A history entry's sentence: the one its step's rationale names."""
-            return part_phrase(current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop"))
+            return part_phrase(sentence_at(s))
 
     # episode
     k = max(1, cfg.episode_frames)

@@ -105,7 +105,13 @@ class Pipeline:
                           teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m,
                                                 instruction_part=self.p.instruction_part),
                           object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts,
-                          history_parts=self.history_parts)
+                          task_parts=self.task_parts, history_parts=self.history_parts)
+
+    @property
+    def task_parts(self) -> bool:
+        """Whether episodes without route sentences (QUARD, G1) carry their task's sentence
+        (DataConfig.task_parts): with the instruction part on and such episodes in training."""
+        return self.p.instruction_part and (self.p.quard_train_per_task > 0 or self.p.g1_train_per_task > 0)
 
     @functools.cached_property
     def _model_config(self):
@@ -135,7 +141,7 @@ class Pipeline:
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
                               + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else "")
-                              + ("-history-parts" if self.history_parts else ""))
+                              + ("-history-parts" if self.history_parts else "") + ("-task-parts" if self.task_parts else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -152,6 +158,8 @@ class Pipeline:
             inputs["frame_stride"] = stride
         if self.history_parts:
             inputs["history_parts"] = True
+        if self.task_parts:
+            inputs["task_parts"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:

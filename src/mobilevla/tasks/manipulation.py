@@ -243,6 +243,34 @@ def _try_episode(scenario: str, task: str, split: str, seed: int, index: int, sa
     return goal, (float(start[0]), float(start[1]), float(yaw)), plan, instr, o.object_id
 
 
+def g1_instruction_parts(instruction: str) -> list[tuple[str, str | None]]:
+    """The sentences a G1 instruction is carried out in, each with the behavior that starts it
+    (None: the first, from the first step), split where the task's phase changes:
+
+    * ``pick``: the whole instruction, one part;
+    * ``search_pick``: "Find the ...; it is on the ... in the ...." until the first ``reach``,
+      then "Pick it up and lift it.";
+    * ``pick_place``: "Pick up the ... on the ...." until the first ``transport`` (the object is
+      lifted and carried), then "Place it on the ....";
+    * ``long_horizon``: "Go to the ..., pick up the ... on the ...." until the first
+      ``transport``, then "Carry it to the ... and put it on the ....".
+
+    Each part is a sentence of the instruction's own words, so a rationale that opens with it
+    names the target and its support with their colours. An instruction of another form is one
+    part."""
+    s = instruction.strip()
+    if " and place it on " in s:
+        a, b = s.split(" and place it on ", 1)
+        return [(a + ".", None), ("Place it on " + b, "transport")]
+    if ", carry it to " in s:
+        a, b = s.split(", carry it to ", 1)
+        return [(a + ".", None), ("Carry it to " + b, "transport")]
+    if s.startswith("Find the ") and ". Pick it up" in s:
+        a, b = s.split(". ", 1)
+        return [(a + ".", None), (b, "reach")]
+    return [(s, None)]
+
+
 def _choose_place(scene, grid, comp, task, o, sup, site):
     """(place_xy, stand point, yaw, support) for carrying ``o``: the nearest other surface
     (pick_place) or the farthest one in another room (long_horizon); None when none fits."""

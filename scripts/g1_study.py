@@ -10,7 +10,9 @@ Per run: the Full success with its Wilson interval, Nav. per scenario, the failu
 the share of each behavior among the decisions, the first manipulation behavior (the median
 step and the number of trials that have one) and, at that step, how often the reasoning claims
 the goal in view and how often that claim is made more than ``--far-m`` from the goal (the
-geodesic distance the log records). Per ``--baseline NAME=RUN[,RUN...]`` (one run shared by every
+geodesic distance the log records), and how many decisions' reasoning opens with a sentence
+("Now: ...") and how many of those with one of the trial's own instruction parts
+(``tasks.manipulation.g1_instruction_parts``). Per ``--baseline NAME=RUN[,RUN...]`` (one run shared by every
 ``--runs`` entry, or one per entry, same trials): exact McNemar on Full and on Nav. success over
 all (seed, trial) pairs.
 """
@@ -80,6 +82,7 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
             claims += 1
             geo = r.get("geodesic_distances") or []
             far += i < len(geo) and geo[i] > far_m
+    opened, own = opening_sentences(rows)
     lo, hi = wilson_ci(full, n)
     return {
         "trials": n, "full": full, "full_pct": 100.0 * full / n, "full_ci": [100 * lo, 100 * hi],
@@ -88,7 +91,25 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
         "behavior_pct": {b: 100.0 * c / decisions for b, c in behaviors.most_common()} if decisions else {},
         "first_manipulation": {"trials": len(firsts), "median_step": statistics.median(firsts) if firsts else None,
                                "goal_claims": claims, f"claims_over_{far_m:g}_m": far},
+        "openings": {"decisions": decisions, "opened": opened, "own_sentence": own},
     }
+
+
+def opening_sentences(rows: dict[str, dict]) -> tuple[int, int]:
+    """(decisions whose reasoning opens with "Now: <sentence>", those whose sentence is one of
+    the trial's own instruction parts)."""
+    from mobilevla.history import part_phrase, reasoning_part
+    from mobilevla.tasks.manipulation import g1_instruction_parts
+
+    opened = own = 0
+    for r in rows.values():
+        mine = {part_phrase(p) for p, _ in g1_instruction_parts(r.get("instruction") or "")}
+        for text in r.get("reasoning") or []:
+            sentence = reasoning_part(text)
+            if sentence is not None:
+                opened += 1
+                own += sentence in mine
+    return opened, own
 
 
 def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: list[str], base_names: list[str]) -> dict:
@@ -124,14 +145,16 @@ def main(argv: list[str] | None = None) -> int:
     names = [str(r) for r in args.runs]
     runs = [load_run(Path(r)) for r in args.runs]
     summary: dict = {"runs": {n: run_summary(r, args.far_m) for n, r in zip(names, runs)}, "baselines": {}}
-    print("| run | G1 Full [95% CI] | Nav. tabletop / shelf / cluttered | failures | first manipulation: trials, median step, goal claims (far) |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| run | G1 Full [95% CI] | Nav. tabletop / shelf / cluttered | failures | first manipulation: trials, median step, goal claims (far) "
+          "| decisions opening with a sentence (its own) |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for n, s in summary["runs"].items():
         fm = s["first_manipulation"]
         print(f"| {n} | {s['full_pct']:.1f} [{s['full_ci'][0]:.1f}, {s['full_ci'][1]:.1f}] ({s['full']} of {s['trials']}) "
               f"| {' / '.join(_fmt(s['nav_pct'][sc]) for sc in SCENARIOS)} "
               f"| {', '.join(f'{k} {v}' for k, v in s['failures'].items())} "
-              f"| {fm['trials']}, {fm['median_step']}, {fm['goal_claims']} ({fm[f'claims_over_{args.far_m:g}_m']}) |")
+              f"| {fm['trials']}, {fm['median_step']}, {fm['goal_claims']} ({fm[f'claims_over_{args.far_m:g}_m']}) "
+              f"| {s['openings']['opened']} of {s['openings']['decisions']} ({s['openings']['own_sentence']}) |")
     for spec in args.baseline:
         bname, sep, folders = spec.partition("=")
         paths = [p for p in folders.split(",") if p]

@@ -10,7 +10,7 @@ from mobilevla.data.config import DataConfig, QCConfig
 from mobilevla.data.quality import check, statistics, statistics_markdown
 from mobilevla.data.requests import SourceTrajectory, mix_counts, plan_requests
 from mobilevla.data.synthetic import write_corridor_trajectory
-from mobilevla.types import BehaviorVocab
+from mobilevla.types import BehaviorVocab, TaskAction
 
 VOCAB = BehaviorVocab()
 QC = QCConfig()
@@ -88,6 +88,18 @@ def test_raw_stage_counts_refusals_and_errors(reqs):
 def test_action_stage_step(reqs, answer, reason):
     res = run(reqs["fwd"], f"<think>{GOOD_THINK}</think><answer>{answer}</answer>")
     assert (res.failed_stage, res.reason) == ("action", reason), res.detail
+
+
+def test_the_commandable_range_is_the_simulated_robots_own():
+    """A command the simulator's robot executes as given is never refused as out of range (the
+    G1 expert's 0.5 m/s sidestep onto its manipulation site), and one beyond it always is."""
+    from mobilevla.sim.robots import ROBOTS
+
+    for emb in ("go2", "g1"):
+        lim, sim = QC.limits(emb), ROBOTS[emb].limits
+        assert (lim.vx, lim.vy, lim.omega) == (sim.vx, sim.vy, sim.omega), emb
+    assert QC.limits("g1").contains(TaskAction(0.1, -0.5, 0.0, "locomotion"))
+    assert not QC.limits("g1").contains(TaskAction(0.1, -0.55, 0.0, "locomotion"))
 
 
 def test_action_stage_nav_grammar_and_plan(reqs):

@@ -65,6 +65,29 @@ def test_g1_study_counts_what_the_logs_hold(tmp_path, logs):
     assert "pooled against forward (24 pairs)" in res.stdout
 
 
+def test_g1_study_counts_the_reasoning_that_opens_with_the_trials_own_sentence(tmp_path, logs):
+    """The forward-only log with reasoning written in: each trial's first decision opens with its
+    own first instruction part, the second with another trial's, the third with none."""
+    from mobilevla.history import PART_PREFIX, part_phrase
+    from mobilevla.tasks.manipulation import g1_instruction_parts
+
+    rows = list(_rows(logs / "forward").values())
+    other = {r["episode_id"]: rows[(k + 1) % len(rows)]["instruction"] for k, r in enumerate(rows)}
+    run = tmp_path / "reasoned"
+    run.mkdir()
+    with (run / "episodes.jsonl").open("w") as f:
+        for r in rows:
+            own = part_phrase(g1_instruction_parts(r["instruction"])[0][0])
+            theirs = part_phrase(g1_instruction_parts(other[r["episode_id"]])[0][0])
+            r["reasoning"] = [f"{PART_PREFIX}{own} The goal is not in view yet.", f"{PART_PREFIX}{theirs} So I turn.",
+                              "The goal is not in view yet."] + [""] * (len(r["actions"]) - 3)
+            f.write(json.dumps(r) + "\n")
+    out = tmp_path / "s.json"
+    assert _study("--runs", str(run), "--out", str(out)).returncode == 0
+    o = json.loads(out.read_text())["runs"][str(run)]["openings"]
+    assert o == {"decisions": sum(len(r["actions"]) for r in rows), "opened": 2 * len(rows), "own_sentence": len(rows)}
+
+
 def test_g1_study_refuses_rows_without_g1_fields_unmatched_trials_and_missing_logs(tmp_path, logs):
     bad = tmp_path / "bad"
     bad.mkdir()

@@ -46,6 +46,11 @@ def test_the_mixture_holds_both_embodiments_and_every_family(trained):
     assert {r["embodiment"] for r in recs} == {"go2", "g1"}
     stats = json.loads((ds.parent / "stats.json").read_text())
     assert set(stats["families"]) == {"r2r", "rxr", "quard", "g1"}
+    # a dataset with G1 trials is kept by its QC version (pipeline.G1_QC_VERSION)
+    from mobilevla.experiments.pipeline import G1_QC_VERSION
+
+    assert ds.parent.name.endswith(f"-qc{G1_QC_VERSION}")
+    assert json.loads((ds.parent / "DONE.json").read_text())["inputs"]["g1_qc"] == G1_QC_VERSION
 
 
 @pytest.mark.slow

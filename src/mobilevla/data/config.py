@@ -62,9 +62,12 @@ class TeacherConfig:
 class QCConfig:
     """Thresholds of the four quality-control stages (Appendix B)."""
 
-    # Action validation: the commandable range per embodiment, [lo, hi] for vx, vy, omega.
+    # Action validation: the commandable range per embodiment, [lo, hi] for vx, vy, omega: the
+    # simulator's robots' (sim.robots.GO2 / G1 limits). The G1's lateral range was once 0.4 m/s
+    # here against the simulator's 0.5, which refused the expert's sidesteps onto the
+    # manipulation site (231 of a multitask dataset's G1 step records, about 2 per trial).
     go2_limits: list[float] = field(default_factory=lambda: [-1.0, 1.5, -0.6, 0.6, -2.0, 2.0])
-    g1_limits: list[float] = field(default_factory=lambda: [-0.6, 1.0, -0.4, 0.4, -1.5, 1.5])
+    g1_limits: list[float] = field(default_factory=lambda: [-0.6, 1.0, -0.5, 0.5, -1.5, 1.5])
     # Safety: planar speed above this is unsafe indoors (m/s).
     max_safe_speed: float = 1.2
     # Safety: a forward command must stop within the free distance ahead:

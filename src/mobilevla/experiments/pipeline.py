@@ -39,6 +39,11 @@ from .presets import ExperimentConfig
 from .stages import Stages, key_of
 from .variants import Variant, build_config, rewrite_rationale, sft_only, without_display
 
+# The data engine's QC of G1 step records: 2 checks them against the simulator G1's full lateral
+# range (data.QCConfig.g1_limits); a dataset with G1 trials is kept in its own folder per version,
+# so one made under the narrower range is never reused as if it were current.
+G1_QC_VERSION = 2
+
 
 class Pipeline:
     """The stages of one experiment and variant; stage folders are keyed by their inputs, so
@@ -141,7 +146,8 @@ class Pipeline:
         base = self.shared / ("data" + ("" if p.step_facts == "observable" else f"-{p.step_facts}")
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
                               + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else "")
-                              + ("-history-parts" if self.history_parts else "") + ("-task-parts" if self.task_parts else ""))
+                              + ("-history-parts" if self.history_parts else "") + ("-task-parts" if self.task_parts else "")
+                              + (f"-qc{G1_QC_VERSION}" if p.g1_train_per_task > 0 else ""))
 
         def gen(d: Path) -> dict[str, Any]:
             from ..data.engine import generate, load_sources
@@ -160,6 +166,8 @@ class Pipeline:
             inputs["history_parts"] = True
         if self.task_parts:
             inputs["task_parts"] = True
+        if p.g1_train_per_task > 0:
+            inputs["g1_qc"] = G1_QC_VERSION
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:

@@ -265,7 +265,7 @@ PRESETS["multitask-smoke"] = replace(PRESETS["smoke"], name="multitask-smoke", v
 DESCRIPTIONS = {
     "smoke": "the test-sized run, under 3 min",
     "quick": "the default, the main run: 400 training episodes, 200 test episodes",
-    "study": "quick with 6000 SFT-2 steps instead of 2000 and the rationale without the instruction part, at most 2 h",
+    "study": "quick with 6000 SFT-2 steps instead of 2000, at most 2 h",
     "medium": "quick with 48 training episodes, 800 vision pretraining and 800 SFT-2 steps, for the ablation tables",
     "multitask": "study on R2R, RxR, QUARD and G1 together, scored on all four suites",
     "multitask-smoke": "multitask at test size",

@@ -418,17 +418,19 @@ def task_parts(t: Trajectory) -> list[tuple[str, str | None]]:
     return [(t.instruction.strip(), None)]
 
 
-def task_part_at(phases: list[tuple[str, str | None]], steps, s) -> str:
-    """The sentence of ``phases`` (``task_parts``) carried out at step label ``s`` of a trajectory
-    with ``steps``: the last one whose starting behavior has happened by then; the stop is the last
-    one's (as a route's stop is its goal sentence)."""
+def phase_starts(phases: list[tuple[str, str | None]], steps) -> list[int | None]:
+    """The step index at which each sentence of ``phases`` (``task_parts``) starts: the first
+    step of its starting behavior (0 for the first sentence, None when the behavior never comes)."""
+    return [0] + [next((x.step_index for x in steps if x.action.behavior == start), None) for _, start in phases[1:]]
+
+
+def task_part_at(phases: list[tuple[str, str | None]], starts: list[int | None], s) -> str:
+    """The sentence of ``phases`` carried out at step label ``s``, given their ``phase_starts``:
+    the last one started by then; the stop is the last one's (as a route's stop is its goal
+    sentence)."""
     if s.action.behavior == "stop":
         return phases[-1][0]
-    k = 0
-    for j, (_, start) in enumerate(phases[1:], 1):
-        first = next((x.step_index for x in steps if x.action.behavior == start), None)
-        if first is not None and s.step_index >= first:
-            k = j
+    k = max((j for j, first in enumerate(starts) if first is not None and s.step_index >= first), default=0)
     return phases[k][0]
 
 
@@ -449,6 +451,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         return out
     parts = cfg.instruction_parts.get(t.episode_id)
     phases = task_parts(t) if cfg.task_parts and not parts else None
+    starts = phase_starts(phases, t.steps) if phases else None
 
     def sentence_at(s) -> str | None:
         """The instruction's sentence being carried out at step label ``s``: the route's
@@ -458,7 +461,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
 
             return current_part(parts, s.distance_to_goal_m, at_goal=s.action.behavior == "stop")
         if phases:
-            return task_part_at(phases, t.steps, s)
+            return task_part_at(phases, starts, s)
         return None
 
     def with_part(facts: dict[str, Any], s) -> dict[str, Any]:

@@ -208,6 +208,26 @@ def test_g1_reach_grasp_lift_transport_place():
         env.close()
 
 
+def test_g1_transport_with_empty_hands_walks_like_locomotion():
+    # the robot runtime sends a transport's velocity whether or not anything is held, so the
+    # simulated G1 must move the same way: the same path as locomotion, not standing still
+    env = _env(render=False)
+    try:
+        paths = {}
+        for behavior in ("locomotion", "transport"):
+            env.reset(options={"episode": _ep("g1", 1.0, 1.0, 0.0)})
+            for _ in range(6):
+                _, _, _, _, info = env.step(TaskAction(0.4, 0.1, 0.2, behavior))
+            assert info["held_object"] is None and info["skill"]["name"] == behavior and info["skill"]["ok"]
+            p = info["pose"]
+            paths[behavior] = (p.x, p.y, p.yaw)
+        assert math.dist(paths["transport"][:2], (1.0, 1.0)) > 0.5
+        assert np.allclose(paths["transport"], paths["locomotion"], atol=1e-6)
+        assert "holding nothing" in info["skill"]["reason"]
+    finally:
+        env.close()
+
+
 def test_go2_skills_unload_and_missing_skills():
     ball = {"object_id": "ball", "category": "ball", "color": "blue", "position": [0.5, 0.5, 0.05], "size": [0.1, 0.1, 0.1],
             "shape": "sphere", "graspable": True, "collides": False, "kind": "small"}

@@ -11,7 +11,8 @@ completion and, when it cannot be carried out, says why.
               reachable, else the nearest reachable graspable one)        is within 3 cm
   grasp (G1)  attach the object within ``grasp_radius_m`` of a hand      done at once
   lift (G1)   raise the held object 15 cm                                done when reached
-  transport   move with the velocity command while holding               done at once
+  transport   move with the velocity command, carrying what is held       done at once
+              (with empty hands it walks like locomotion, as on the robot)
   place (G1)  lower the held object onto the surface below, release      done when released
 
 Arm skills zero the base velocity when they start and re-solve the IK from the live base pose
@@ -141,9 +142,12 @@ class SkillRunner:
         return SkillResult("unload"), col
 
     def _transport(self, a: TaskAction):
-        if self.body.held is None:
-            return SkillResult("transport", False, "not holding anything to transport", True), self._run(0, 0, 0)
         self.body.z_target = self.body.robot.stand_z
+        if self.body.held is None:
+            # the robot's locomotion client is sent the velocity whether or not a hand holds
+            # anything (``deploy.robots.g1``), so with empty hands transport walks like locomotion
+            self._arms_idle()
+            return SkillResult("transport", True, "holding nothing: moved as locomotion"), self._run(a.vx, a.vy, a.omega)
         return SkillResult("transport"), self._run(a.vx, a.vy, a.omega)
 
     # ------------------------------------------------------------------ manipulation (G1)

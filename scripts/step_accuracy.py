@@ -1,7 +1,7 @@
 """Open-loop step accuracy of a checkpoint on step records: where is competence lost?
 
     python scripts/step_accuracy.py --checkpoint CKPT --data runs/x/data/mobilevla_cot.jsonl \
-        [--records 200] [--seed 0] [--out FILE.json]
+        [--family g1] [--records 200] [--seed 0] [--out FILE.json]
 
 For ``--records`` step records sampled (seeded) from the dataset, on the same records:
 
@@ -13,7 +13,8 @@ steps where the expert turns (|omega*| > 0.3): how often the decoder's omega has
 sign, and how often the generated reasoning names the expert's side ("turning left", "curve
 to the right", "turn left on the spot", ...), beside the label rationale's rate and beside a
 policy that repeats the history's last turn; and how often the generated reasoning's claim that
-the goal is in view ("The goal is in" / "not") matches the label's.
+the goal is in view ("The goal is in" / "not") matches the label's; and which behavior the
+generated decision chose for each label behavior (``gen_behavior_confusion``).
 
 Step records of unseen scenes: ``mobilevla data generate``-style expert trajectories on
 val_unseen episodes, made with ``--val-unseen N --cache DIR`` (the demo preset's shape).
@@ -90,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-unseen", type=int, default=0, help="instead of --data: expert records of this many val_unseen episodes")
     ap.add_argument("--cache", default="runs/exp/val-unseen-records")
     ap.add_argument("--preset", default="quick")
+    ap.add_argument("--family", default=None, help="only step records of this task family (provenance suite: r2r, rxr, quard, g1)")
     ap.add_argument("--records", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
@@ -103,6 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     data = Path(args.data) if args.data else val_unseen_dataset(args.val_unseen, Path(args.cache), args.preset)
     recs = [CoTRecord.from_dict(json.loads(x)) for x in data.read_text().splitlines() if x.strip()]
     recs = [r for r in recs if r.granularity == "step" and r.action is not None]
+    if args.family:
+        recs = [r for r in recs if r.provenance.get("suite") == args.family]
+        if not recs:
+            raise SystemExit(f"{data}: no step records of the task family {args.family!r}")
     random.Random(args.seed).shuffle(recs)
     recs = recs[:args.records]
     pol = MobileVLAPolicy.from_pretrained(args.checkpoint)
@@ -168,6 +174,13 @@ def summarize(rows: list[dict]) -> dict:
     out["gen_goal_false_in"] = sum(r["gen"]["goal"] == "in" and r["label"]["goal"] == "not" for r in claims)
     out["gen_goal_missed_in"] = sum(r["gen"]["goal"] == "not" and r["label"]["goal"] == "in" for r in claims)
     out["label_goal_in"] = sum(r["label"]["goal"] == "in" for r in claims)
+    # which behavior the generated decision chose for each label behavior ("locomotion -> reach": a
+    # manipulation started while the expert walks)
+    conf: dict[str, int] = {}
+    for r in rows:
+        key = f'{r["label"]["behavior"]} -> {r["gen"]["behavior"]}'
+        conf[key] = conf.get(key, 0) + 1
+    out["gen_behavior_confusion"] = dict(sorted(conf.items()))
     return out
 
 

@@ -184,3 +184,61 @@ def test_task_parts_give_every_step_of_an_episode_without_route_parts_its_senten
     g1_steps = [r for r in recs if r["granularity"] == "step" and r["provenance"]["suite"] == "g1"]
     assert g1_steps and all(r["output"].startswith("<think>Now: ") for r in recs if r["granularity"] in ("step", "nav"))
     assert {r["output"][len("<think>Now: "):].split(".")[0] + "." for r in g1_steps} == {pick[:1].lower() + pick[1:], place[:1].lower() + place[1:]}
+
+
+def test_a_g1_plan_recorded_with_premature_reaches_walks_on_and_trains_on_the_recovery(tmp_path):
+    """ExpertOptions.g1_reach_perturb: now and then, far from the site, the G1 reaches instead of
+    walking (a policy's commonest G1 mistake). The reach fails out of reach, the plan walks on
+    and still completes the trial; the same trial gets the same reaches; the data engine never
+    trains on the reach, and the step after it has it in its history with a walk as target."""
+    from mobilevla.data.requests import plan_requests
+    from mobilevla.data.simsource import G1_REACH_PERTURB_MIN_M, ExpertOptions
+
+    ep = next(e for e in family_episodes("g1", 12) if e.meta["task"] == "pick_place")
+    opts = ExpertOptions(g1_reach_perturb=0.3)
+    pool = EnvPool(32)
+    try:
+        t = record_episode(pool, "g1", ep, tmp_path / "t" / folder_name("g1", ep.episode_id), opts)
+        again = record_episode(pool, "g1", ep, tmp_path / "again", opts)
+        clean = record_episode(pool, "g1", ep, tmp_path / "clean")
+    finally:
+        pool.close()
+    g1 = t.extras["g1"]
+    assert t.success and g1["nav_success"] and g1["manip_success"], g1
+    bad = [s for s in t.steps if s.perturbed]
+    assert len(bad) >= 2 and not any(s.perturbed for s in clean.steps)
+    assert [s.perturbed for s in t.steps] == [s.perturbed for s in again.steps]
+    for s in bad:
+        assert s.action.behavior == "reach" and s.action.velocity == (0.0, 0.0, 0.0)
+        assert s.distance_to_goal_m > G1_REACH_PERTURB_MIN_M
+        assert not s.skill["ok"] and "out of reach" in s.skill["reason"]
+    assert list(t.extras["perturbation"]["behaviors"]) == ["reach"]
+    reqs = {r.step_index: r for r in plan_requests(load_sources([tmp_path / "t"]), DataConfig(mix={"step": 1.0}))
+            if r.granularity == "step"}
+    assert not any(s.step_index in reqs for s in bad)
+    after = [t.steps[i + 1] for i, s in enumerate(t.steps[:-1]) if s.perturbed and not t.steps[i + 1].perturbed]
+    assert after
+    for s in after:
+        r = reqs[s.step_index]
+        assert r.history[-1]["action"]["behavior"] == "reach"
+        assert r.expert_action["behavior"] == "locomotion"
+
+
+def test_the_premature_reach_setting_reaches_only_g1_recordings_and_is_checked():
+    from dataclasses import replace
+
+    from mobilevla.experiments.episodes import expert_options
+    from mobilevla.experiments.presets import PRESETS
+
+    p = replace(PRESETS["multitask"], expert_g1_reach_perturb=0.05)
+    opts = expert_options(p)
+    pert = opts.g1_perturbation()
+    assert pert is not None and pert.rate == 0.05 and pert.behaviors == ("reach",)
+    assert opts.expert_kwargs("r2r")["perturb"] is None or opts.expert_kwargs("r2r")["perturb"].behaviors == ()
+    assert expert_options(PRESETS["multitask"]).g1_perturbation() is None
+    with pytest.raises(ValueError, match="expert_g1_reach_perturb"):
+        replace(PRESETS["multitask"], expert_g1_reach_perturb=1.5)
+    from mobilevla.sim.expert import Perturbation
+
+    with pytest.raises(ValueError, match="behaviors"):
+        Perturbation(behaviors=("stop",))

@@ -16,10 +16,11 @@ with the Nav. / Manip. outcome and failure cause in ``extras["g1"]``.
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from ..sim.expert import ExpertPolicy, goal_description, play_labelled, save_step_frames, trajectory_extras
+from ..sim.expert import ExpertPolicy, Perturbation, goal_description, play_labelled, save_step_frames, trajectory_extras
 from ..tasks.oracle import TaskOracle
 from ..tasks.suites import after_reset, score_episode
 from ..trajectory import Trajectory
@@ -53,9 +54,11 @@ def g1_extras(episode, score: dict[str, Any]) -> dict[str, Any]:
             "plan": episode.plan}
 
 
-def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajectory:
+def record_plan_trajectory(env, episode, out_dir, suite: str = "g1", perturb: Perturbation | None = None) -> Trajectory:
     """Play ``episode`` (a ``tasks.suites.EvalEpisode`` with its plan) with the oracle and write
-    the trajectory folder (``mobilevla.trajectory`` format plus ``semantic_map.json``)."""
+    the trajectory folder (``mobilevla.trajectory`` format plus ``semantic_map.json``).
+    ``perturb``: inject commands while the plan walks (``sim.expert.Perturbation``, e.g. a
+    premature reach); the oracle carries on from wherever they leave the robot."""
     spec = episode.spec
     if not episode.plan:
         raise ValueError(f"episode {episode.episode_id!r} has no plan to demonstrate (G1 episodes carry one)")
@@ -70,7 +73,8 @@ def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajecto
         if env.config.render:
             save_step_frames(out, label.step_index, obs)
 
-    labels, infos = play_labelled(env, labeller, obs, info, spec.max_steps, on_step=save)
+    labels, infos = play_labelled(env, labeller, obs, info, spec.max_steps, on_step=save, perturb=perturb,
+                                  perturb_key=spec.episode_id)
     info = infos[-1]
     score = score_episode(episode, infos, env)
     (out / "semantic_map.json").write_text(json.dumps(env.scene.semantic_map()), encoding="utf-8")
@@ -79,7 +83,7 @@ def record_plan_trajectory(env, episode, out_dir, suite: str = "g1") -> Trajecto
         scene_id=env.scene.scene_id, suite=suite, steps=labels, success=bool(score["success"]),
         goal_description=goal_description(env, spec), source="sim-expert",
         extras={**trajectory_extras(env, spec, list(env.positions), labeller.reference_path, info["geodesic_distance_m"]),
-                **g1_extras(episode, score)},
+                **g1_extras(episode, score), **({"perturbation": asdict(perturb)} if perturb is not None else {})},
     )
     traj.save(out)
     return traj

@@ -55,6 +55,9 @@ class SimulatorUnavailable(RuntimeError):
     """The simulator or the suites' episode generators are not importable."""
 
 
+G1_REACH_PERTURB_MIN_M = 1.5  # beyond the arm's 1.2 m candidate range (sim.skills): the reach fails
+
+
 @dataclasses.dataclass(frozen=True)
 class ExpertOptions:
     """How the expert records: DART noise, extra stop views and decoys apply to navigation
@@ -65,6 +68,18 @@ class ExpertOptions:
     face_turn_frac: float = 1.0
     stop_views: int = 0  # sim.expert.StopViews.n (0: none)
     decoy_views: int = 0  # sim.expert.DecoyViews.n (0: none)
+    # G1 trials: chance per walking decision, farther than G1_REACH_PERTURB_MIN_M from the site,
+    # of a premature reach held for 1-2 periods (it fails out of reach; the plan walks on)
+    g1_reach_perturb: float = 0.0
+
+    def g1_perturbation(self):
+        """The G1 plan's ``sim.expert.Perturbation`` (None: off)."""
+        from ..sim.expert import Perturbation
+
+        if self.g1_reach_perturb <= 0:
+            return None
+        return Perturbation(rate=self.g1_reach_perturb, min_steps=1, max_steps=2, behaviors=("reach",),
+                            min_goal_m=G1_REACH_PERTURB_MIN_M)
 
     def expert_kwargs(self, suite: str) -> dict[str, Any]:
         """``record_expert_trajectory``'s keyword arguments for an episode of ``suite``."""
@@ -203,7 +218,8 @@ def record_episode(pool: EnvPool, suite: str, episode, folder: Path, options: Ex
     their plan (``data.plan_expert``), every other task by the simulator expert."""
     env = pool.get(episode.spec.robot)
     if suite == "g1":
-        return _need("mobilevla.data.plan_expert", "record_plan_trajectory")(env, episode, folder, suite=suite)
+        return _need("mobilevla.data.plan_expert", "record_plan_trajectory")(env, episode, folder, suite=suite,
+                                                                              perturb=(options or ExpertOptions()).g1_perturbation())
     record = _need("mobilevla.sim.expert", "record_expert_trajectory")
     return record(env, episode.spec, folder, suite=suite, **(options or ExpertOptions()).expert_kwargs(suite))
 

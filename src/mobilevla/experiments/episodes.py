@@ -62,7 +62,8 @@ def expert_options(p: ExperimentConfig):
     from ..data.simsource import ExpertOptions
 
     return ExpertOptions(perturb=p.expert_perturb, visible_stop_m=p.expert_visible_stop_m, face_turn_frac=p.expert_face_turn_frac,
-                         stop_views=p.expert_stop_views, decoy_views=p.expert_decoy_views)
+                         stop_views=p.expert_stop_views, decoy_views=p.expert_decoy_views,
+                         g1_reach_perturb=p.expert_g1_reach_perturb)
 
 
 def trajectory_folder_name(suite: str, ep) -> str:

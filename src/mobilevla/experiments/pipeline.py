@@ -71,6 +71,8 @@ class Pipeline:
             inputs["g1"] = p.g1_train_per_task
         if p.expert_perturb > 0:
             inputs["perturb"] = p.expert_perturb
+        if p.expert_g1_reach_perturb > 0 and p.g1_train_per_task:
+            inputs["g1_reach_perturb"] = p.expert_g1_reach_perturb
         if p.expert_visible_stop_m is not None:
             inputs["visible_stop_m"] = p.expert_visible_stop_m
         if p.expert_face_turn_frac != 1.0:

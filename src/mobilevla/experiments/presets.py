@@ -31,6 +31,9 @@ class ExperimentConfig:
     vln_max_steps: int = 100  # 25 s at 4 Hz; the expert needs 25-45 steps
     # DART noise injection into the expert rollouts (sim.expert.Perturbation.rate; 0: off)
     expert_perturb: float = 0.0
+    # G1 trials: chance per walking decision of a premature reach the plan walks on from
+    # (data.simsource.ExpertOptions.g1_reach_perturb; 0: off)
+    expert_g1_reach_perturb: float = 0.0
     # VLN expert stops once the goal landmark is in view this close and ahead (None: on arrival only)
     expert_visible_stop_m: float | None = None
     # the expert's final turn toward the goal object, as a fraction of the turn rate limit
@@ -136,6 +139,8 @@ class ExperimentConfig:
                              f"{self.dagger_episodes} and {self.dagger_g1_per_task}")
         if self.dagger_rounds > 0 and self.dagger_episodes == 0 and self.dagger_g1_per_task == 0:
             raise ValueError("experiment field dagger_rounds > 0 needs dagger_episodes or dagger_g1_per_task > 0")
+        if not 0.0 <= self.expert_g1_reach_perturb <= 1.0:
+            raise ValueError(f"experiment field expert_g1_reach_perturb must be in [0, 1], got {self.expert_g1_reach_perturb}")
         if self.workers is not None and int(self.workers) < 1:
             raise ValueError(f"experiment field workers must be >= 1 or null, got {self.workers!r}")
 

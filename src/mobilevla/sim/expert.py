@@ -78,8 +78,13 @@ def play_labelled(env, expert: ExpertPolicy, obs, info: dict[str, Any], max_step
             navigating = expert._phase == "nav" and action.behavior == "locomotion"
             if not navigating:
                 noise = []
-            elif not noise and info["step"] > 0 and rng.random() < perturb.rate:
+            elif (not noise and info["step"] > 0 and (perturb.min_goal_m <= 0 or info["geodesic_distance_m"] > perturb.min_goal_m)
+                  and rng.random() < perturb.rate):
                 noise = perturb.draw(rng, env.robot.limits)
+                missing = [a.behavior for a in noise if a.behavior not in env.robot.skills]
+                if missing:
+                    raise ValueError(f"Perturbation.behaviors {missing} are not skills of the {env.robot.name} "
+                                     f"(it has {list(env.robot.skills)})")
             if noise:
                 action = noise.pop(0)
                 label.action, label.perturbed = action, True

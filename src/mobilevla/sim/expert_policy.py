@@ -31,7 +31,9 @@ tied to what the camera shows rather than to a final turn.
 
 Noise injection (``Perturbation``, DART, Laskey et al. 2017): with ``perturb`` set, the
 expert's command is now and then replaced for 1-3 control periods by a random turn or veer
-(``StepLabel.perturbed``), and the expert recovers from wherever that left the robot. The
+(``StepLabel.perturbed``), and the expert recovers from wherever that left the robot. With
+``behaviors`` the injected command is a skill held for those periods instead (a G1 reach far
+from the site, which fails out of reach), and the expert walks on from it. The
 recovery steps are ordinary expert labels from states a learned policy visits after its own
 mistakes, which plain expert rollouts never show; the perturbed steps themselves are not
 training targets.
@@ -66,19 +68,30 @@ class Perturbation:
     min_steps: int = 1
     max_steps: int = 3
     seed: int = 0
+    # instead of a turn or veer, one of these behaviors held still (a premature skill, e.g.
+    # ("reach",) for the G1: a policy's most common G1 mistake); () = turns and veers
+    behaviors: tuple[str, ...] = ()
+    min_goal_m: float = 0.0  # start one only while the geodesic distance to the goal exceeds this
 
     def __post_init__(self):
         if not 0.0 <= self.rate <= 1.0:
             raise ValueError(f"Perturbation.rate must be in [0, 1], got {self.rate}")
         if not 1 <= self.min_steps <= self.max_steps:
             raise ValueError(f"Perturbation needs 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}")
+        if self.min_goal_m < 0:
+            raise ValueError(f"Perturbation.min_goal_m must be >= 0, got {self.min_goal_m}")
+        if any(b in ("locomotion", "stop") or not b for b in self.behaviors):
+            raise ValueError(f"Perturbation.behaviors are skills to inject, not locomotion or stop; got {list(self.behaviors)}")
 
     def rng(self, episode_id: str) -> random.Random:
         return random.Random(f"perturb-{self.seed}-{episode_id}")
 
     def draw(self, rng: random.Random, limits) -> list[TaskAction]:
-        """1..max_steps identical random commands: a turn in place or a veer, either side."""
+        """1..max_steps identical random commands: a turn in place or a veer, either side, or
+        with ``behaviors`` one of them with zero velocity."""
         n = rng.randint(self.min_steps, self.max_steps)
+        if self.behaviors:
+            return [TaskAction(0.0, 0.0, 0.0, rng.choice(self.behaviors))] * n
         side = rng.choice((-1.0, 1.0))
         w = side * rng.uniform(0.5, 0.9) * (limits.omega[1] if side > 0 else -limits.omega[0])
         vx = 0.0 if rng.random() < 0.5 else rng.uniform(0.2, 0.5) * limits.vx[1]

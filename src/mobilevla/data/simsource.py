@@ -61,7 +61,8 @@ G1_REACH_PERTURB_MIN_M = 1.5  # beyond the arm's 1.2 m candidate range (sim.skil
 @dataclasses.dataclass(frozen=True)
 class ExpertOptions:
     """How the expert records: DART noise, extra stop views and decoys apply to navigation
-    (r2r, rxr) only; the visible stop and the final turn speed to every Go2 task."""
+    (r2r, rxr) only; the visible stop and the final turn speed to every Go2 task; the premature
+    reaches to the G1 plans."""
 
     perturb: float = 0.0  # sim.expert.Perturbation.rate (0: off)
     visible_stop_m: float | None = None

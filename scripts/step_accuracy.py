@@ -28,6 +28,7 @@ import os
 import random
 import re
 import sys
+from collections import Counter
 from pathlib import Path
 
 SIDE = re.compile(r"\b(?:turning|curve to the|rotate in place to the|turn) (left|right)\b")
@@ -176,10 +177,7 @@ def summarize(rows: list[dict]) -> dict:
     out["label_goal_in"] = sum(r["label"]["goal"] == "in" for r in claims)
     # which behavior the generated decision chose for each label behavior ("locomotion -> reach": a
     # manipulation started while the expert walks)
-    conf: dict[str, int] = {}
-    for r in rows:
-        key = f'{r["label"]["behavior"]} -> {r["gen"]["behavior"]}'
-        conf[key] = conf.get(key, 0) + 1
+    conf = Counter(f'{r["label"]["behavior"]} -> {r["gen"]["behavior"]}' for r in rows)
     out["gen_behavior_confusion"] = dict(sorted(conf.items()))
     return out
 

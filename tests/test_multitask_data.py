@@ -234,7 +234,7 @@ def test_the_premature_reach_setting_reaches_only_g1_recordings_and_is_checked()
     opts = expert_options(p)
     pert = opts.g1_perturbation()
     assert pert is not None and pert.rate == 0.05 and pert.behaviors == ("reach",)
-    assert opts.expert_kwargs("r2r")["perturb"] is None or opts.expert_kwargs("r2r")["perturb"].behaviors == ()
+    assert opts.expert_kwargs("r2r")["perturb"].behaviors == ()  # navigation keeps its turns and veers
     assert expert_options(PRESETS["multitask"]).g1_perturbation() is None
     with pytest.raises(ValueError, match="expert_g1_reach_perturb"):
         replace(PRESETS["multitask"], expert_g1_reach_perturb=1.5)
@@ -242,3 +242,16 @@ def test_the_premature_reach_setting_reaches_only_g1_recordings_and_is_checked()
 
     with pytest.raises(ValueError, match="behaviors"):
         Perturbation(behaviors=("stop",))
+    # a skill the robot does not have is refused before the episode is played
+    from mobilevla.sim.expert import run_expert
+    from mobilevla.sim.episode import sample_episodes
+    from mobilevla.sim.env import MobileVLAEnv
+    from mobilevla.sim.config import SimConfig
+
+    env = MobileVLAEnv(SimConfig(render=False))
+    try:
+        ep = sample_episodes("train", 1, "go2", scene_options={"max_rooms": 1}, seed=3)[0]
+        with pytest.raises(ValueError, match="not skills of the go2"):
+            run_expert(env, ep, perturb=Perturbation(behaviors=("reach",)))
+    finally:
+        env.close()

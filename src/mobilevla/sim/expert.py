@@ -69,6 +69,9 @@ def play_labelled(env, expert: ExpertPolicy, obs, info: dict[str, Any], max_step
     infos = [info]
     cfg = env.config
     rng = perturb.rng(perturb_key) if perturb is not None else None
+    missing = [b for b in (perturb.behaviors if perturb is not None else ()) if b not in env.robot.skills]
+    if missing:
+        raise ValueError(f"Perturbation.behaviors {missing} are not skills of the {env.robot.name} (it has {list(env.robot.skills)})")
     noise: list[TaskAction] = []
     for _ in range(max_steps):
         action, label = expert.act(info)
@@ -81,10 +84,6 @@ def play_labelled(env, expert: ExpertPolicy, obs, info: dict[str, Any], max_step
             elif (not noise and info["step"] > 0 and (perturb.min_goal_m <= 0 or info["geodesic_distance_m"] > perturb.min_goal_m)
                   and rng.random() < perturb.rate):
                 noise = perturb.draw(rng, env.robot.limits)
-                missing = [a.behavior for a in noise if a.behavior not in env.robot.skills]
-                if missing:
-                    raise ValueError(f"Perturbation.behaviors {missing} are not skills of the {env.robot.name} "
-                                     f"(it has {list(env.robot.skills)})")
             if noise:
                 action = noise.pop(0)
                 label.action, label.perturbed = action, True

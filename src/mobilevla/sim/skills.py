@@ -142,12 +142,12 @@ class SkillRunner:
         return SkillResult("unload"), col
 
     def _transport(self, a: TaskAction):
-        self.body.z_target = self.body.robot.stand_z
         if self.body.held is None:
             # the robot's locomotion client is sent the velocity whether or not a hand holds
             # anything (``deploy.robots.g1``), so with empty hands transport walks like locomotion
-            self._arms_idle()
-            return SkillResult("transport", True, "holding nothing: moved as locomotion"), self._run(a.vx, a.vy, a.omega)
+            _, collided = self._locomotion(a)
+            return SkillResult("transport", True, "holding nothing: moved as locomotion"), collided
+        self.body.z_target = self.body.robot.stand_z
         return SkillResult("transport"), self._run(a.vx, a.vy, a.omega)
 
     # ------------------------------------------------------------------ manipulation (G1)

@@ -216,3 +216,7 @@ def test_the_instruction_part_reaches_the_data_engine_for_every_training_episode
     mt = replace(PRESETS["multitask"], vln_train={"r2r": 2}, instruction_part=True)
     assert Pipeline(mt, Path("unused"))._data_config(mix=dict(p.mix), seed=0).task_parts
     assert not Pipeline(replace(mt, instruction_part=False), Path("unused"))._data_config(mix=dict(p.mix), seed=0).task_parts
+    # G1 phase goals reach the data engine only with G1 trials in training
+    assert not Pipeline(mt, Path("unused"))._data_config(mix=dict(p.mix), seed=0).g1_phase_goals
+    assert Pipeline(replace(mt, g1_phase_goals=True), Path("unused"))._data_config(mix=dict(p.mix), seed=0).g1_phase_goals
+    assert not Pipeline(replace(mt, g1_phase_goals=True, g1_train_per_task=0), Path("unused"))._data_config(mix=dict(p.mix), seed=0).g1_phase_goals

@@ -255,3 +255,54 @@ def test_the_premature_reach_setting_reaches_only_g1_recordings_and_is_checked()
             run_expert(env, ep, perturb=Perturbation(behaviors=("reach",)))
     finally:
         env.close()
+
+
+def test_g1_phase_goals_name_the_furniture_of_each_phase_and_claim_it_only_in_view(engine_run, tmp_path):
+    """DataConfig.g1_phase_goals: until the object is carried, a G1 pick-and-place rationale
+    names the target on its support ("the purple book on the beige table") and says whether
+    that support is in view; from the first transport, the furniture it goes to. The claim is
+    "in" exactly where the phase's furniture, colour and category, is among the objects in view."""
+    import shutil
+
+    from mobilevla.data.config import TeacherConfig
+    from mobilevla.data.requests import plan_requests
+    from mobilevla.data.template_teacher import TemplateTeacher
+    from mobilevla.tasks.manipulation import g1_instruction_parts
+
+    root, _, _ = engine_run
+    src = load_sources([root / "t"])
+    reqs = plan_requests(src, DataConfig(mix={"step": 1.0, "nav": 1.0}, g1_phase_goals=True))
+    g1 = sorted((r for r in reqs if r.suite == "g1" and "view" not in r.id), key=lambda r: r.step_index)
+    (pick, _), (carry, _) = g1_instruction_parts(g1[0].instruction)
+    support = "the " + pick.rstrip(".").rsplit(" on the ", 1)[1]  # "Pick up the purple book on the beige table."
+    dest = "the " + carry.rstrip(".").rsplit(" on the ", 1)[1]
+    target = "the " + pick.rstrip(".").removeprefix("Pick up the ")
+    first = next(r.step_index for r in g1 if r.facts["action"]["behavior"] == "transport")
+    assert support != dest
+    for r in g1:
+        want = (support, target) if r.step_index < first else (dest, dest)
+        assert (r.facts["goal"], r.facts["goal_target"]) == want, (r.id, r.facts["goal"])
+    teacher = TemplateTeacher()
+    seen = {"in": 0, "not": 0}
+    for r in g1:
+        text = teacher.annotate(r).text
+        goal = r.facts["goal"].removeprefix("the ")
+        in_view = any(f"{o['color']} {o['category'].replace('_', ' ')}" == goal for o in r.facts["objects"])
+        assert r.facts["goal_target"].removeprefix("the ") in text.split(".")[0], text
+        assert ("The goal is in " in text) == in_view, (r.id, text)
+        assert not in_view or f"the {goal}, " in text, text
+        seen["in" if in_view else "not"] += 1
+    assert seen["in"] and seen["not"], seen  # both outcomes occur in the trial
+    assert all("goal_target" not in r.facts for r in reqs if r.suite != "g1")
+    off = [r for r in plan_requests(src, DataConfig(mix={"step": 1.0})) if r.suite == "g1"]
+    g1_goal = next(s.traj.goal_description for s in src if s.traj.suite == "g1")  # "the purple book in the kitchen"
+    assert off and all(r.facts["goal"] == g1_goal and "goal_target" not in r.facts for r in off)
+    res = generate(src, root / "data-g1-goals", DataConfig(g1_phase_goals=True, teacher=TeacherConfig()), progress=False)
+    assert any(support in json.loads(line)["output"] for line in res.dataset.read_text().splitlines())
+    # a trial whose scene map is gone is refused, naming the folder
+    g1_dir = next(p for p in (root / "t").iterdir() if p.name.startswith("g1"))
+    broken = tmp_path / g1_dir.name
+    shutil.copytree(g1_dir, broken, ignore=shutil.ignore_patterns("*.png", "*.npy", "*.npz"))
+    (broken / "semantic_map.json").write_text("{}", encoding="utf-8")
+    with pytest.raises(ValueError, match=g1_dir.name):
+        plan_requests(load_sources([broken]), DataConfig(mix={"step": 1.0}, g1_phase_goals=True))

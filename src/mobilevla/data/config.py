@@ -118,6 +118,11 @@ class DataConfig:
     # the fact instead: a G1 trial's by its phase (tasks.manipulation.g1_instruction_parts: the
     # pick, then the carry), any other its whole instruction
     task_parts: bool = False
+    # a G1 step / nav sample's goal is its phase's furniture (requests.g1_phase_goals): the
+    # rationale names "the purple book on the beige table" as its target and says whether the
+    # beige table is in view, then, once the object is carried, the furniture it goes to; off, the
+    # goal is the object itself in every phase and the target the instruction's last-named thing
+    g1_phase_goals: bool = False
     # step and nav samples' history entries also carry the sentence each past step's rationale
     # named (history.history_entry's "part"), for model.history_format=nav_step_part
     history_parts: bool = False

@@ -418,6 +418,40 @@ def task_parts(t: Trajectory) -> list[tuple[str, str | None]]:
     return [(t.instruction.strip(), None)]
 
 
+def g1_phase_goals(t: Trajectory, folder: str | Path) -> list[tuple[str, str | None, str]]:
+    """A G1 trial's goal per phase (``DataConfig.g1_phase_goals``), as ``(goal, starting
+    behavior, target)``: the furniture the object stands on from the first step (goal "the beige
+    table", target "the purple book on the beige table"), then, for a trial that carries it, the
+    furniture it goes to from the first ``transport`` (goal and target "the blue cabinet"). The
+    goal is what a step rationale says is in view or not: furniture a 64 px frame shows from
+    metres away, named with its colour, where the object itself is a few pixels until the robot
+    is there. Read from the scene's map (``semantic_map.json``: the target's ``on_surface``) and
+    the instruction's carry sentence (tasks.manipulation.g1_instruction_parts)."""
+    from ..tasks.manipulation import g1_instruction_parts
+
+    where = Path(folder) / SEMANTIC_MAP_FILE
+    try:
+        objs = {o["object_id"]: o for o in json.loads(where.read_text(encoding="utf-8"))["objects"]}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{folder}: g1_phase_goals needs the scene's map {where}: {e}") from None
+    oid = (t.extras.get("episode") or {}).get("goal_object_id")
+    if oid not in objs or objs[oid].get("on_surface") not in objs:
+        raise ValueError(f"{folder}: extras.episode.goal_object_id {oid!r} is not an object on a surface of {where}")
+
+    def name(o: dict[str, Any]) -> str:
+        return f"{o.get('color') or ''} {o['category'].replace('_', ' ')}".strip()
+
+    target, support = objs[oid], objs[objs[oid]["on_surface"]]
+    goals = [(f"the {name(support)}", None, f"the {name(target)} on the {name(support)}")]
+    parts = g1_instruction_parts(t.instruction)
+    if len(parts) > 1 and parts[1][1] == "transport":
+        dest = parts[1][0].rstrip(".").rsplit(" on the ", 1)[-1]
+        if not any(name(o) == dest for o in objs.values() if not o.get("graspable")):
+            raise ValueError(f"{folder}: the instruction's destination {dest!r} is no furniture of {where}")
+        goals.append((f"the {dest}", "transport", f"the {dest}"))
+    return goals
+
+
 def phase_starts(phases: list[tuple[str, str | None]], steps) -> list[int | None]:
     """The step index at which each sentence of ``phases`` (``task_parts``) starts: the first
     step of its starting behavior (0 for the first sentence, None when the behavior never comes)."""
@@ -452,6 +486,8 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
     parts = cfg.instruction_parts.get(t.episode_id)
     phases = task_parts(t) if cfg.task_parts and not parts else None
     starts = phase_starts(phases, t.steps) if phases else None
+    goals = g1_phase_goals(t, folder) if cfg.g1_phase_goals and t.suite == "g1" else None
+    goal_starts = phase_starts([(g, b) for g, b, _ in goals], t.steps) if goals else None
 
     def sentence_at(s) -> str | None:
         """The instruction's sentence being carried out at step label ``s``: the route's
@@ -468,6 +504,9 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         sentence = sentence_at(s)
         if sentence is not None:
             facts["instruction_part"] = sentence
+        if goals:  # the phase's goal (g1_phase_goals): what is claimed in view, and the target named
+            k = max(j for j, first in enumerate(goal_starts) if first is not None and s.step_index >= first)
+            facts["goal"], facts["goal_target"] = goals[k][0], goals[k][2]
         return facts
 
     part_of = None

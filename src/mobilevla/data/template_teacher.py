@@ -76,9 +76,17 @@ def _goal_name(f: dict[str, Any]) -> str:
     return _norm(f.get("goal") or "").removeprefix("the ").split(" in the ")[0]
 
 
-def _goal_sentence(rng: random.Random, targets: list[str], instruction: str, goal: str = "") -> str:
+def _goal_sentence(rng: random.Random, targets: list[str], instruction: str, goal: str = "", target: str = "") -> str:
     """``goal``: the goal's colour and category, said instead of the last target's bare category
-    when that category is the goal's (the goal-check layout)."""
+    when that category is the goal's (the goal-check layout). ``target``: the phase's target with
+    its colours (``facts["goal_target"]``, data.requests.g1_phase_goals), said instead."""
+    if target:
+        t = target.removeprefix("the ")
+        return rng.choice([
+            f"The instruction asks me to get to the {t}.",
+            f"My target is the {t}, as the instruction says.",
+            f"Following the instruction, I am heading for the {t}.",
+        ])
     if targets:
         t = targets[-1] if len(targets) > 1 else targets[0]
         if goal and _norm(goal).endswith(_norm(t)):
@@ -230,10 +238,10 @@ class TemplateTeacher:
         if g == "episode":
             reasoning = self._episode(rng, request)
         elif self.goal_check:
-            parts = [_goal_sentence(rng, request.targets, request.instruction, _goal_name(f)), _where(rng, f),
+            parts = [_goal_sentence(rng, request.targets, request.instruction, _goal_name(f), f.get("goal_target", "")), _where(rng, f),
                      _seen(rng, _listed_objects(f)), _goal_in_view(rng, request.targets, f, self.claim_range_m), _clearance(rng, f)]
         else:
-            parts = [_goal_sentence(rng, request.targets, request.instruction), _goal_in_view(rng, request.targets, f, self.claim_range_m),
+            parts = [_goal_sentence(rng, request.targets, request.instruction, target=f.get("goal_target", "")), _goal_in_view(rng, request.targets, f, self.claim_range_m),
                      _where(rng, f), _seen(rng, f.get("objects", [])), _clearance(rng, f)]
         if g != "episode":
             if self.instruction_part:

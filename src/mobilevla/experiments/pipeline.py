@@ -112,13 +112,19 @@ class Pipeline:
                           teacher=TeacherConfig(goal_check=self.p.goal_check, goal_claim_range_m=self.p.goal_claim_range_m,
                                                 instruction_part=self.p.instruction_part),
                           object_list=self.p.perception == "object_list", frame_stride=self.frame_stride, instruction_parts=parts,
-                          task_parts=self.task_parts, history_parts=self.history_parts)
+                          task_parts=self.task_parts, history_parts=self.history_parts, g1_phase_goals=self.g1_phase_goals)
 
     @property
     def task_parts(self) -> bool:
         """Whether episodes without route sentences (QUARD, G1) carry their task's sentence
         (DataConfig.task_parts): with the instruction part on and such episodes in training."""
         return self.p.instruction_part and (self.p.quard_train_per_task > 0 or self.p.g1_train_per_task > 0)
+
+    @property
+    def g1_phase_goals(self) -> bool:
+        """Whether G1 rationales name their phase's furniture as the goal (DataConfig.g1_phase_goals):
+        with it on and G1 trials in training."""
+        return self.p.g1_phase_goals and self.p.g1_train_per_task > 0
 
     @functools.cached_property
     def _model_config(self):
@@ -149,6 +155,7 @@ class Pipeline:
                               + teacher.version.removeprefix(TEMPLATE_VERSION) + ("-objects" if p.perception == "object_list" else "")
                               + (f"-stride{stride}" if (stride := self.frame_stride) != 1 else "")
                               + ("-history-parts" if self.history_parts else "") + ("-task-parts" if self.task_parts else "")
+                              + ("-g1-goals" if self.g1_phase_goals else "")
                               + (f"-qc{G1_QC_VERSION}" if p.g1_train_per_task > 0 else ""))
 
         def gen(d: Path) -> dict[str, Any]:
@@ -170,6 +177,8 @@ class Pipeline:
             inputs["task_parts"] = True
         if p.g1_train_per_task > 0:
             inputs["g1_qc"] = G1_QC_VERSION
+        if self.g1_phase_goals:
+            inputs["g1_phase_goals"] = True
         info = self.stages.run("data engine (template teacher + 4-stage QC)", base, gen, inputs)
         ds = Path(info["dataset"])
         if self.v.rationale is None and self.v.modalities is None:

@@ -64,6 +64,9 @@ class ExperimentConfig:
     # the template teacher opens each step / nav rationale with the instruction's sentence being
     # carried out (data.TeacherConfig.instruction_part; "Now: turn left at the white shelf.")
     instruction_part: bool = False
+    # a G1 step / nav rationale's goal is its phase's furniture: the support of the object to pick
+    # up, then the one it goes to (data.DataConfig.g1_phase_goals)
+    g1_phase_goals: bool = False
     # granularities whose rationale the training data keeps (None: all; []: the paper's No-CoT,
     # every rationale replaced by one constant sentence, answers and action targets unchanged)
     cot_granularities: list[str] | None = None

@@ -299,7 +299,7 @@ def test_g1_phase_goals_name_the_furniture_of_each_phase_and_claim_it_only_in_vi
     assert off and all(r.facts["goal"] == g1_goal and "goal_target" not in r.facts for r in off)
     res = generate(src, root / "data-g1-goals", DataConfig(g1_phase_goals=True, teacher=TeacherConfig()), progress=False)
     assert any(support in json.loads(line)["output"] for line in res.dataset.read_text().splitlines())
-    # a trial whose scene map is gone is refused, naming the folder
+    # a trial whose scene map has no objects is refused, naming the folder
     g1_dir = next(p for p in (root / "t").iterdir() if p.name.startswith("g1"))
     broken = tmp_path / g1_dir.name
     shutil.copytree(g1_dir, broken, ignore=shutil.ignore_patterns("*.png", "*.npy", "*.npz"))

@@ -12,9 +12,10 @@ step and the number of trials that have one) and, at that step, how often the re
 the goal in view and how often that claim is made more than ``--far-m`` from the goal (the
 geodesic distance the log records), and how many decisions' reasoning opens with a sentence
 ("Now: ...") and how many of those with one of the trial's own instruction parts
-(``tasks.manipulation.g1_instruction_parts``). Per ``--baseline NAME=RUN[,RUN...]`` (one run shared by every
-``--runs`` entry, or one per entry, same trials): exact McNemar on Full and on Nav. success over
-all (seed, trial) pairs.
+(``tasks.manipulation.g1_instruction_parts``), and the closest approach to the site (the least
+geodesic distance logged): the trials that came within 1 m and within 2 m, and its median. Per ``--baseline NAME=RUN[,RUN...]`` (one run shared by every
+``--runs`` entry, or one per entry, same trials): exact McNemar on Full and on Nav. success, and on
+coming within 1 m and 2 m of the site, over all (seed, trial) pairs.
 """
 
 from __future__ import annotations
@@ -60,6 +61,20 @@ def first_manipulation(row: dict) -> int | None:
     return next((i for i, a in enumerate(row["actions"]) if a.get("behavior") not in MOVING), None)
 
 
+APPROACH_M = (1.0, 2.0)
+
+
+def closest(row: dict) -> float | None:
+    """The least geodesic distance to the site over the trial's logged decisions (None: none logged)."""
+    geo = row.get("geodesic_distances") or []
+    return min(geo) if geo else None
+
+
+def came_within(row: dict, m: float) -> bool:
+    d = closest(row)
+    return d is not None and d < m
+
+
 def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
     from mobilevla.eval.metrics import G1Outcome, g1_rates
     from mobilevla.eval.stats import wilson_ci
@@ -92,6 +107,8 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
         "first_manipulation": {"trials": len(firsts), "median_step": statistics.median(firsts) if firsts else None,
                                "goal_claims": claims, f"claims_over_{far_m:g}_m": far},
         "openings": {"decisions": decisions, "opened": opened, "own_sentence": own},
+        "closest_approach": {**{f"within_{m:g}_m": sum(came_within(r, m) for r in rows.values()) for m in APPROACH_M},
+                             "median_m": statistics.median(ds) if (ds := [d for r in rows.values() if (d := closest(r)) is not None]) else None},
     }
 
 
@@ -117,6 +134,8 @@ def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: lis
     from mobilevla.eval.stats import mcnemar_exact
 
     a_full, b_full, a_nav, b_nav = [], [], [], []
+    a_near: dict[float, list[bool]] = {m: [] for m in APPROACH_M}
+    b_near: dict[float, list[bool]] = {m: [] for m in APPROACH_M}
     for rows, base, name, bname in zip(runs, bases, names, base_names):
         if set(rows) != set(base):
             only = sorted(set(rows) ^ set(base))[:3]
@@ -126,11 +145,19 @@ def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: lis
             b_full.append(bool(base[k]["success"]))
             a_nav.append(bool(rows[k]["nav_success"]))
             b_nav.append(bool(base[k]["nav_success"]))
-    return {"pairs": len(a_full), "full": mcnemar_exact(a_full, b_full), "nav": mcnemar_exact(a_nav, b_nav)}
+            for m in APPROACH_M:
+                a_near[m].append(came_within(rows[k], m))
+                b_near[m].append(came_within(base[k], m))
+    return {"pairs": len(a_full), "full": mcnemar_exact(a_full, b_full), "nav": mcnemar_exact(a_nav, b_nav),
+            **{f"within_{m:g}_m": mcnemar_exact(a_near[m], b_near[m]) for m in APPROACH_M}}
 
 
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.1f}"
+
+
+def _fmt2(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,15 +173,16 @@ def main(argv: list[str] | None = None) -> int:
     runs = [load_run(Path(r)) for r in args.runs]
     summary: dict = {"runs": {n: run_summary(r, args.far_m) for n, r in zip(names, runs)}, "baselines": {}}
     print("| run | G1 Full [95% CI] | Nav. tabletop / shelf / cluttered | failures | first manipulation: trials, median step, goal claims (far) "
-          "| decisions opening with a sentence (its own) |")
-    print("| --- | --- | --- | --- | --- | --- |")
+          "| decisions opening with a sentence (its own) | within 1 m / 2 m of the site, median closest (m) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for n, s in summary["runs"].items():
-        fm = s["first_manipulation"]
+        fm, ca = s["first_manipulation"], s["closest_approach"]
         print(f"| {n} | {s['full_pct']:.1f} [{s['full_ci'][0]:.1f}, {s['full_ci'][1]:.1f}] ({s['full']} of {s['trials']}) "
               f"| {' / '.join(_fmt(s['nav_pct'][sc]) for sc in SCENARIOS)} "
               f"| {', '.join(f'{k} {v}' for k, v in s['failures'].items())} "
               f"| {fm['trials']}, {fm['median_step']}, {fm['goal_claims']} ({fm[f'claims_over_{args.far_m:g}_m']}) "
-              f"| {s['openings']['opened']} of {s['openings']['decisions']} ({s['openings']['own_sentence']}) |")
+              f"| {s['openings']['opened']} of {s['openings']['decisions']} ({s['openings']['own_sentence']}) "
+              f"| {ca['within_1_m']} / {ca['within_2_m']}, {_fmt2(ca['median_m'])} |")
     for spec in args.baseline:
         bname, sep, folders = spec.partition("=")
         paths = [p for p in folders.split(",") if p]
@@ -169,7 +197,9 @@ def main(argv: list[str] | None = None) -> int:
         summary["baselines"][bname] = res
         f, v = res["full"], res["nav"]
         print(f"pooled against {bname} ({res['pairs']} pairs): Full only runs {f['only_a']} / only {bname} {f['only_b']}, "
-              f"exact McNemar p = {f['p']:.3g}; Nav. {v['only_a']} / {v['only_b']}, p = {v['p']:.3g}")
+              f"exact McNemar p = {f['p']:.3g}; Nav. {v['only_a']} / {v['only_b']}, p = {v['p']:.3g}; "
+              + "; ".join(f"within {m:g} m {res[k]['only_a']} / {res[k]['only_b']}, p = {res[k]['p']:.3g}"
+                          for m in APPROACH_M for k in [f"within_{m:g}_m"]))
     if args.out:
         Path(args.out).write_text(json.dumps(summary, indent=1), encoding="utf-8")
     return 0

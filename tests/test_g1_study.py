@@ -63,6 +63,12 @@ def test_g1_study_counts_what_the_logs_hold(tmp_path, logs):
     w = s["baselines"]["swapped"]["full"]
     assert w["only_a"] == w["only_b"] == sum(oracle[k]["success"] != rnd[k]["success"] for k in oracle)
     assert "pooled against forward (24 pairs)" in res.stdout
+    # the closest approach to the site: the least geodesic distance each trial logged
+    near = {k: min(x["geodesic_distances"]) < 1.0 for k, x in rnd.items()}
+    assert r["closest_approach"]["within_1_m"] == sum(near.values())
+    assert o["closest_approach"]["within_1_m"] >= 11 and o["closest_approach"]["median_m"] < 0.5  # the oracle stands on the site
+    assert f["within_1_m"]["only_a"] == sum(min(oracle[k]["geodesic_distances"]) < 1.0 and min(fwd[k]["geodesic_distances"]) >= 1.0 for k in oracle) + sum(
+        near[k] and min(fwd[k]["geodesic_distances"]) >= 1.0 for k in rnd)
 
 
 def test_g1_study_counts_the_reasoning_that_opens_with_the_trials_own_sentence(tmp_path, logs):

@@ -98,6 +98,8 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
             geo = r.get("geodesic_distances") or []
             far += i < len(geo) and geo[i] > far_m
     opened, own = opening_sentences(rows)
+    nearest = [closest(r) for r in rows.values()]
+    logged = [d for d in nearest if d is not None]
     lo, hi = wilson_ci(full, n)
     return {
         "trials": n, "full": full, "full_pct": 100.0 * full / n, "full_ci": [100 * lo, 100 * hi],
@@ -107,8 +109,8 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
         "first_manipulation": {"trials": len(firsts), "median_step": statistics.median(firsts) if firsts else None,
                                "goal_claims": claims, f"claims_over_{far_m:g}_m": far},
         "openings": {"decisions": decisions, "opened": opened, "own_sentence": own},
-        "closest_approach": {**{f"within_{m:g}_m": sum(came_within(r, m) for r in rows.values()) for m in APPROACH_M},
-                             "median_m": statistics.median(ds) if (ds := [d for r in rows.values() if (d := closest(r)) is not None]) else None},
+        "closest_approach": {**{f"within_{m:g}_m": sum(d is not None and d < m for d in nearest) for m in APPROACH_M},
+                             "median_m": statistics.median(logged) if logged else None},
     }
 
 
@@ -198,8 +200,8 @@ def main(argv: list[str] | None = None) -> int:
         f, v = res["full"], res["nav"]
         print(f"pooled against {bname} ({res['pairs']} pairs): Full only runs {f['only_a']} / only {bname} {f['only_b']}, "
               f"exact McNemar p = {f['p']:.3g}; Nav. {v['only_a']} / {v['only_b']}, p = {v['p']:.3g}; "
-              + "; ".join(f"within {m:g} m {res[k]['only_a']} / {res[k]['only_b']}, p = {res[k]['p']:.3g}"
-                          for m in APPROACH_M for k in [f"within_{m:g}_m"]))
+              + "; ".join(f"within {m:g} m {w['only_a']} / {w['only_b']}, p = {w['p']:.3g}"
+                          for m, w in ((m, res[f"within_{m:g}_m"]) for m in APPROACH_M)))
     if args.out:
         Path(args.out).write_text(json.dumps(summary, indent=1), encoding="utf-8")
     return 0

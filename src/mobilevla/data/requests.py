@@ -458,14 +458,17 @@ def phase_starts(phases: list[tuple[str, str | None]], steps) -> list[int | None
     return [0] + [next((x.step_index for x in steps if x.action.behavior == start), None) for _, start in phases[1:]]
 
 
-def task_part_at(phases: list[tuple[str, str | None]], starts: list[int | None], s) -> str:
-    """The sentence of ``phases`` carried out at step label ``s``, given their ``phase_starts``:
-    the last one started by then; the stop is the last one's (as a route's stop is its goal
-    sentence)."""
+def phase_at(starts: list[int | None], s) -> int:
+    """The index of the phase under way at step label ``s``, given the ``phase_starts``: the
+    last one started by then; the stop is the last one's (as a route's stop is its goal sentence)."""
     if s.action.behavior == "stop":
-        return phases[-1][0]
-    k = max((j for j, first in enumerate(starts) if first is not None and s.step_index >= first), default=0)
-    return phases[k][0]
+        return len(starts) - 1
+    return max((j for j, first in enumerate(starts) if first is not None and s.step_index >= first), default=0)
+
+
+def task_part_at(phases: list[tuple[str, str | None]], starts: list[int | None], s) -> str:
+    """The sentence of ``phases`` carried out at step label ``s``, given their ``phase_starts``."""
+    return phases[phase_at(starts, s)][0]
 
 
 def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[AnnotationRequest]]:
@@ -505,8 +508,7 @@ def _candidates(src: SourceTrajectory, cfg: DataConfig) -> dict[str, list[Annota
         if sentence is not None:
             facts["instruction_part"] = sentence
         if goals:  # the phase's goal (g1_phase_goals): what is claimed in view, and the target named
-            k = max(j for j, first in enumerate(goal_starts) if first is not None and s.step_index >= first)
-            facts["goal"], facts["goal_target"] = goals[k][0], goals[k][2]
+            facts["goal"], _, facts["goal_target"] = goals[phase_at(goal_starts, s)]
         return facts
 
     part_of = None

@@ -15,7 +15,9 @@ geodesic distance the log records), and how many decisions' reasoning opens with
 (``tasks.manipulation.g1_instruction_parts``), and the closest approach to the site (the least
 geodesic distance logged): the trials that came within 1 m and within 2 m, and its median. Per ``--baseline NAME=RUN[,RUN...]`` (one run shared by every
 ``--runs`` entry, or one per entry, same trials): exact McNemar on Full and on Nav. success, and on
-coming within 1 m and 2 m of the site, over all (seed, trial) pairs.
+coming within 1 m and 2 m of the site, over all (seed, trial) pairs. A baseline may also be an
+outcomes file (``mobilevla eval outcomes``: ``Nav`` and ``SR`` per trial); it has no distances, so
+the closest-approach tests are left out against it.
 """
 
 from __future__ import annotations
@@ -54,6 +56,31 @@ def load_run(run: Path) -> dict[str, dict]:
     if not rows:
         raise SystemExit(f"g1_study: {log}: no episodes logged yet")
     return rows
+
+
+def load_outcomes(path: Path) -> dict[str, dict]:
+    """episode_id -> ``{"success", "nav_success"}`` of a G1 outcomes file (``mobilevla eval
+    outcomes``); a line that is not a G1 outcome is an error naming the file and line."""
+    from mobilevla.eval.metrics import suite_rows_of_run
+
+    try:
+        recs = suite_rows_of_run(path)
+    except ValueError as e:
+        raise SystemExit(f"g1_study: {e}") from None
+    rows: dict[str, dict] = {}
+    for i, r in enumerate(recs, 1):
+        if "Nav" not in r or "scenario" not in r:
+            raise SystemExit(f"g1_study: {path}:{i}: not a G1 outcome (no {'Nav' if 'Nav' not in r else 'scenario'})")
+        rows[r["episode_id"]] = {"episode_id": r["episode_id"], "scenario": r["scenario"], "success": r["SR"] >= 0.5,
+                                 "nav_success": r["Nav"] >= 0.5}
+    if not rows:
+        raise SystemExit(f"g1_study: {path}: no outcomes")
+    return rows
+
+
+def load_baseline(path: Path) -> dict[str, dict]:
+    """A baseline run: an evaluation folder (``load_run``) or an outcomes file (``load_outcomes``)."""
+    return load_outcomes(path) if path.is_file() else load_run(path)
 
 
 def first_manipulation(row: dict) -> int | None:
@@ -132,7 +159,8 @@ def opening_sentences(rows: dict[str, dict]) -> tuple[int, int]:
 
 
 def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: list[str], base_names: list[str]) -> dict:
-    """Exact McNemar on Full and Nav. success over every (run, trial) pair."""
+    """Exact McNemar on Full and Nav. success over every (run, trial) pair, and on the closest
+    approach where both sides logged their distances (None otherwise: an outcomes file)."""
     from mobilevla.eval.stats import mcnemar_exact
 
     a_full, b_full, a_nav, b_nav = [], [], [], []
@@ -150,8 +178,9 @@ def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: lis
             for m in APPROACH_M:
                 a_near[m].append(came_within(rows[k], m))
                 b_near[m].append(came_within(base[k], m))
+    logged = all("geodesic_distances" in r for base in bases for r in base.values())
     return {"pairs": len(a_full), "full": mcnemar_exact(a_full, b_full), "nav": mcnemar_exact(a_nav, b_nav),
-            **{f"within_{m:g}_m": mcnemar_exact(a_near[m], b_near[m]) for m in APPROACH_M}}
+            **{f"within_{m:g}_m": mcnemar_exact(a_near[m], b_near[m]) if logged else None for m in APPROACH_M}}
 
 
 def _fmt(x: float | None) -> str:
@@ -166,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", nargs="+", required=True, help="G1 evaluation folders, one per training seed")
     ap.add_argument("--baseline", action="append", default=[], metavar="NAME=RUN[,RUN...]",
-                    help="a baseline: one folder for every --runs entry, or one per entry")
+                    help="a baseline: one folder (or outcomes file) for every --runs entry, or one per entry")
     ap.add_argument("--far-m", type=float, default=1.0, help="a goal claim this far from the goal counts as false")
     ap.add_argument("--out", default=None, help="write the summary as JSON here")
     args = ap.parse_args(argv)
@@ -192,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--baseline {spec!r}: expected NAME=RUN or NAME=RUN,RUN,...")
         if len(paths) not in (1, len(runs)):
             ap.error(f"--baseline {bname}: {len(paths)} folders; give 1 or one per --runs entry ({len(runs)})")
-        bases = [load_run(Path(p)) for p in paths]
+        bases = [load_baseline(Path(p)) for p in paths]
         bases, bnames = (bases * len(runs), paths * len(runs)) if len(bases) == 1 else (bases, paths)
         res = pooled(runs, bases, names, bnames)
         res["runs"] = paths
@@ -200,8 +229,9 @@ def main(argv: list[str] | None = None) -> int:
         f, v = res["full"], res["nav"]
         print(f"pooled against {bname} ({res['pairs']} pairs): Full only runs {f['only_a']} / only {bname} {f['only_b']}, "
               f"exact McNemar p = {f['p']:.3g}; Nav. {v['only_a']} / {v['only_b']}, p = {v['p']:.3g}; "
-              + "; ".join(f"within {m:g} m {w['only_a']} / {w['only_b']}, p = {w['p']:.3g}"
-                          for m, w in ((m, res[f"within_{m:g}_m"]) for m in APPROACH_M)))
+              + ("; ".join(f"within {m:g} m {w['only_a']} / {w['only_b']}, p = {w['p']:.3g}"
+                           for m, w in ((m, res[f"within_{m:g}_m"]) for m in APPROACH_M))
+                 if res["within_1_m"] is not None else "closest approach: not in the baseline's outcomes"))
     if args.out:
         Path(args.out).write_text(json.dumps(summary, indent=1), encoding="utf-8")
     return 0

@@ -115,3 +115,24 @@ def test_g1_study_refuses_rows_without_g1_fields_unmatched_trials_and_missing_lo
     (empty / "episodes.jsonl").write_text("")
     res = _study("--runs", str(empty))
     assert res.returncode != 0 and "no episodes logged yet" in res.stderr
+
+
+def test_g1_study_takes_an_outcomes_file_as_a_baseline(tmp_path, logs):
+    """The forward-only run as `mobilevla eval outcomes` writes it: the same Full and Nav. pairs as
+    its folder, and no closest-approach test (the file holds no distances)."""
+    outcomes = tmp_path / "forward.jsonl"
+    res = subprocess.run([sys.executable, "-m", "mobilevla.cli", "eval", "outcomes", str(logs / "forward"), "--out", str(outcomes)],
+                         capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "src")})
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "s.json"
+    res = _study("--runs", str(logs / "oracle"), "--baseline", f"folder={logs / 'forward'}", "--baseline", f"file={outcomes}",
+                 "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    b = json.loads(out.read_text())["baselines"]
+    assert b["file"]["full"] == b["folder"]["full"] and b["file"]["nav"] == b["folder"]["nav"] and b["file"]["pairs"] == 12
+    assert b["file"]["within_1_m"] is None and b["folder"]["within_1_m"] is not None
+    assert "closest approach: not in the baseline's outcomes" in res.stdout
+    bad = tmp_path / "vln.jsonl"
+    bad.write_text(json.dumps({"kind": "episode-outcome", "episode_id": "e", "SR": 1.0}) + "\n")
+    res = _study("--runs", str(logs / "oracle"), "--baseline", f"bad={bad}")
+    assert res.returncode != 0 and f"{bad}:1: not a G1 outcome" in res.stderr

@@ -97,8 +97,8 @@ def closest(row: dict) -> float | None:
     return min(geo) if geo else None
 
 
-def came_within(row: dict, m: float) -> bool:
-    d = closest(row)
+def within(d: float | None, m: float) -> bool:
+    """Whether a closest approach ``d`` (``closest``; None: none logged) is nearer than ``m``."""
     return d is not None and d < m
 
 
@@ -136,7 +136,7 @@ def run_summary(rows: dict[str, dict], far_m: float = 1.0) -> dict:
         "first_manipulation": {"trials": len(firsts), "median_step": statistics.median(firsts) if firsts else None,
                                "goal_claims": claims, f"claims_over_{far_m:g}_m": far},
         "openings": {"decisions": decisions, "opened": opened, "own_sentence": own},
-        "closest_approach": {**{f"within_{m:g}_m": sum(d is not None and d < m for d in nearest) for m in APPROACH_M},
+        "closest_approach": {**{f"within_{m:g}_m": sum(within(d, m) for d in nearest) for m in APPROACH_M},
                              "median_m": statistics.median(logged) if logged else None},
     }
 
@@ -164,8 +164,9 @@ def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: lis
     from mobilevla.eval.stats import mcnemar_exact
 
     a_full, b_full, a_nav, b_nav = [], [], [], []
-    a_near: dict[float, list[bool]] = {m: [] for m in APPROACH_M}
-    b_near: dict[float, list[bool]] = {m: [] for m in APPROACH_M}
+    logged = all("geodesic_distances" in r for base in bases for r in base.values())
+    a_near: list[float | None] = []  # each pair's closest approaches, where the baseline logged them
+    b_near: list[float | None] = []
     for rows, base, name, bname in zip(runs, bases, names, base_names):
         if set(rows) != set(base):
             only = sorted(set(rows) ^ set(base))[:3]
@@ -175,12 +176,12 @@ def pooled(runs: list[dict[str, dict]], bases: list[dict[str, dict]], names: lis
             b_full.append(bool(base[k]["success"]))
             a_nav.append(bool(rows[k]["nav_success"]))
             b_nav.append(bool(base[k]["nav_success"]))
-            for m in APPROACH_M:
-                a_near[m].append(came_within(rows[k], m))
-                b_near[m].append(came_within(base[k], m))
-    logged = all("geodesic_distances" in r for base in bases for r in base.values())
+            if logged:
+                a_near.append(closest(rows[k]))
+                b_near.append(closest(base[k]))
     return {"pairs": len(a_full), "full": mcnemar_exact(a_full, b_full), "nav": mcnemar_exact(a_nav, b_nav),
-            **{f"within_{m:g}_m": mcnemar_exact(a_near[m], b_near[m]) if logged else None for m in APPROACH_M}}
+            **{f"within_{m:g}_m": mcnemar_exact([within(d, m) for d in a_near], [within(d, m) for d in b_near]) if logged else None
+               for m in APPROACH_M}}
 
 
 def _fmt(x: float | None) -> str:

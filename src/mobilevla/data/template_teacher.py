@@ -80,21 +80,21 @@ def _goal_sentence(rng: random.Random, targets: list[str], instruction: str, goa
     """``goal``: the goal's colour and category, said instead of the last target's bare category
     when that category is the goal's (the goal-check layout). ``target``: the phase's target with
     its colours (``facts["goal_target"]``, data.requests.g1_phase_goals), said instead."""
-    if target or targets:
-        if target:
-            t, via = target.removeprefix("the "), ""
-        else:
-            t = targets[-1] if len(targets) > 1 else targets[0]
-            if goal and _norm(goal).endswith(_norm(t)):
-                t = goal
-            via = f" by way of the {targets[0]}" if len(targets) > 1 and targets[0] != t else ""
-        return rng.choice([
-            f"The instruction asks me to get to the {t}{via}.",
-            f"My target is the {t}{via}, as the instruction says.",
-            f"Following the instruction, I am heading for the {t}{via}.",
-        ])
-    short = instruction.strip().rstrip(".")
-    return rng.choice([f'The instruction is: "{short}".', f'I am carrying out "{short}".'])
+    if not (target or targets):
+        short = instruction.strip().rstrip(".")
+        return rng.choice([f'The instruction is: "{short}".', f'I am carrying out "{short}".'])
+    if target:
+        t, via = target.removeprefix("the "), ""
+    else:
+        t = targets[-1] if len(targets) > 1 else targets[0]
+        if goal and _norm(goal).endswith(_norm(t)):
+            t = goal
+        via = f" by way of the {targets[0]}" if len(targets) > 1 and targets[0] != t else ""
+    return rng.choice([
+        f"The instruction asks me to get to the {t}{via}.",
+        f"My target is the {t}{via}, as the instruction says.",
+        f"Following the instruction, I am heading for the {t}{via}.",
+    ])
 
 
 def _norm(name: str) -> str:

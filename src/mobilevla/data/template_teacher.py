@@ -86,7 +86,7 @@ def _goal_sentence(rng: random.Random, targets: list[str], instruction: str, goa
     if target:
         t, via = target.removeprefix("the "), ""
     else:
-        t = targets[-1] if len(targets) > 1 else targets[0]
+        t = targets[-1]
         if goal and _norm(goal).endswith(_norm(t)):
             t = goal
         via = f" by way of the {targets[0]}" if len(targets) > 1 and targets[0] != t else ""

@@ -150,6 +150,21 @@ def test_gradients_per_stage(trained, stage, trains):
         pol.set_stage("action_sft")
 
 
+def test_grpo_without_perception_trains_only_the_backbone(trained):
+    pol, batch = trained
+    pol.set_stage("grpo", train_perception=False)
+    try:
+        pol.zero_grad(set_to_none=True)
+        out = pol(batch, run_decoder=True)
+        out["loss_cot"].backward()
+        got = {n.split(".")[0] for n, p in pol.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+        assert got == {"lm"}
+        assert {n.split(".")[0] for n in pol.trainable_parameter_names()} == {"lm"}
+    finally:
+        pol.zero_grad(set_to_none=True)
+        pol.set_stage("action_sft")
+
+
 def test_act_reproduces_the_trained_output(trained):
     pol, _ = trained
     out = pol.act(_obs(), INSTR)

@@ -141,6 +141,21 @@ def test_grpo_resume_continues_exactly_and_logs(toy, init_ckpt, tmp_path):
     assert (tmp_path / "a" / "reference").is_dir() and (tmp_path / "a" / "final").is_dir()
 
 
+def test_grpo_without_perception_leaves_the_perception_weights(toy, tmp_path):
+    from mobilevla.train.sft import train_sft
+    from mobilevla.train.grpo import train_grpo
+
+    # a briefly trained policy, so that the sampled outputs differ in reward and GRPO has a gradient
+    cfg = load_config(overrides=MICRO + ["sft.batch_size=6", "sft.max_steps=40", "sft.lr=3e-3", "sft.save_every=1000"])
+    sft = train_sft(cfg, [toy["step"]], tmp_path / "sft", stage="action", corpus=corpus())
+    start = _params(sft.policy)
+    r = train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.max_new_tokens=48", "grpo.train_perception=false"]), [toy["step"]], tmp_path / "g", init=sft.final)
+    assert any(h["adv_abs_mean"] > 0 for h in r.history)
+    after = _params(r.policy)
+    changed = {k.split(".")[0] for k in start if not torch.equal(start[k], after[k])}
+    assert changed == {"lm"}, changed
+
+
 def test_ppo_and_reward_sft_baselines_run(toy, init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 

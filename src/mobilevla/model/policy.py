@@ -165,13 +165,14 @@ class MobileVLAPolicy(nn.Module):
         return self.cfg.model.hidden_size
 
     # ------------------------------------------------------------------ stages
-    def set_stage(self, stage: str) -> None:
+    def set_stage(self, stage: str, *, train_perception: bool = True) -> None:
         """requires_grad per training stage (the paper's SFT and GRPO recipes).
 
         long_sft: encoders (pretrained ones only when ``freeze_encoders`` is false), projectors,
         modality/frame embeddings, backbone (LoRA parameters only when LoRA is enabled).
         action_sft: the same plus the decoder. grpo: as long_sft (the decoder stays fixed).
-        inference: nothing."""
+        inference: nothing. ``train_perception=False`` keeps the encoders, projectors and
+        modality/frame embeddings fixed as well: only the backbone trains."""
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; expected one of {list(STAGES)}")
         self.stage = stage
@@ -179,6 +180,16 @@ class MobileVLAPolicy(nn.Module):
             p.requires_grad_(False)
         if stage == "inference":
             return
+        if train_perception:
+            self._train_perception()
+        for n, p in self.lm.named_parameters():
+            if not self.cfg.model.lora.enabled or "lora_" in n:
+                p.requires_grad_(True)
+        if stage == "action_sft":
+            for p in self.decoder.parameters():
+                p.requires_grad_(True)
+
+    def _train_perception(self) -> None:
         for enc in self.encoders.values():
             # freeze_encoders freezes pretrained encoders; one initialised at random (the tiny
             # ones, the built-in point transformer without weights) always trains
@@ -187,12 +198,6 @@ class MobileVLAPolicy(nn.Module):
                     p.requires_grad_(True)
         for mod in (self.projectors, self.type_embed, self.frame_embed):
             for p in mod.parameters():
-                p.requires_grad_(True)
-        for n, p in self.lm.named_parameters():
-            if not self.cfg.model.lora.enabled or "lora_" in n:
-                p.requires_grad_(True)
-        if stage == "action_sft":
-            for p in self.decoder.parameters():
                 p.requires_grad_(True)
 
     def trainable_parameter_names(self) -> list[str]:

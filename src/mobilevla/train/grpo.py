@@ -216,7 +216,7 @@ def train_grpo(
                 raise ValueError("GRPO starts from a trained policy: give --init CKPT (the stage-2 SFT checkpoint)")
             policy = load_policy(cfg, init, None)
         ref = None
-    policy.set_stage("grpo")
+    policy.set_stage("grpo", train_perception=g.train_perception)
     policy.train()
     policy.to(acc.device)
     if ref is None and obj.reference and (g.beta != 0.0 or g.decoder_anchor > 0):

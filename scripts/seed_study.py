@@ -68,6 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
         ap.error(f"--baseline-runs needs one folder per --runs entry ({len(args.runs)}), got {len(args.baseline_runs)}")
+    if args.threads > 0:
+        # before numpy and torch load: their OpenMP / BLAS pools otherwise start one spinning
+        # thread per core, and six processes on 2 cores played 25-50 times slower
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, str(args.threads))
 
     from mobilevla.demo import PRESETS, tiny_vln_episodes
     from mobilevla.eval.metrics import vln_rows_of_run

@@ -93,9 +93,9 @@ class GRPOConfig:
     # velocity L1), so the policy changes its actions through the text it writes, not by moving
     # the states the frozen decoder reads. 0 = off (the paper). Scores the rows the repeated way.
     decoder_anchor: float = 0.0
-    # Not in the paper's tiny analogue. The encoders, projectors and modality/frame embeddings
-    # train in this stage as in SFT (true), or stay at the SFT weights and only the language
-    # backbone trains (false), as with the paper's LoRA on a pretrained model.
+    # true: the encoders, projectors and modality/frame embeddings train beside the backbone, as
+    # in SFT; false: they keep their SFT weights and only the backbone trains (as the paper's
+    # LoRA on a pretrained model does)
     train_perception: bool = True
     lambda_mov: float = 1.0
     lambda_beh: float = 1.0

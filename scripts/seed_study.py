@@ -62,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="turns on the spot keep their direction, for every run (history.TurnCommitment); "
                          "default: each checkpoint's")
     ap.add_argument("--threads", type=int, default=0,
-                    help="torch threads per checkpoint play (0: torch's default, all cores); one process per seed "
-                         "on a small machine wants 1, or the processes oversubscribe its cores")
+                    help="torch threads per checkpoint play, also OMP/OpenBLAS/MKL threads unless set (0: the "
+                         "libraries' defaults, all cores); one process per seed on a small machine wants 1, or the "
+                         "processes oversubscribe its cores")
     ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):

@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
         ap.error(f"--baseline-runs needs one folder per --runs entry ({len(args.runs)}), got {len(args.baseline_runs)}")
     if args.threads > 0:
-        # before numpy and torch load: their OpenMP / BLAS pools otherwise start one spinning
-        # thread per core, and six processes on 2 cores played 25-50 times slower
+        # before numpy and torch load: without it each process kept a second busy thread, and
+        # six processes on 2 cores played 25-50 times slower
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, str(args.threads))
 

@@ -126,17 +126,18 @@ def test_decoder_never_sees_instruction_answer_or_padding(trained):
 
 
 @pytest.mark.parametrize(
-    "stage,trains",
+    "stage,perception,trains",
     [
-        ("long_sft", {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
-        ("action_sft", {"encoders", "projectors", "type_embed", "frame_embed", "lm", "decoder"}),
-        ("grpo", {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
-        ("inference", set()),
+        ("long_sft", True, {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
+        ("action_sft", True, {"encoders", "projectors", "type_embed", "frame_embed", "lm", "decoder"}),
+        ("grpo", True, {"encoders", "projectors", "type_embed", "frame_embed", "lm"}),
+        ("grpo", False, {"lm"}),  # grpo.train_perception=false: only the backbone trains
+        ("inference", True, set()),
     ],
 )
-def test_gradients_per_stage(trained, stage, trains):
+def test_gradients_per_stage(trained, stage, perception, trains):
     pol, batch = trained
-    pol.set_stage(stage)
+    pol.set_stage(stage, train_perception=perception)
     try:
         pol.zero_grad(set_to_none=True)
         if trains:
@@ -145,21 +146,6 @@ def test_gradients_per_stage(trained, stage, trains):
         got = {n.split(".")[0] for n, p in pol.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
         assert got == trains
         assert {n.split(".")[0] for n in pol.trainable_parameter_names()} == trains
-    finally:
-        pol.zero_grad(set_to_none=True)
-        pol.set_stage("action_sft")
-
-
-def test_grpo_without_perception_trains_only_the_backbone(trained):
-    pol, batch = trained
-    pol.set_stage("grpo", train_perception=False)
-    try:
-        pol.zero_grad(set_to_none=True)
-        out = pol(batch, run_decoder=True)
-        out["loss_cot"].backward()
-        got = {n.split(".")[0] for n, p in pol.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
-        assert got == {"lm"}
-        assert {n.split(".")[0] for n in pol.trainable_parameter_names()} == {"lm"}
     finally:
         pol.zero_grad(set_to_none=True)
         pol.set_stage("action_sft")

@@ -156,6 +156,26 @@ def test_grpo_without_perception_leaves_the_perception_weights(toy, tmp_path):
     assert changed == {"lm"}, changed
 
 
+def test_grpo_goal_reward_reads_each_records_own_rationale(toy, init_ckpt, tmp_path):
+    from mobilevla.train.grpo import train_grpo
+
+    # the toy records with a goal claim in their rationale: half "in view" at 2 m, half "not"
+    rows = [json.loads(line) for line in toy["step"].read_text().splitlines()]
+    for i, r in enumerate(rows):
+        claim = "The goal is in view: the red chair, 2 m straight ahead." if i % 2 else "The goal is not in view yet."
+        r["output"] = r["output"].replace("<think>", f"<think>{claim} ", 1)
+    data = toy["step"].parent / "step_claims.jsonl"
+    data.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    r = train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.use_goal=true", "grpo.lambda_goal=0.5"]), [data], tmp_path / "g", init=init_ckpt)
+    for h in r.history:
+        # every input has a reference claim, so R_goal scores every candidate (NaN if the reference were lost)
+        assert 0.0 <= h["reward_goal"] <= 1.0, h
+    without = train_grpo(_grpo_cfg(["grpo.steps=1"]), [data], tmp_path / "p", init=init_ckpt)
+    assert "reward_goal" not in without.history[-1]
+    with pytest.raises(ValueError, match="use_goal"):
+        train_grpo(_grpo_cfg(["grpo.mode=closed_loop", "grpo.use_goal=true"]), [], tmp_path / "c", init=init_ckpt)
+
+
 def test_ppo_and_reward_sft_baselines_run(toy, init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 

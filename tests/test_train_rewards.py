@@ -1,4 +1,4 @@
-"""R_mov / R_beh / R_fmt against hand-computed values, the zero-vector cases included."""
+"""R_mov / R_beh / R_fmt / R_goal against hand-computed values, the zero-vector cases included."""
 
 import math
 
@@ -8,7 +8,10 @@ from mobilevla.train.rewards import (
     RewardConfig,
     behavior_reward,
     command_cosine,
+    GoalClaim,
     format_reward,
+    goal_claim,
+    goal_reward,
     movement_reward,
     score,
 )
@@ -67,3 +70,48 @@ def test_reward_config_switches_and_weights():
         pred_velocity=[(1, 0, 2)], target_velocity=[(1, 0, 0)], pred_behavior=["stop"], target_behavior=["stop"],
     )
     assert cols[0][0] == pytest.approx(1 / math.sqrt(2)) and cols[1] == [1.0] and cols[2] == [1.0]
+
+
+def _think(claim: str) -> str:
+    return f'<think>Now: stop next to the green stool. {claim} I am in the office.</think><answer>stop</answer>'
+
+
+def test_goal_claim_reads_the_template_sentence():
+    assert goal_claim(_think("The goal is not in view yet.")) == GoalClaim(False)
+    assert goal_claim(_think("The goal is not close yet: the green stool is 4.5 m ahead.")) == GoalClaim(False)
+    assert goal_claim(_think("The goal is in sight: the Green  Stool, 5.3 m ahead to the right.")) == GoalClaim(True, "green stool", 5.3)
+    assert goal_claim(_think("The goal is in view: the brown table, 1 m straight ahead.")) == GoalClaim(True, "brown table", 1.0)
+    assert goal_claim(_think("The goal is here, so I stop.")) is None
+    assert goal_claim("no claim at all") is None and goal_claim(None) is None
+
+
+def test_goal_reward_hand_checked():
+    near = goal_claim(_think("The goal is in view: the green stool, 1.5 m straight ahead."))
+    far = goal_claim(_think("The goal is in view: the green stool, 5 m straight ahead."))
+    comps = [
+        _think("The goal is in view: the green stool, 1.5 m straight ahead."),  # against far: 1 - 3.5 / 5
+        _think("The goal is in view: the green stool, 5 m ahead to the left."),  # against far: exact
+        _think("The goal is in view: the green stool, 0.5 m straight ahead."),  # against near: 1 - 1.0 / 1.5
+        _think("The goal is in view: the gray sofa, 1.5 m straight ahead."),  # another object
+        _think("The goal is not in sight yet."),  # against far: the other claim
+        _think("The goal is not in view yet."),  # against "not": right
+        _think("I walk on."),  # no claim
+        _think("The goal is in view: the green stool, 9 m straight ahead."),  # against near: below 0, clipped
+        _think("anything"),  # the reference states no claim
+    ]
+    targets = [far, far, near, near, far, GoalClaim(False), far, near, None]
+    got = goal_reward(comps, target_goal_claim=targets)
+    assert got == [pytest.approx(0.3), 1.0, pytest.approx(1 / 3), 0.0, 0.0, 1.0, 0.0, 0.0, None]
+    # the distance error is relative to max(d*, 1 m): 0.2 m wrong on a goal 0.4 m away loses 0.2
+    tiny = GoalClaim(True, "green stool", 0.4)
+    assert goal_reward([_think("The goal is in view: the green stool, 0.6 m ahead.")], target_goal_claim=[tiny]) == [pytest.approx(0.8)]
+    with pytest.raises(KeyError, match="target_goal_claim"):
+        goal_reward(comps)
+
+
+def test_goal_reward_is_off_unless_asked():
+    assert "goal" not in RewardConfig().functions()[0]
+    names, _, ws = RewardConfig(use_goal=True, lambda_goal=0.5).functions()
+    assert names == ["mov", "beh", "fmt", "goal"] and ws == [1.0, 1.0, 0.2, 0.5]
+    names, _, _ = RewardConfig(use_mov=False, use_beh=False, use_fmt=False, use_goal=True).functions()
+    assert names == ["goal"]

@@ -103,6 +103,10 @@ class GRPOConfig:
     use_mov: bool = True  # reward-component ablation switches
     use_beh: bool = True
     use_fmt: bool = True
+    # R_goal (train.rewards, not in the paper): the candidate's goal claim against the record's
+    # reference rationale; offline only
+    use_goal: bool = False
+    lambda_goal: float = 1.0
     s_v: float = 1.0
     s_omega: float = 1.0
     adv_eps: float = 1e-4

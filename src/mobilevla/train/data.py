@@ -84,7 +84,9 @@ def phase_change_records(records: Sequence[StageRecord], skip: Sequence[str] = (
 
 
 class EncodedDataset:
-    """Records encoded on first use and cached (encoding loads .npy/.png files; tiny data fits)."""
+    """Records encoded on first use and cached (encoding loads .npy/.png files; tiny data fits).
+    Without the target (GRPO inputs) an example keeps the record's text as ``reference_output``,
+    which R_goal reads; collation ignores it."""
 
     def __init__(self, records: Sequence[StageRecord], processor: Any, with_target: bool = True, cache: bool = True):
         self.records = list(records)
@@ -103,6 +105,8 @@ class EncodedDataset:
             ex = self.proc.encode_record(sr.record, root=sr.root, with_target=self.with_target)
         except (OSError, ValueError) as e:
             raise ValueError(f"record {sr.record.id!r}: cannot encode it: {e}") from e
+        if not self.with_target:
+            ex["reference_output"] = sr.record.output
         if self._cache is not None:
             self._cache[i] = ex
         return ex

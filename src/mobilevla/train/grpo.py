@@ -109,8 +109,8 @@ class GRPOResult:
 
 def reward_config(gcfg) -> RewardConfig:
     return RewardConfig(
-        use_mov=gcfg.use_mov, use_beh=gcfg.use_beh, use_fmt=gcfg.use_fmt,
-        lambda_mov=gcfg.lambda_mov, lambda_beh=gcfg.lambda_beh, lambda_fmt=gcfg.lambda_fmt,
+        use_mov=gcfg.use_mov, use_beh=gcfg.use_beh, use_fmt=gcfg.use_fmt, use_goal=gcfg.use_goal,
+        lambda_mov=gcfg.lambda_mov, lambda_beh=gcfg.lambda_beh, lambda_fmt=gcfg.lambda_fmt, lambda_goal=gcfg.lambda_goal,
         s_v=gcfg.s_v, s_omega=gcfg.s_omega,
     )
 
@@ -194,6 +194,8 @@ def train_grpo(
     closed = g.mode == "closed_loop"
     if g.decoder_anchor < 0 or (g.decoder_anchor > 0 and g.objective != "grpo"):
         raise ValueError(f"grpo.decoder_anchor={g.decoder_anchor} applies to objective grpo with a weight >= 0, not {g.objective!r}")
+    if closed and g.use_goal:
+        raise ValueError("grpo.use_goal scores a candidate against its record's reference rationale: offline mode only, not closed_loop")
     if closed and not obj.closed_loop:
         raise ValueError(f"grpo.mode=closed_loop trains with objective grpo, not {g.objective!r}")
     out_dir = Path(out_dir)

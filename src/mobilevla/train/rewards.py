@@ -1,4 +1,4 @@
-"""GRPO rewards (the paper's R_mov, R_beh, R_fmt), shaped like TRL reward functions.
+"""GRPO rewards (the paper's R_mov, R_beh, R_fmt, and an optional R_goal), shaped like TRL reward functions.
 
 Each reward takes the decoded ``completions`` (one string per sampled candidate) and keyword
 context columns (lists aligned with ``completions``), and returns one ``float`` per
@@ -24,11 +24,27 @@ R_mov: cosine similarity in the normalised command space u = (Vx/s_v, Vy/s_v, om
 R_beh: 1.0 when the predicted behavior equals the target, else 0.0 (None without target).
 R_fmt: 1.0 when the completion is in F = ``<think>..</think><answer>..</answer>``
 (``schema.is_well_formed``), else 0.0. Always scorable.
+
+R_goal (not in the paper; off unless ``use_goal``): does the candidate's goal claim say what the
+record's reference rationale says? The template rationale states it in one sentence, "The goal is
+not in view yet." or "The goal is in view: the green stool, 5.3 m ahead to the right."
+(``data.template_teacher``; "in sight" alike), read by ``goal_claim``. Context column
+``target_goal_claim`` (the reference's ``GoalClaim``, or None):
+
+    * no reference claim: None
+    * the candidate states no claim, or the other one ("in" against "not"): 0.0
+    * both "not": 1.0
+    * both "in": 0.0 for another object, else max(0, 1 - |d - d*| / max(d*, 1 m))
+
+Why: the policy's stops far from the goal follow a claim that the goal is about 1.5 m ahead where
+it is about 5 m away; R_mov pays such a candidate 0 only on the records where the expert moves,
+and every token of it shares one advantage.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
@@ -59,6 +75,40 @@ def command_cosine(
         return 0.0
     c = sum(a * b for a, b in zip(u, w)) / (nu * nw)
     return max(-1.0, min(1.0, c))
+
+
+# "The goal is not in view yet." / "The goal is in view: the green stool, 5.3 m ahead to the right."
+_GOAL_CLAIM = re.compile(r"\bgoal is (?:(?P<no>not)\b|in (?:view|sight): the (?P<obj>[^,.]+), (?P<d>\d+(?:\.\d+)?) m\b)")
+
+
+@dataclass(frozen=True)
+class GoalClaim:
+    """A rationale's goal claim: in view or not, and when in view the object and its distance."""
+
+    in_view: bool
+    target: str | None = None  # "green stool"
+    distance_m: float | None = None
+
+
+def goal_claim(text: str | None) -> GoalClaim | None:
+    """The first goal claim of a rationale, or None when it states none."""
+    m = _GOAL_CLAIM.search(text or "")
+    if m is None:
+        return None
+    if m.group("no"):
+        return GoalClaim(False)
+    return GoalClaim(True, " ".join(m.group("obj").lower().split()), float(m.group("d")))
+
+
+def goal_claim_match(pred: GoalClaim | None, target: GoalClaim) -> float:
+    """R_goal of one candidate against a reference claim (the cases in the module doc)."""
+    if pred is None or pred.in_view != target.in_view:
+        return 0.0
+    if not target.in_view:
+        return 1.0
+    if pred.target != target.target:
+        return 0.0
+    return max(0.0, 1.0 - abs(pred.distance_m - target.distance_m) / max(target.distance_m, 1.0))
 
 
 def _column(kwargs: dict[str, Any], name: str, n: int) -> list:
@@ -99,16 +149,25 @@ def format_reward(completions: Sequence[str], **kwargs: Any) -> list[float | Non
     return [float(is_well_formed(c)) for c in completions]
 
 
+def goal_reward(completions: Sequence[str], **kwargs: Any) -> list[float | None]:
+    """R_goal per candidate; needs the ``target_goal_claim`` column (``GoalClaim`` or None)."""
+    targets = _column(kwargs, "target_goal_claim", len(completions))
+    return [None if t is None else goal_claim_match(goal_claim(c), t) for c, t in zip(completions, targets)]
+
+
 @dataclass
 class RewardConfig:
-    """Which terms are on (the reward-component ablation) and their weights (1.0, 1.0, 0.2)."""
+    """Which terms are on (the reward-component ablation) and their weights (1.0, 1.0, 0.2; R_goal,
+    not in the paper, off)."""
 
     use_mov: bool = True
     use_beh: bool = True
     use_fmt: bool = True
+    use_goal: bool = False
     lambda_mov: float = 1.0
     lambda_beh: float = 1.0
     lambda_fmt: float = 0.2
+    lambda_goal: float = 1.0
     s_v: float = 1.0
     s_omega: float = 1.0
 
@@ -127,8 +186,12 @@ class RewardConfig:
             names.append("fmt")
             fns.append(format_reward)
             ws.append(self.lambda_fmt)
+        if self.use_goal:
+            names.append("goal")
+            fns.append(goal_reward)
+            ws.append(self.lambda_goal)
         if not fns:
-            raise ValueError("at least one reward term must be enabled (use_mov, use_beh, use_fmt)")
+            raise ValueError("at least one reward term must be enabled (use_mov, use_beh, use_fmt, use_goal)")
         return names, fns, ws
 
 
@@ -144,6 +207,10 @@ __all__ = [
     "movement_reward",
     "behavior_reward",
     "format_reward",
+    "GoalClaim",
+    "goal_claim",
+    "goal_claim_match",
+    "goal_reward",
     "RewardConfig",
     "score",
 ]

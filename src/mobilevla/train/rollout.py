@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from ..schema import FormatError, parse_output
 from .grpo_math import combine_rewards, rewards_to_tensor
 from .losses import IGNORE_INDEX
-from .rewards import RewardConfig, score
+from .rewards import RewardConfig, goal_claim, score
 
 
 @dataclass
@@ -165,7 +165,9 @@ def make_rollout(
     vocab = policy.vocab
     tv = [tuple(float(x) for x in ex["velocity"]) if float(ex["loc_mask"]) > 0 else None for ex in rep]
     tb = [vocab.name(int(ex["behavior"])) if float(ex["beh_mask"]) > 0 else None for ex in rep]
-    names, cols, weights = score(gen["texts"], reward_cfg, pred_velocity=pred_v, target_velocity=tv, pred_behavior=pred_b, target_behavior=tb)
+    tg = [goal_claim(ex.get("reference_output")) for ex in rep]  # the record's own rationale (EncodedDataset)
+    names, cols, weights = score(gen["texts"], reward_cfg, pred_velocity=pred_v, target_velocity=tv, pred_behavior=pred_b, target_behavior=tb,
+                                 target_goal_claim=tg)
     per_func = rewards_to_tensor(cols)
     rewards = combine_rewards(per_func, weights)
     t2 = time.perf_counter()

@@ -176,6 +176,20 @@ def test_grpo_goal_reward_reads_each_records_own_rationale(toy, init_ckpt, tmp_p
         train_grpo(_grpo_cfg(["grpo.mode=closed_loop", "grpo.use_goal=true"]), [], tmp_path / "c", init=init_ckpt)
 
 
+def test_a_finished_run_continues_only_with_its_final_moved_aside(toy, init_ckpt, tmp_path):
+    from mobilevla.train.grpo import train_grpo
+
+    out = tmp_path / "g"
+    train_grpo(_grpo_cfg(["grpo.steps=1", "grpo.save_every=1"]), [toy["step"]], out, init=init_ckpt)
+    log_before = (out / "log.jsonl").read_text()
+    with pytest.raises(FileExistsError, match="move it aside"):
+        train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.save_every=1"]), [toy["step"]], out, init=init_ckpt, resume="auto")
+    assert (out / "log.jsonl").read_text() == log_before  # refused before any update
+    (out / "final").rename(out / "final-step1")
+    r = train_grpo(_grpo_cfg(["grpo.steps=2", "grpo.save_every=1"]), [toy["step"]], out, init=init_ckpt, resume="auto")
+    assert r.steps == 2 and [h["step"] for h in r.history] == [2] and (out / "final").is_dir()
+
+
 def test_ppo_and_reward_sft_baselines_run(toy, init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 

@@ -40,6 +40,7 @@ from .loop_utils import (
     iterate_forever,
     next_position,
     progress_bar,
+    ensure_final_free,
     save_final,
     latest_checkpoint,
     load_train_state,
@@ -202,6 +203,8 @@ def train_grpo(
     ckpt_root = out_dir / "checkpoints"
     acc = make_accelerator(g.bf16)
     main = acc.is_main_process
+    if write_final and main:
+        ensure_final_free(out_dir)
     records = None if closed else load_stage_records(data, "grpo", root=root)
     if resume == "auto":
         resume = latest_checkpoint(ckpt_root)

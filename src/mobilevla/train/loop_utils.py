@@ -411,6 +411,18 @@ def next_position(batches: "EpochBatches", epoch: int, index: int) -> tuple[int,
     return (epoch, index + 1) if index + 1 < len(batches.epoch(epoch)) else (epoch + 1, 0)
 
 
+def ensure_final_free(out_dir: Path) -> None:
+    """Refuse before any training when ``out_dir/final`` exists: the run would end by writing it,
+    and ``save_final`` never overwrites. Continuing a finished run to more steps keeps its old
+    ``final`` only if it is moved aside first."""
+    final = Path(out_dir) / "final"
+    if final.exists():
+        raise FileExistsError(
+            f"{final} exists (a finished run); this run would end by writing it, and a final policy is never "
+            f"overwritten: move it aside (e.g. to {final.name}-old) to train on, or choose a new --out"
+        )
+
+
 def save_final(out_dir: Path, policy, metadata: dict[str, Any]) -> Path:
     """``policy.save_pretrained(out_dir / "final")``; an existing ``final`` is never overwritten."""
     final = out_dir / "final"
@@ -421,6 +433,7 @@ def save_final(out_dir: Path, policy, metadata: dict[str, Any]) -> Path:
 
 
 __all__ = [
+    "ensure_final_free",
     "progress_bar",
     "next_position",
     "save_final",

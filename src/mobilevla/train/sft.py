@@ -36,6 +36,7 @@ from .loop_utils import (
     iterate_forever,
     next_position,
     progress_bar,
+    ensure_final_free,
     save_final,
     latest_checkpoint,
     load_train_state,
@@ -141,6 +142,8 @@ def train_sft(
     records = records + changes * (sc.phase_repeat - 1)
     if resume == "auto":
         resume = latest_checkpoint(ckpt_root)
+    if write_final and acc.is_main_process:
+        ensure_final_free(out_dir)
     if not resume and not init:
         torch.manual_seed(cfg.seed)
     policy = load_policy(cfg, resume or init, corpus or _corpus(records))

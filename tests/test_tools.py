@@ -14,7 +14,7 @@ import pytest
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 
 
-@pytest.mark.parametrize("tool", ["far_stops.py", "target_naming.py", "goal_claims.py"])
+@pytest.mark.parametrize("tool", ["far_stops.py", "target_naming.py", "goal_claims.py", "random_update.py"])
 def test_a_tool_without_arguments_prints_its_usage(tool):
     r = subprocess.run([sys.executable, str(TOOLS / tool)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr[-2000:]
@@ -47,3 +47,38 @@ def test_decoder_episodes_come_from_the_runs_own_experiment(tmp_path, monkeypatc
     assert old.split == "val_unseen" and old.instruction != spec.instruction
     with pytest.raises(FileNotFoundError, match="no eval/model-decoder-r2r-f"):
         list(decoder_episodes(str(tmp_path / "empty")))
+
+
+def test_random_update_moves_each_changed_tensor_by_its_own_norm(tmp_path, monkeypatch):
+    import torch
+
+    from mobilevla.config import load_config
+    from mobilevla.model import MobileVLAPolicy
+    from mobilevla.train.toydata import corpus
+
+    monkeypatch.syspath_prepend(str(TOOLS))
+    from random_update import main
+
+    micro = ["model.hidden_size=32", "model.num_layers=1", "model.num_heads=2", "model.intermediate_size=64",
+             "model.vocab_size=300", "model.image_size=32", "model.rgb_frames=1", "model.rgb_tokens=2",
+             "model.depth_tokens=2", "model.point_tokens=2", "model.num_points=32", "model.max_seq_len=128"]
+    pol = MobileVLAPolicy.build(load_config(overrides=micro), corpus=corpus())
+    start = pol.save_pretrained(tmp_path / "start")
+    sd = pol.state_dict()
+    names = [k for k, v in sd.items() if v.is_floating_point() and v.numel() > 1]
+    a, b = names[0], names[-1]
+    with torch.no_grad():  # a "trained" policy: two tensors moved, by different amounts
+        sd[a].add_(0.01)
+        sd[b].mul_(1.5)
+    trained = pol.save_pretrained(tmp_path / "trained")
+    assert main([str(start), str(trained), str(tmp_path / "out"), "--seed", "3"]) == 0
+    s0, s1 = MobileVLAPolicy.from_pretrained(start).state_dict(), MobileVLAPolicy.from_pretrained(trained).state_dict()
+    out = MobileVLAPolicy.from_pretrained(tmp_path / "out").state_dict()
+    for k in (a, b):
+        want, got = (s1[k] - s0[k]).norm(), (out[k] - s0[k]).norm()
+        assert torch.isclose(got, want, rtol=1e-4), (k, got, want)
+        assert not torch.allclose(out[k], s1[k])  # another direction
+    assert all(torch.equal(out[k], s0[k]) for k in s0 if k not in (a, b))
+    main([str(start), str(trained), str(tmp_path / "again"), "--seed", "3"])
+    again = MobileVLAPolicy.from_pretrained(tmp_path / "again").state_dict()
+    assert all(torch.equal(again[k], out[k]) for k in out)  # seeded

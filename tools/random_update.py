@@ -1,0 +1,62 @@
+"""A random update of the same size as a trained one: is it the direction that matters, or the move?
+
+    python tools/random_update.py START TRAINED OUT [--seed K]
+
+``START`` and ``TRAINED`` are checkpoints of the same architecture (e.g. an SFT checkpoint and the
+policy a GRPO run made from it). For every tensor the run changed, delta = TRAINED - START; OUT is
+START plus a random tensor of the same shape and the same Frobenius norm as delta (Gaussian,
+rescaled; seeded). Tensors the run left alone stay as they are. OUT is a loadable checkpoint
+(``MobileVLAPolicy.save_pretrained``), so it is scored like any other (``scripts/seed_study.py``).
+Prints how many tensors were moved and the total norm of the move.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from mobilevla.model import MobileVLAPolicy
+
+
+def random_update(start: dict[str, torch.Tensor], trained: dict[str, torch.Tensor], seed: int) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """(START + a random move per changed tensor with the norm of TRAINED - START, the changed names)."""
+    if set(start) != set(trained):
+        raise ValueError(f"the two checkpoints hold different tensors: {sorted(set(start) ^ set(trained))[:5]}")
+    gen = torch.Generator().manual_seed(seed)
+    out, moved = {}, []
+    for k in sorted(start):
+        a, b = start[k], trained[k]
+        if a.shape != b.shape:
+            raise ValueError(f"tensor {k!r}: shape {tuple(a.shape)} against {tuple(b.shape)}")
+        if not a.is_floating_point() or torch.equal(a, b):
+            out[k] = a.clone()
+            continue
+        delta = (b - a).double()
+        noise = torch.randn(a.shape, generator=gen, dtype=torch.float64)
+        out[k] = (a.double() + noise * (delta.norm() / noise.norm())).to(a.dtype)
+        moved.append(k)
+    return out, moved
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python tools/random_update.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("start")
+    ap.add_argument("trained")
+    ap.add_argument("out")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    start, trained = MobileVLAPolicy.from_pretrained(args.start), MobileVLAPolicy.from_pretrained(args.trained)
+    sa, sb = start.state_dict(), trained.state_dict()
+    new, moved = random_update(sa, sb, args.seed)
+    start.load_state_dict(new)
+    total = sum(float((sb[k].double() - sa[k].double()).norm() ** 2) for k in moved) ** 0.5
+    start.save_pretrained(Path(args.out), metadata={"role": "random update", "start": args.start, "trained": args.trained, "seed": args.seed})
+    print(f"moved {len(moved)} of {len(sa)} tensors by a random direction, total norm {total:.4g} (as {args.trained}); wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -82,3 +82,8 @@ def test_random_update_moves_each_changed_tensor_by_its_own_norm(tmp_path, monke
     main([str(start), str(trained), str(tmp_path / "again"), "--seed", "3"])
     again = MobileVLAPolicy.from_pretrained(tmp_path / "again").state_dict()
     assert all(torch.equal(again[k], out[k]) for k in out)  # seeded
+    main([str(start), str(trained), str(tmp_path / "back"), "--reverse"])
+    back = MobileVLAPolicy.from_pretrained(tmp_path / "back").state_dict()
+    for k in (a, b):  # the trained move turned back: START - (TRAINED - START)
+        assert torch.allclose(back[k] - s0[k], s0[k] - s1[k], atol=1e-6), k
+    assert all(torch.equal(back[k], s0[k]) for k in s0 if k not in (a, b))

@@ -49,7 +49,7 @@ def test_decoder_episodes_come_from_the_runs_own_experiment(tmp_path, monkeypatc
         list(decoder_episodes(str(tmp_path / "empty")))
 
 
-def test_random_update_moves_each_changed_tensor_by_its_own_norm(tmp_path, monkeypatch):
+def test_random_update_moves_each_changed_tensor_by_its_own_norm(tmp_path, monkeypatch, capsys):
     import torch
 
     from mobilevla.config import load_config
@@ -74,6 +74,8 @@ def test_random_update_moves_each_changed_tensor_by_its_own_norm(tmp_path, monke
     assert main([str(start), str(trained), str(tmp_path / "out"), "--seed", "3"]) == 0
     s0, s1 = MobileVLAPolicy.from_pretrained(start).state_dict(), MobileVLAPolicy.from_pretrained(trained).state_dict()
     out = MobileVLAPolicy.from_pretrained(tmp_path / "out").state_dict()
+    total = sum(float((s1[k] - s0[k]).double().norm() ** 2) for k in (a, b)) ** 0.5
+    assert f"total norm {total:.4g} " in capsys.readouterr().out  # the trained move's norm, as printed
     for k in (a, b):
         want, got = (s1[k] - s0[k]).norm(), (out[k] - s0[k]).norm()
         assert torch.isclose(got, want, rtol=1e-4), (k, got, want)

@@ -70,12 +70,13 @@ def main(argv: list[str] | None = None) -> int:
     start, trained = MobileVLAPolicy.from_pretrained(args.start), MobileVLAPolicy.from_pretrained(args.trained)
     sa, sb = start.state_dict(), trained.state_dict()
     new, moved = reversed_update(sa, sb) if args.reverse else random_update(sa, sb, args.seed)
-    start.load_state_dict(new)
+    # the norm of the trained move, before loading: state_dict() shares the parameters' storage
     total = sum(float((sb[k].double() - sa[k].double()).norm() ** 2) for k in moved) ** 0.5
+    start.load_state_dict(new)
     role = "reversed update" if args.reverse else "random update"
     start.save_pretrained(Path(args.out), metadata={"role": role, "start": args.start, "trained": args.trained, "seed": args.seed})
     how = "against the trained direction" if args.reverse else "by a random direction"
-    print(f"moved {len(moved)} of {len(sa)} tensors {how}, total norm {total:.4g} (as {args.trained}); wrote {args.out}")
+    print(f"moved {len(moved)} of {len(sa)} tensors {how}, total norm {total:.4g} (that of {args.trained}'s move); wrote {args.out}")
     return 0
 
 

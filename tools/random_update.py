@@ -22,11 +22,11 @@ import torch
 from mobilevla.model import MobileVLAPolicy
 
 
-def random_update(start: dict[str, torch.Tensor], trained: dict[str, torch.Tensor], seed: int) -> tuple[dict[str, torch.Tensor], list[str]]:
-    """(START + a random move per changed tensor with the norm of TRAINED - START, the changed names)."""
+def _move(start: dict[str, torch.Tensor], trained: dict[str, torch.Tensor], step) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """(START with ``step(start_tensor, trained_tensor)`` (cast back to the tensor's dtype) in every
+    tensor the run changed, their names)."""
     if set(start) != set(trained):
         raise ValueError(f"the two checkpoints hold different tensors: {sorted(set(start) ^ set(trained))[:5]}")
-    gen = torch.Generator().manual_seed(seed)
     out, moved = {}, []
     for k in sorted(start):
         a, b = start[k], trained[k]
@@ -35,28 +35,26 @@ def random_update(start: dict[str, torch.Tensor], trained: dict[str, torch.Tenso
         if not a.is_floating_point() or torch.equal(a, b):
             out[k] = a.clone()
             continue
-        delta = (b - a).double()
-        noise = torch.randn(a.shape, generator=gen, dtype=torch.float64)
-        out[k] = (a.double() + noise * (delta.norm() / noise.norm())).to(a.dtype)
+        out[k] = step(a, b).to(a.dtype)
         moved.append(k)
     return out, moved
+
+
+def random_update(start: dict[str, torch.Tensor], trained: dict[str, torch.Tensor], seed: int) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """(START + a random move per changed tensor with the norm of TRAINED - START, the changed names)."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def step(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        delta = (b - a).double()
+        noise = torch.randn(a.shape, generator=gen, dtype=torch.float64)
+        return a.double() + noise * (delta.norm() / noise.norm())
+
+    return _move(start, trained, step)
 
 
 def reversed_update(start: dict[str, torch.Tensor], trained: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], list[str]]:
     """(START - (TRAINED - START) per changed tensor, the changed names)."""
-    if set(start) != set(trained):
-        raise ValueError(f"the two checkpoints hold different tensors: {sorted(set(start) ^ set(trained))[:5]}")
-    out, moved = {}, []
-    for k in sorted(start):
-        a, b = start[k], trained[k]
-        if a.shape != b.shape:
-            raise ValueError(f"tensor {k!r}: shape {tuple(a.shape)} against {tuple(b.shape)}")
-        if not a.is_floating_point() or torch.equal(a, b):
-            out[k] = a.clone()
-            continue
-        out[k] = (2 * a.double() - b.double()).to(a.dtype)
-        moved.append(k)
-    return out, moved
+    return _move(start, trained, lambda a, b: 2 * a.double() - b.double())
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -425,9 +425,8 @@ def ensure_final_free(out_dir: Path) -> None:
 
 def save_final(out_dir: Path, policy, metadata: dict[str, Any]) -> Path:
     """``policy.save_pretrained(out_dir / "final")``; an existing ``final`` is never overwritten."""
+    ensure_final_free(out_dir)
     final = out_dir / "final"
-    if final.exists():
-        raise FileExistsError(f"{final} exists; refusing to overwrite it (choose a new --out)")
     policy.save_pretrained(final, metadata=metadata)
     return final
 

@@ -165,7 +165,8 @@ def make_rollout(
     vocab = policy.vocab
     tv = [tuple(float(x) for x in ex["velocity"]) if float(ex["loc_mask"]) > 0 else None for ex in rep]
     tb = [vocab.name(int(ex["behavior"])) if float(ex["beh_mask"]) > 0 else None for ex in rep]
-    tg = [goal_claim(ex.get("reference_output")) for ex in rep]  # the record's own rationale (EncodedDataset)
+    # R_goal's targets: each input's own reference rationale (EncodedDataset), read once per input
+    tg = [c for ex in examples for c in [goal_claim(ex.get("reference_output"))] * N] if reward_cfg.use_goal else [None] * len(rep)
     names, cols, weights = score(gen["texts"], reward_cfg, pred_velocity=pred_v, target_velocity=tv, pred_behavior=pred_b, target_behavior=tb,
                                  target_goal_claim=tg)
     per_func = rewards_to_tensor(cols)

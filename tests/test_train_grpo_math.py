@@ -56,6 +56,20 @@ def test_group_advantages_by_hand():
     assert adv_eps[3].item() == pytest.approx(1.5 / (s + 1e-4), rel=1e-6)
 
 
+def test_unscaled_advantages_keep_each_groups_reward_spread():
+    # scale=False (grpo.scale_rewards=none): A = r - mean, so a near-tie stays near zero while
+    # the scaled advantages of the two groups are the same
+    rewards = torch.tensor([0.0, 1.0, 2.0, 3.0, 1.0, 1.001, 1.002, 1.003])
+    adv, st = group_advantages(rewards, 4, eps=0.0, scale=False)
+    assert adv[:4].tolist() == pytest.approx([-1.5, -0.5, 0.5, 1.5], rel=1e-6)
+    assert adv[4:].tolist() == pytest.approx([-0.0015, -0.0005, 0.0005, 0.0015], abs=1e-6)
+    scaled, _ = group_advantages(rewards, 4, eps=0.0)
+    assert scaled[4:].tolist() == pytest.approx(scaled[:4].tolist(), rel=1e-3)
+    assert st.std[1].item() == pytest.approx(0.001 * math.sqrt(5.0 / 3.0), rel=1e-3)
+    nan_group, _ = group_advantages(torch.tensor([NAN, 0.0, 2.0, NAN]), 4, scale=False)
+    assert nan_group.tolist() == pytest.approx([0.0, -1.0, 1.0, 0.0])
+
+
 def test_unscorable_samples_get_zero_advantage_and_leave_the_baseline():
     rewards = torch.tensor([NAN, 0.0, 2.0, NAN])
     adv, st = group_advantages(rewards, 4, eps=0.0)

@@ -176,6 +176,20 @@ def test_grpo_goal_reward_reads_each_records_own_rationale(toy, init_ckpt, tmp_p
         train_grpo(_grpo_cfg(["grpo.mode=closed_loop", "grpo.use_goal=true"]), [], tmp_path / "c", init=init_ckpt)
 
 
+def test_grpo_unscaled_advantages_keep_the_rewards_units(toy, init_ckpt, tmp_path):
+    from mobilevla.train.grpo import train_grpo
+
+    scaled = train_grpo(_grpo_cfg(["grpo.steps=1"]), [toy["step"]], tmp_path / "s", init=init_ckpt).history[-1]
+    plain = train_grpo(_grpo_cfg(["grpo.steps=1", "grpo.scale_rewards=none"]), [toy["step"]], tmp_path / "n", init=init_ckpt).history[-1]
+    assert plain["reward"] == scaled["reward"]  # the same seeded candidates, only the advantage differs
+    for h in (scaled, plain):
+        assert h["group_std_min"] <= h["group_std_median"] <= h["group_std_max"]
+    # r - mean: no candidate is further from its group's mean than the widest group's spread allows
+    assert plain["adv_std"] <= plain["group_std_max"] + 1e-6
+    with pytest.raises(ValueError, match="scale_rewards"):
+        train_grpo(_grpo_cfg(["grpo.scale_rewards=batch"]), [toy["step"]], tmp_path / "x", init=init_ckpt)
+
+
 def test_a_finished_run_continues_only_with_its_final_moved_aside(toy, init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 

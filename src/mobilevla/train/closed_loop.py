@@ -171,6 +171,7 @@ class ClosedLoopBatch:
     start_poses: list[list[float]]  # (R,) [x, y, yaw] after reset
     steps: list[int]  # (R,) decisions per rollout
     timing_s: dict[str, float] = field(default_factory=dict)
+    group_std: torch.Tensor | None = None  # (B,) reward std of each group
 
     @property
     def row_advantages(self) -> torch.Tensor:
@@ -264,13 +265,13 @@ class ClosedLoopGroups:
             rows.append([ep_terms[k] for k in EPISODE_TERMS] + torch.nanmean(per_step, 0).tolist())
         per_func = torch.tensor(rows, dtype=torch.float32)  # (R, K)
         rewards = combine_rewards(per_func, weights)
-        adv, gstats = group_advantages(rewards, N, g.adv_eps)
+        adv, gstats = group_advantages(rewards, N, g.adv_eps, scale=g.scale_rewards == "group")
         order = [row for p in plays for row in p.rows]  # rollout-major
         rollout_of_row = torch.tensor([k for k, p in enumerate(plays) for _ in p.rows], dtype=torch.long)
         seqs = Sequences([exs[i] for i in order], ids[order], mask[order], rea[order], group_size=1)
         return ClosedLoopBatch(
             sequences=seqs, rollout_of_row=rollout_of_row, per_func=per_func, rewards=rewards, advantages=adv,
-            frac_zero_std=gstats.frac_zero_std, names=names, weights=weights, num_generations=N,
+            frac_zero_std=gstats.frac_zero_std, group_std=gstats.std, names=names, weights=weights, num_generations=N,
             episode_ids=[p.ep.episode_id for p in plays], start_poses=start_poses, steps=[len(p.rows) for p in plays],
             timing_s={"play": t1 - t0, "score": time.perf_counter() - t1},
         )

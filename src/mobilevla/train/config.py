@@ -110,6 +110,10 @@ class GRPOConfig:
     s_v: float = 1.0
     s_omega: float = 1.0
     adv_eps: float = 1e-4
+    # group (the paper, TRL's default): A = (r - mean_group) / (std_group + adv_eps);
+    # none: A = r - mean_group, so a group whose candidates nearly tie keeps a near-zero advantage
+    # (Dr. GRPO, Liu et al. 2025; TRL's scale_rewards="none"). Not in the paper.
+    scale_rewards: str = "group"
     action_source: str = "decoder"  # decoder (the frozen decoder on H_rea) | parsing (the answer text)
     batched_sampling: bool = True  # False: candidates one after another, as the authors' code does
     # teacher-forced scoring of the candidates (train.scoring): shared (each prompt once per group) |

@@ -31,7 +31,7 @@ from typing import Any, Callable, Sequence
 import torch
 
 from .data import EncodedDataset, load_stage_records
-from .grpo_math import advantage_contributions, group_advantages
+from .grpo_math import GroupStats, advantage_contributions, group_advantages
 from .loop_utils import (
     EpochBatches,
     RunLogger,
@@ -52,6 +52,7 @@ from .scoring import Sequences, grpo_update
 from .sft import load_policy, make_accelerator
 
 MODES = ("offline", "closed_loop")
+SCALE_REWARDS = ("group", "none")  # grpo.scale_rewards
 
 
 @dataclass(frozen=True)
@@ -149,8 +150,21 @@ def reward_stats(per_func: torch.Tensor, rewards: torch.Tensor, names: Sequence[
     return s
 
 
-def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[str, Any]:
-    s = reward_stats(r.per_func, r.rewards, r.reward_names, r.weights, r.num_generations, adv, frac_zero_std)
+def group_std_stats(std: torch.Tensor | None) -> dict[str, float]:
+    """Median, smallest and largest within-group reward std of one update (std: (B,), NaN =
+    fewer than two scorable candidates), and the share of groups below 0.05. Empty if none."""
+    if std is None:
+        return {}
+    ok = std[~torch.isnan(std)]
+    if not ok.numel():
+        return {}
+    return {"group_std_median": float(ok.median()), "group_std_min": float(ok.min()), "group_std_max": float(ok.max()),
+            "frac_group_std_below_0.05": float((ok < 0.05).float().mean())}
+
+
+def _rollout_stats(r: Rollout, adv: torch.Tensor, gstats: GroupStats | None) -> dict[str, Any]:
+    s = reward_stats(r.per_func, r.rewards, r.reward_names, r.weights, r.num_generations, adv, gstats.frac_zero_std if gstats else 0.0)
+    s.update(group_std_stats(gstats.std if gstats else None))
     s["completion_len"] = float(r.completion_mask.float().sum(-1).mean())
     return s
 
@@ -158,6 +172,7 @@ def _rollout_stats(r: Rollout, adv: torch.Tensor, frac_zero_std: float) -> dict[
 def closed_loop_stats(col) -> dict[str, Any]:
     """The logged statistics of one closed-loop update (``closed_loop.ClosedLoopBatch``)."""
     s = reward_stats(col.per_func, col.rewards, col.names, col.weights, col.num_generations, col.advantages, col.frac_zero_std)
+    s.update(group_std_stats(col.group_std))
     m = col.sequences.completion_mask
     s.update(completion_len=float(m.float().sum(-1).mean()) if len(m) else 0.0, decisions=len(col.sequences),
              episode_steps=sum(col.steps) / len(col.steps), play_s=col.timing_s["play"])
@@ -195,6 +210,8 @@ def train_grpo(
     closed = g.mode == "closed_loop"
     if g.decoder_anchor < 0 or (g.decoder_anchor > 0 and g.objective != "grpo"):
         raise ValueError(f"grpo.decoder_anchor={g.decoder_anchor} applies to objective grpo with a weight >= 0, not {g.objective!r}")
+    if g.scale_rewards not in SCALE_REWARDS:
+        raise ValueError(f"unknown grpo.scale_rewards {g.scale_rewards!r}; expected one of {list(SCALE_REWARDS)}")
     if closed and g.use_goal:
         raise ValueError("grpo.use_goal scores a candidate against its record's reference rationale: offline mode only, not closed_loop")
     if closed and not obj.closed_loop:
@@ -283,9 +300,9 @@ def train_grpo(
                     unwrapped, [source[i] for i in b_idx], rcfg, N, sample=obj.sample, temperature=g.temperature, top_p=g.top_p,
                     max_new_tokens=g.max_new_tokens, generator=sampler, batched=g.batched_sampling, action_source=g.action_source,
                 )
-                adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps) if N > 1 else (torch.zeros(len(rollout.texts)), None)
+                adv, gstats = group_advantages(rollout.rewards, N, g.adv_eps, scale=g.scale_rewards == "group") if N > 1 else (torch.zeros(len(rollout.texts)), None)
                 seqs = Sequences(rollout.examples, rollout.completion_ids, rollout.completion_mask, rollout.reasoning_mask, group_size=N)
-                row = _rollout_stats(rollout, adv, gstats.frac_zero_std if gstats else 0.0)
+                row = _rollout_stats(rollout, adv, gstats)
             t1 = time.perf_counter()
             lr = base_optimizer.param_groups[0]["lr"]
             ustats = obj.update(model, ref, value_head, None if closed else rollout, seqs, adv, g, optimizer, acc, params)

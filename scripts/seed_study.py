@@ -65,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="torch threads per checkpoint play, also OMP/OpenBLAS/MKL threads unless set (0: the "
                          "libraries' defaults, all cores); one process per seed on a small machine wants 1, or the "
                          "processes oversubscribe its cores")
+    ap.add_argument("--action-interface", choices=("decoder", "parsing"), default="decoder",
+                    help="the learned action decoder, or deterministic parsing of the answer text (the paper's baseline)")
     ap.add_argument("--tag", default="", help="suffix of the run rows, <run><tag>-<split>; write a leading dash as --tag=-claim70")
     args = ap.parse_args(argv)
     if args.baseline_runs and len(args.baseline_runs) != len(args.runs):
@@ -108,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         for split, eps in sets.items():
             d = out / f"{run.name}{args.tag}-{split}"
             print(f"[study] {run.name} on {len(eps)} {split} episodes ({ck})", file=sys.stderr, flush=True)
-            run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch,
+            run_checkpoint(ck, suite="r2r", split=split, out=d, episodes=eps, batch=args.batch, action_interface=args.action_interface,
                            trace=False, progress=False, **({"threads": args.threads} if args.threads > 0 else {}),
                            **{k: v for k, v in (("goal_claim_min_prob", args.goal_claim_min_prob),
                                                  ("stop_confirmations", args.stop_confirmations),

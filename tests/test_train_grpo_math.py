@@ -129,6 +129,28 @@ def test_grpo_loss_by_hand():
         grpo_loss(logp, old, None, adv, mask, beta=0.04)
 
 
+def test_grpo_loss_with_the_advantage_on_the_answer_tokens_only():
+    # the same two sequences; pg_mask keeps token 1 of seq 0 (the answer) and nothing of seq 1
+    logp = torch.log(torch.tensor([[0.5, 0.5], [0.3, 1.0]])).requires_grad_()
+    old = torch.log(torch.tensor([[0.5, 0.5], [0.2, 1.0]]))
+    ref = torch.log(torch.tensor([[0.25, 0.5], [0.3, 1.0]]))
+    adv = torch.tensor([1.0, 2.0])
+    mask = torch.tensor([[1, 1], [1, 0]])
+    pg = torch.tensor([[0, 1], [0, 0]])
+    loss, st = grpo_loss(logp, old, ref, adv, mask, clip_eps=0.2, beta=0.1, pg_mask=pg)
+    kl00 = 0.5 - math.log(0.5) - 1
+    # advantage term: seq 0 averages its one answer token (ratio 1 -> 1.0), seq 1 has none (0);
+    # KL term over every completion token as before
+    assert loss.item() == pytest.approx(-((1.0 + 0.0) / 2 - 0.1 * (kl00 / 2 + 0.0) / 2), rel=1e-5)
+    loss.backward()
+    assert logp.grad[1, 0].item() == 0.0  # no advantage and no KL (log p = ref) on seq 1
+    # token 0 of seq 0: only the KL's gradient, d/dlogp[-0.1/4 * (exp(ref-logp) - (ref-logp) - 1)]
+    assert logp.grad[0, 0].item() == pytest.approx(0.1 / 4 * (-0.5 + 1.0), rel=1e-4)
+    full, _ = grpo_loss(logp.detach(), old, ref, adv, mask, clip_eps=0.2, beta=0.1, pg_mask=mask)
+    paper, _ = grpo_loss(logp.detach(), old, ref, adv, mask, clip_eps=0.2, beta=0.1)
+    assert full.item() == pytest.approx(paper.item(), rel=1e-6)  # pg_mask = mask is the paper's loss
+
+
 def test_advantage_contributions_sum_to_one():
     # group of 2: mov differs by 1 (w 1), fmt differs by 1 (w 0.2), beh constant
     per_func = torch.tensor([[1.0, 1.0, 1.0], [0.0, 1.0, 0.0]])

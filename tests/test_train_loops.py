@@ -188,6 +188,8 @@ def test_grpo_unscaled_advantages_keep_the_rewards_units(toy, init_ckpt, tmp_pat
     assert plain["adv_std"] <= plain["group_std_max"] + 1e-6
     with pytest.raises(ValueError, match="scale_rewards"):
         train_grpo(_grpo_cfg(["grpo.scale_rewards=batch"]), [toy["step"]], tmp_path / "x", init=init_ckpt)
+    with pytest.raises(ValueError, match="pg_tokens"):
+        train_grpo(_grpo_cfg(["grpo.pg_tokens=answer", "grpo.objective=ppo"]), [toy["step"]], tmp_path / "y", init=init_ckpt)
 
 
 def test_a_finished_run_continues_only_with_its_final_moved_aside(toy, init_ckpt, tmp_path):

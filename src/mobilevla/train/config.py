@@ -114,6 +114,10 @@ class GRPOConfig:
     # none: A = r - mean_group, so a group whose candidates nearly tie keeps a near-zero advantage
     # (Dr. GRPO, Liu et al. 2025; TRL's scale_rewards="none"). Not in the paper.
     scale_rewards: str = "group"
+    # all (the paper): the advantage term on every completion token; answer (not in the paper):
+    # only on the tokens outside <think>..</think>, so a rationale is not reinforced for the
+    # answer it came with (the KL term stays on every token)
+    pg_tokens: str = "all"
     action_source: str = "decoder"  # decoder (the frozen decoder on H_rea) | parsing (the answer text)
     batched_sampling: bool = True  # False: candidates one after another, as the authors' code does
     # teacher-forced scoring of the candidates (train.scoring): shared (each prompt once per group) |

@@ -48,7 +48,7 @@ from .loop_utils import (
 )
 from .rewards import RewardConfig
 from .rollout import Rollout, make_rollout, scoring_batch
-from .scoring import Sequences, grpo_update
+from .scoring import PG_TOKENS, Sequences, grpo_update
 from .sft import load_policy, make_accelerator
 
 MODES = ("offline", "closed_loop")
@@ -210,6 +210,8 @@ def train_grpo(
     closed = g.mode == "closed_loop"
     if g.decoder_anchor < 0 or (g.decoder_anchor > 0 and g.objective != "grpo"):
         raise ValueError(f"grpo.decoder_anchor={g.decoder_anchor} applies to objective grpo with a weight >= 0, not {g.objective!r}")
+    if g.pg_tokens not in PG_TOKENS or (g.pg_tokens != "all" and g.objective != "grpo"):
+        raise ValueError(f"grpo.pg_tokens={g.pg_tokens!r}: expected one of {list(PG_TOKENS)}, and 'all' unless objective is grpo")
     if g.scale_rewards not in SCALE_REWARDS:
         raise ValueError(f"unknown grpo.scale_rewards {g.scale_rewards!r}; expected one of {list(SCALE_REWARDS)}")
     if closed and g.use_goal:

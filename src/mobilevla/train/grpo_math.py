@@ -158,23 +158,26 @@ def grpo_loss(
     *,
     clip_eps: float = 0.2,
     beta: float = 0.04,
+    pg_mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """-J_GRPO and logging statistics.
 
     logp: (M, T) current policy log-probs of the sampled tokens (with grad); old_logp: (M, T)
     the sampling policy's (detached); ref_logp: (M, T) the frozen reference's, or None when
-    beta == 0; advantages: (M,); mask: (M, T) 1 on completion tokens.
+    beta == 0; advantages: (M,); mask: (M, T) 1 on completion tokens. pg_mask: (M, T), the
+    tokens the advantage term averages over (None: ``mask``, the paper); the KL term keeps
+    ``mask``, so -J = -(1/M sum_j [mean_{pg_mask} s_jl - beta mean_{mask} kl_jl]).
     """
     surrogate, ratio, is_clipped = clipped_surrogate(logp, old_logp, advantages, clip_eps)
-    per_token = surrogate
     stats: dict[str, float] = {}
+    objective = sequence_mean(surrogate, mask if pg_mask is None else pg_mask)
     if beta != 0.0:
         if ref_logp is None:
             raise ValueError("beta != 0 needs the reference log-probs")
         kl = k3_kl(logp, ref_logp)
-        per_token = per_token - beta * kl
+        objective = objective - beta * sequence_mean(kl, mask)
         stats["kl"] = float(masked_token_mean(kl.detach(), mask))
-    loss = -sequence_mean(per_token, mask)
+    loss = -objective
     stats["clip_frac"] = float(masked_token_mean(is_clipped.float(), mask))
     stats["ratio_mean"] = float(masked_token_mean(ratio.detach(), mask))
     stats["policy_loss"] = float(-sequence_mean(surrogate.detach(), mask))

@@ -159,6 +159,20 @@ def score_all(model, seqs: Sequences, chunks: Sequence[tuple[int, int]], mode: s
         return torch.cat([completion_logprobs(model, seqs, a, b, mode) for a, b in chunks])
 
 
+PG_TOKENS = ("all", "answer")  # grpo.pg_tokens
+
+
+def policy_gradient_mask(seqs: Sequences, pg_tokens: str) -> torch.Tensor | None:
+    """The completion tokens the advantage term acts on: None for ``all`` (the paper); for
+    ``answer`` the completion tokens outside the rationale (not strictly inside
+    <think>..</think>), (M, T) bool."""
+    if pg_tokens not in PG_TOKENS:
+        raise ValueError(f"unknown grpo.pg_tokens {pg_tokens!r}; expected one of {list(PG_TOKENS)}")
+    if pg_tokens == "all":
+        return None
+    return seqs.completion_mask.bool() & ~seqs.reasoning_mask.bool()
+
+
 def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, optimizer, acc, params,
                 scoring: str | None = None) -> dict[str, Any]:
     """``epochs_per_batch`` optimisation epochs of -J_GRPO on the M scored rows.
@@ -174,6 +188,7 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
     M = len(seqs)
     chunks = row_chunks(M, seqs.group_size, mode, gcfg.score_batch)
     mask = seqs.completion_mask
+    pg_mask = policy_gradient_mask(seqs, gcfg.pg_tokens)  # None: every completion token
     ref_logp, ref_act = None, None
     if anchor > 0:
         if ref is None:
@@ -204,7 +219,8 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
                 old = lp.detach() if old_logp is None else old_logp[a:b].to(lp.device)
                 ref_c = ref_logp[a:b].to(lp.device) if ref_logp is not None else None
                 loss_c, _ = grpo_loss(lp, old, ref_c, advantages[a:b].to(lp.device), mask[a:b].to(lp.device),
-                                      clip_eps=gcfg.clip_eps, beta=gcfg.beta)
+                                      clip_eps=gcfg.clip_eps, beta=gcfg.beta,
+                                      pg_mask=None if pg_mask is None else pg_mask[a:b].to(lp.device))
                 if ref_act is not None:
                     rv, rb = ref_act[c]
                     anchor_c, astats = decoder_anchor_loss(vel, beh, rv.to(vel.device), rb.to(beh.device))
@@ -215,7 +231,8 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
         logp = torch.cat(parts)  # (M, T)
         old = logp if old_logp is None else old_logp.to(logp.device)
         loss, stats = grpo_loss(logp, old, ref_logp.to(logp.device) if ref_logp is not None else None,
-                                advantages.to(logp.device), mask.to(logp.device), clip_eps=gcfg.clip_eps, beta=gcfg.beta)
+                                advantages.to(logp.device), mask.to(logp.device), clip_eps=gcfg.clip_eps, beta=gcfg.beta,
+                                pg_mask=None if pg_mask is None else pg_mask.to(logp.device))
         if gcfg.max_grad_norm > 0:
             stats["grad_norm"] = float(acc.clip_grad_norm_(params, gcfg.max_grad_norm))
         optimizer.step()

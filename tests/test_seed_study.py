@@ -69,3 +69,26 @@ def test_studies_started_together_on_one_folder_play_each_baseline_once(tmp_path
     for b in ("forward", "random", "oracle"):
         ids = [json.loads(line)["episode_id"] for line in (tmp_path / f"{b}-val_unseen" / "episodes.jsonl").read_text().splitlines()]
         assert sorted(ids) == ["r2r-1", "r2r-2", "r2r-3"], (b, ids)
+
+
+def test_a_study_plays_its_runs_by_parsing_when_asked(tmp_path):
+    """--action-interface parsing: the run's rows act on the parsed answer text, recorded in the
+    row's metrics, beside a decoder row of the same checkpoint in the same folder."""
+    import subprocess
+    import sys
+
+    from mobilevla.deploy.testing import build_tiny_checkpoint
+
+    run = tmp_path / "tiny"
+    run.mkdir()
+    (run / "CHECKPOINT").write_text(str(build_tiny_checkpoint(tmp_path / "policy")))
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    base = [sys.executable, str(ROOT / "scripts" / "seed_study.py"), "--runs", str(run), "--split", "val_unseen",
+            "--episodes", "2", "--fit", "0", "--batch", "2", "--no-summary", "--out", str(tmp_path / "out")]
+    for extra in (["--action-interface", "parsing", "--tag=-parse"], []):
+        r = subprocess.run(base + extra, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+    parsed = json.loads((tmp_path / "out" / "tiny-parse-val_unseen" / "metrics.json").read_text())
+    decoded = json.loads((tmp_path / "out" / "tiny-val_unseen" / "metrics.json").read_text())
+    assert parsed["action_interface"] == "parsing" and decoded["action_interface"] == "decoder"
+    assert parsed["episodes"] == decoded["episodes"] == 2

@@ -56,9 +56,14 @@ def count(eval_dir: Path) -> dict[str, collections.Counter]:
 
 
 def main(argv: list[str]) -> int:
-    if not argv:
+    if not argv or any(a.startswith("-") for a in argv):
         print(__doc__.strip(), file=sys.stderr)
-        return 2
+        return 0 if argv else 2
+    for d in argv:
+        for name in ("config.json", "episodes.jsonl"):
+            if not (Path(d) / name).is_file():
+                print(f"{d}: no {name}; EVAL_DIR is a `mobilevla eval run` output folder", file=sys.stderr)
+                return 2
     print("| run | stops | " + " | ".join(KINDS) + " |")
     print("|---|---|" + "---|" * len(KINDS))
     for d in argv:

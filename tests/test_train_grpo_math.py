@@ -109,13 +109,17 @@ def test_sequence_mean_is_per_sequence_then_over_sequences():
     assert sequence_mean(x, mask).item() == pytest.approx((2.0 + 4.0) / 2)  # not (1+3+4)/3
 
 
-def test_grpo_loss_by_hand():
-    # 2 sequences, lengths 2 and 1; old == current for seq 0, ratio 1.5 (clipped at 1.2) on seq 1
+def _two_sequences():
+    """2 sequences, lengths 2 and 1; old == current for seq 0, ratio 1.5 (clipped at 1.2) on seq 1.
+    Returns logp (with grad), old, ref, advantages, mask."""
     logp = torch.log(torch.tensor([[0.5, 0.5], [0.3, 1.0]])).requires_grad_()
     old = torch.log(torch.tensor([[0.5, 0.5], [0.2, 1.0]]))
     ref = torch.log(torch.tensor([[0.25, 0.5], [0.3, 1.0]]))
-    adv = torch.tensor([1.0, 2.0])
-    mask = torch.tensor([[1, 1], [1, 0]])
+    return logp, old, ref, torch.tensor([1.0, 2.0]), torch.tensor([[1, 1], [1, 0]])
+
+
+def test_grpo_loss_by_hand():
+    logp, old, ref, adv, mask = _two_sequences()
     loss, st = grpo_loss(logp, old, ref, adv, mask, clip_eps=0.2, beta=0.1)
     kl00 = 0.5 - math.log(0.5) - 1
     seq0 = ((1.0 - 0.1 * kl00) + 1.0) / 2
@@ -131,11 +135,7 @@ def test_grpo_loss_by_hand():
 
 def test_grpo_loss_with_the_advantage_on_the_answer_tokens_only():
     # the same two sequences; pg_mask keeps token 1 of seq 0 (the answer) and nothing of seq 1
-    logp = torch.log(torch.tensor([[0.5, 0.5], [0.3, 1.0]])).requires_grad_()
-    old = torch.log(torch.tensor([[0.5, 0.5], [0.2, 1.0]]))
-    ref = torch.log(torch.tensor([[0.25, 0.5], [0.3, 1.0]]))
-    adv = torch.tensor([1.0, 2.0])
-    mask = torch.tensor([[1, 1], [1, 0]])
+    logp, old, ref, adv, mask = _two_sequences()
     pg = torch.tensor([[0, 1], [0, 0]])
     loss, st = grpo_loss(logp, old, ref, adv, mask, clip_eps=0.2, beta=0.1, pg_mask=pg)
     kl00 = 0.5 - math.log(0.5) - 1

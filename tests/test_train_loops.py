@@ -179,13 +179,18 @@ def test_grpo_goal_reward_reads_each_records_own_rationale(toy, init_ckpt, tmp_p
 def test_grpo_unscaled_advantages_keep_the_rewards_units(toy, init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 
-    scaled = train_grpo(_grpo_cfg(["grpo.steps=1"]), [toy["step"]], tmp_path / "s", init=init_ckpt).history[-1]
-    plain = train_grpo(_grpo_cfg(["grpo.steps=1", "grpo.scale_rewards=none"]), [toy["step"]], tmp_path / "n", init=init_ckpt).history[-1]
+    # 8 candidates of up to 48 tokens: groups whose rewards differ (4 x 12 tokens all tie)
+    sets = ["grpo.steps=1", "grpo.num_generations=8", "grpo.max_new_tokens=48"]
+    scaled = train_grpo(_grpo_cfg(sets), [toy["step"]], tmp_path / "s", init=init_ckpt).history[-1]
+    plain = train_grpo(_grpo_cfg(sets + ["grpo.scale_rewards=none"]), [toy["step"]], tmp_path / "n", init=init_ckpt).history[-1]
     assert plain["reward"] == scaled["reward"]  # the same seeded candidates, only the advantage differs
+    assert scaled["frac_zero_std_groups"] < 1.0 and 0.0 < scaled["group_std_max"] < 1.0
     for h in (scaled, plain):
         assert h["group_std_min"] <= h["group_std_median"] <= h["group_std_max"]
-    # r - mean: no candidate is further from its group's mean than the widest group's spread allows
-    assert plain["adv_std"] <= plain["group_std_max"] + 1e-6
+    # r - mean keeps the rewards' units: the advantages spread no wider than the widest group's
+    # rewards, while the std-scaled ones have about unit spread
+    assert 0.0 < plain["adv_std"] <= plain["group_std_max"] + 1e-6
+    assert scaled["adv_std"] > plain["group_std_max"]
     with pytest.raises(ValueError, match="scale_rewards"):
         train_grpo(_grpo_cfg(["grpo.scale_rewards=batch"]), [toy["step"]], tmp_path / "x", init=init_ckpt)
     with pytest.raises(ValueError, match="pg_tokens"):

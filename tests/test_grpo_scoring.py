@@ -56,13 +56,14 @@ def test_logprobs_equal_across_scoring_modes(setup):
         row_chunks(12, 4, "packed", 0)
 
 
-def _update(pol, seqs, adv, mode, score_batch=64, epochs=2):
+def _update(pol, seqs, adv, mode, score_batch=64, epochs=2, temperature=1.0):
     from mobilevla.train.grpo import frozen_reference
     from mobilevla.train.scoring import grpo_update
     from mobilevla.train.sft import make_accelerator
 
     g = load_config(overrides=MICRO + [f"grpo.epochs_per_batch={epochs}", "grpo.max_grad_norm=0", "grpo.beta=0.04",
-                                        f"grpo.score_batch={score_batch}", f"grpo.scoring={mode}"]).grpo
+                                        f"grpo.score_batch={score_batch}", f"grpo.scoring={mode}",
+                                        f"grpo.temperature={temperature}"]).grpo
     model = copy.deepcopy(pol)
     model.train()
     ref = frozen_reference(pol)
@@ -87,6 +88,39 @@ def test_update_equal_across_scoring_modes(setup):
             assert stats[k] == pytest.approx(ref_stats[k], rel=1e-3, abs=1e-6), (mode, sb, k)
         for n, d in delta.items():
             torch.testing.assert_close(d, ref_delta[n], atol=1e-5, rtol=1e-3, msg=f"{mode} score_batch={sb}: {n}")
+
+
+def test_candidates_are_scored_at_their_sampling_temperature(setup):
+    """At temperature T every scoring mode gives log softmax(logits / T) of each completion
+    token (by hand from the model's logits), and the update at T is the same in every mode and
+    differs from the one at T = 1."""
+    from mobilevla.train.rollout import scoring_batch
+    from mobilevla.train.scoring import row_chunks, score_all
+
+    pol, seqs, adv = setup
+    pol.eval()
+    T = 0.5
+    batch, pos = scoring_batch(pol.processor, seqs.examples, seqs.completion_ids, seqs.completion_mask, seqs.reasoning_mask)
+    with torch.no_grad():
+        logits = pol(batch, run_decoder=False, return_logits=True)["logits"]  # (M, L, V)
+    hand = torch.zeros(seqs.completion_ids.shape)
+    for j, l in seqs.completion_mask.nonzero().tolist():
+        hand[j, l] = (logits[j, pos[j, l] - 1] / T).log_softmax(-1)[seqs.completion_ids[j, l]]
+    at_one = score_all(pol, seqs, row_chunks(12, 4, "sequential", 0), "sequential")
+    assert not torch.allclose(at_one, hand, atol=1e-3)  # the temperature changes the scores
+    for mode, sb in (("sequential", 0), ("shared", 0), ("shared", 5), ("repeated", 5)):
+        got = score_all(pol, seqs, row_chunks(12, 4, mode, sb), mode, temperature=T)
+        torch.testing.assert_close(got, hand, atol=2e-5, rtol=1e-5, msg=f"{mode} score_batch={sb}")
+    with pytest.raises(ValueError, match="logit_temperature must be positive"):
+        score_all(pol, seqs, row_chunks(12, 4, "repeated", 0), "repeated", temperature=0.0)
+    cold, cold_delta = _update(pol, seqs, adv, "sequential", temperature=T)
+    warm, _ = _update(pol, seqs, adv, "sequential")
+    assert cold["kl"] != pytest.approx(warm["kl"], rel=1e-2)
+    shared, shared_delta = _update(pol, seqs, adv, "shared", temperature=T)
+    for k in ("loss", "kl", "clip_frac", "ratio_std", "policy_loss"):
+        assert shared[k] == pytest.approx(cold[k], rel=1e-3, abs=1e-6), k
+    for n, d in shared_delta.items():
+        torch.testing.assert_close(d, cold_delta[n], atol=1e-5, rtol=1e-3, msg=n)
 
 
 def test_decoder_anchor_loss_by_hand():

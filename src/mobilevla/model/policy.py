@@ -249,11 +249,16 @@ class MobileVLAPolicy(nn.Module):
         return emb.masked_scatter(slots[..., None], obs)
 
     # ------------------------------------------------------------------ training forward
-    def forward(self, batch: dict[str, torch.Tensor], lambda_omega: float = 0.5, run_decoder: bool | None = None, return_logits: bool = False) -> dict[str, Any]:
+    def forward(self, batch: dict[str, torch.Tensor], lambda_omega: float = 0.5, run_decoder: bool | None = None, return_logits: bool = False,
+                logit_temperature: float = 1.0) -> dict[str, Any]:
         """Teacher-forced pass. H_obs = states at the observation tokens, H_rea = states at the
         target's reasoning tokens. Losses: ``loss_cot`` (mean CE over target tokens),
         ``loss_loc = |v - v*|_1 + lambda_omega |w - w*|`` and ``loss_beh`` (CE), each a mean over
-        the samples whose target exists (m_loc, m_beh) and 0 when there are none."""
+        the samples whose target exists (m_loc, m_beh) and 0 when there are none.
+        ``logit_temperature``: ``token_logprobs`` (and ``loss_cot``) are those of
+        softmax(logits / temperature), the distribution GRPO samples from at that temperature."""
+        if logit_temperature <= 0:
+            raise ValueError(f"logit_temperature must be positive, got {logit_temperature}")
         dev = self.device
         _, body, head = lm_parts(self.lm)
         embeds = self.embed_inputs(batch)
@@ -264,7 +269,8 @@ class MobileVLAPolicy(nn.Module):
         sel = tgt != IGNORE
         out: dict[str, Any] = {}
         h_sel = hs[:, :-1][sel]  # (n, d)
-        logp = head(h_sel).float().log_softmax(-1)  # (n, V)
+        logits = head(h_sel).float()  # (n, V)
+        logp = (logits if logit_temperature == 1.0 else logits / logit_temperature).log_softmax(-1)
         tok_lp = logp.gather(-1, tgt[sel][:, None])[:, 0]  # (n,)
         token_logprobs = torch.zeros(labels.shape, dtype=tok_lp.dtype, device=dev)
         token_logprobs[:, 1:][sel] = tok_lp

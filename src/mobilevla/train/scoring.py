@@ -70,8 +70,10 @@ def row_chunks(n: int, group_size: int, mode: str, score_batch: int) -> list[tup
 
 
 def shared_prefix_logprobs(policy, prompts: Sequence[dict[str, Any]], completion_ids: torch.Tensor,
-                           completion_mask: torch.Tensor, group_size: int, buckets: int = LENGTH_BUCKETS) -> torch.Tensor:
-    """log pi(o_jl | prompt, o_j<l) with each of the B prompts run once for its G completions.
+                           completion_mask: torch.Tensor, group_size: int, buckets: int = LENGTH_BUCKETS,
+                           temperature: float = 1.0) -> torch.Tensor:
+    """log pi(o_jl | prompt, o_j<l) with each of the B prompts run once for its G completions,
+    pi = softmax(logits / temperature).
 
     prompts: B examples; completion_ids, completion_mask: (B*G, T). The completions continue
     the prompts' key/value cache in ``buckets`` passes of similar lengths (rows sorted by
@@ -107,7 +109,10 @@ def shared_prefix_logprobs(policy, prompts: Sequence[dict[str, Any]], completion
         cpos = pos[src, -1:] + 1 + torch.arange(w, device=dev)  # (m, w)
         hs = body(inputs_embeds=emb_layer(ids), attention_mask=full_am, position_ids=cpos, cache=cache, use_cache=True).last_hidden_state
         h = torch.cat([last[src][:, None], hs[:, :-1]], 1)  # (m, w, d): the state one position before each token
-        logp = head(h[cm]).float().log_softmax(-1).gather(-1, ids[cm][:, None])[:, 0]  # (n,)
+        logits = head(h[cm]).float()  # (n, V)
+        if temperature != 1.0:
+            logits = logits / temperature
+        logp = logits.log_softmax(-1).gather(-1, ids[cm][:, None])[:, 0]  # (n,)
         piece = torch.zeros(len(rows), T, dtype=logp.dtype, device=dev)
         piece[:, :w] = piece[:, :w].masked_scatter(cm, logp)
         out = out.index_copy(0, rows, piece)
@@ -122,41 +127,41 @@ def _chunk(seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, torch.
     return seqs.completion_ids[start:stop, :w], mask[:, :w], mask.shape[1], w
 
 
-def _repeated_pass(model, seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, dict[str, Any], dict[str, torch.Tensor]]:
+def _repeated_pass(model, seqs: Sequences, start: int, stop: int, temperature: float = 1.0) -> tuple[torch.Tensor, dict[str, Any], dict[str, torch.Tensor]]:
     """Rows ``start .. stop - 1``, each with its own copy of the prompt, in one forward pass:
-    ((m, T) log-probs, 0 past each completion; the forward's output; its batch)."""
+    ((m, T) log-probs at ``temperature``, 0 past each completion; the forward's output; its batch)."""
     ids, mask, T, w = _chunk(seqs, start, stop)
     policy = getattr(model, "module", model)
     batch, pos = scoring_batch(policy.processor, seqs.examples[start:stop], ids, mask, seqs.reasoning_mask[start:stop, :w])
-    out = model(batch, run_decoder=False)
+    out = model(batch, run_decoder=False, logit_temperature=temperature)
     return F.pad(gather_completion(out["token_logprobs"], pos, mask), (0, T - w)), out, batch
 
 
-def completion_logprobs(model, seqs: Sequences, start: int, stop: int, mode: str) -> torch.Tensor:
+def completion_logprobs(model, seqs: Sequences, start: int, stop: int, mode: str, temperature: float = 1.0) -> torch.Tensor:
     """(stop - start, T) log-probs of rows ``start .. stop - 1`` under ``model`` (a policy or its
-    DDP wrapper), scored the ``mode`` way; 0 past each completion."""
+    DDP wrapper) sampling at ``temperature``, scored the ``mode`` way; 0 past each completion."""
     if mode != "shared":
-        return _repeated_pass(model, seqs, start, stop)[0]
+        return _repeated_pass(model, seqs, start, stop, temperature)[0]
     ids, mask, T, w = _chunk(seqs, start, stop)
     G = seqs.group_size
-    lp = shared_prefix_logprobs(getattr(model, "module", model), seqs.examples[start:stop:G], ids, mask, G)
+    lp = shared_prefix_logprobs(getattr(model, "module", model), seqs.examples[start:stop:G], ids, mask, G, temperature=temperature)
     return F.pad(lp, (0, T - w))
 
 
-def completion_logprobs_and_actions(model, seqs: Sequences, start: int, stop: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def completion_logprobs_and_actions(model, seqs: Sequences, start: int, stop: int, temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rows ``start .. stop - 1`` scored the ``repeated`` way, with the decoder run on each
     row's teacher-forced states (H_obs and the completion's reasoning tokens, as it acts):
-    ((m, T) log-probs, (m, 3) velocity, (m, K) behavior logits)."""
-    lp, out, batch = _repeated_pass(model, seqs, start, stop)
+    ((m, T) log-probs at ``temperature``, (m, 3) velocity, (m, K) behavior logits)."""
+    lp, out, batch = _repeated_pass(model, seqs, start, stop, temperature)
     policy = getattr(model, "module", model)
     dec = policy.decoder(*policy.decoder_inputs(out["hidden"], batch))
     return lp, dec.velocity.float(), dec.behavior_logits.float()
 
 
-def score_all(model, seqs: Sequences, chunks: Sequence[tuple[int, int]], mode: str) -> torch.Tensor:
-    """(M, T) log-probs of every row, without gradients."""
+def score_all(model, seqs: Sequences, chunks: Sequence[tuple[int, int]], mode: str, temperature: float = 1.0) -> torch.Tensor:
+    """(M, T) log-probs of every row at ``temperature``, without gradients."""
     with torch.no_grad():
-        return torch.cat([completion_logprobs(model, seqs, a, b, mode) for a, b in chunks])
+        return torch.cat([completion_logprobs(model, seqs, a, b, mode, temperature) for a, b in chunks])
 
 
 PG_TOKENS = ("all", "answer")  # grpo.pg_tokens
@@ -179,13 +184,16 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
 
     advantages: (M,). pi_ref's log-probs are scored once; pi_old is the sampling policy,
     re-scored in eval mode when there is more than one epoch (else the detached current
-    log-probs: ratio 1). Each epoch accumulates the gradient over the forward chunks, then
-    takes one optimizer step. ``scoring`` overrides ``gcfg.scoring``."""
+    log-probs: ratio 1). All three are scored at the sampling temperature ``gcfg.temperature``
+    (pi = softmax(logits / T), as TRL's GRPOTrainer; the same as raw logits at T = 1). Each
+    epoch accumulates the gradient over the forward chunks, then takes one optimizer step.
+    ``scoring`` overrides ``gcfg.scoring``."""
     mode = scoring or gcfg.scoring
     anchor = float(gcfg.decoder_anchor)
     if mode == "shared" and (acc.num_processes > 1 or seqs.group_size == 1 or anchor > 0):
         mode = "repeated"  # the DDP wrapper's forward carries the gradient sync; nothing to share; the anchor's decoder pass
     M = len(seqs)
+    temp = float(gcfg.temperature)
     chunks = row_chunks(M, seqs.group_size, mode, gcfg.score_batch)
     mask = seqs.completion_mask
     pg_mask = policy_gradient_mask(seqs, gcfg.pg_tokens)  # None: every completion token
@@ -194,16 +202,16 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
         if ref is None:
             raise ValueError("grpo.decoder_anchor > 0 needs the frozen reference policy")
         with torch.no_grad():
-            scored = [completion_logprobs_and_actions(ref, seqs, a, b) for a, b in chunks]
+            scored = [completion_logprobs_and_actions(ref, seqs, a, b, temp) for a, b in chunks]
         ref_logp = torch.cat([s[0] for s in scored]) if gcfg.beta != 0.0 else None
         ref_act = [(s[1], s[2]) for s in scored]
     elif gcfg.beta != 0.0:
-        ref_logp = score_all(ref, seqs, chunks, mode)
+        ref_logp = score_all(ref, seqs, chunks, mode, temp)
     old_logp = None
     if gcfg.epochs_per_batch > 1:  # pi_old: the policy that sampled, re-scored by teacher forcing
         was_training = model.training
         model.eval()  # as it sampled: no dropout noise in the ratio
-        old_logp = score_all(model, seqs, chunks, mode)
+        old_logp = score_all(model, seqs, chunks, mode, temp)
         model.train(was_training)
     stats: dict[str, Any] = {}
     clip_fracs = []
@@ -213,9 +221,9 @@ def grpo_update(model, ref, seqs: Sequences, advantages: torch.Tensor, gcfg, opt
         for c, (a, b) in enumerate(chunks):
             with acc.autocast():
                 if ref_act is not None:
-                    lp, vel, beh = completion_logprobs_and_actions(model, seqs, a, b)  # (m, T), (m, 3), (m, K)
+                    lp, vel, beh = completion_logprobs_and_actions(model, seqs, a, b, temp)  # (m, T), (m, 3), (m, K)
                 else:
-                    lp = completion_logprobs(model, seqs, a, b, mode)  # (m, T)
+                    lp = completion_logprobs(model, seqs, a, b, mode, temp)  # (m, T)
                 old = lp.detach() if old_logp is None else old_logp[a:b].to(lp.device)
                 ref_c = ref_logp[a:b].to(lp.device) if ref_logp is not None else None
                 loss_c, _ = grpo_loss(lp, old, ref_c, advantages[a:b].to(lp.device), mask[a:b].to(lp.device),

@@ -188,6 +188,62 @@ def test_groups_share_their_start_state_and_rewards_combine(init_ckpt):
     assert ((col.per_func[:, 3] >= 0) & (col.per_func[:, 3] <= 1)).all()
 
 
+def test_the_expert_drives_to_the_handover_and_the_group_starts_there(init_ckpt):
+    """With ``handover_m`` the expert walks each rollout until the goal is that close; its steps
+    enter the prompt history, the group's rollouts share the handover state, the terms count
+    from it, and the policy then makes its own ``max_steps`` decisions."""
+    from mobilevla.model import MobileVLAPolicy
+    from mobilevla.sim.expert import ExpertPolicy
+    from mobilevla.tasks.suites import after_reset, make_env
+    from mobilevla.train.closed_loop import ClosedLoopGroups, _Rollout
+    from mobilevla.train.grpo import closed_loop_stats, reward_config
+
+    g0 = load_config(overrides=CL).grpo
+    ep = ClosedLoopGroups(g0, 32).episode(0)
+    env = make_env("go2", 32, render=True)
+    try:  # the expert's own walk: its distance after 4 steps sets the handover
+        _, info = env.reset(options={"episode": ep.spec})
+        after_reset(env)
+        expert = ExpertPolicy(env)
+        expert.reset()
+        walk = [float(info["geodesic_distance_m"])]
+        for _ in range(4):
+            a, _ = expert.act(info)
+            assert a.behavior != "stop"
+            _, _, _, _, info = env.step(a)
+            walk.append(float(info["geodesic_distance_m"]))
+        handover = walk[4] + 1e-6
+        assert all(d > handover for d in walk[:4]), walk  # the expert walks toward the goal
+        g = load_config(overrides=CL + [f"grpo.closed_loop.handover_m={handover}"]).grpo
+        p = _Rollout(env, ep, g.closed_loop, 2, g.closed_loop.max_steps)
+        assert p.expert_steps == 4 and p.steps == 4 and not p.done
+        assert p.infos == [p.info] and float(p.info["geodesic_distance_m"]) <= handover
+        assert len(p.lane.history) == 4 and all("part" not in h for h in p.lane.history)
+    finally:
+        env.close()
+
+    pol = MobileVLAPolicy.from_pretrained(init_ckpt)
+    pol.set_stage("grpo")
+    groups = ClosedLoopGroups(g, pol.cfg.model.image_size)
+    plain = ClosedLoopGroups(g0, pol.cfg.model.image_size)
+    try:
+        col = groups.collect(pol, [0], torch.Generator().manual_seed(3), reward_config(g))
+        ref = plain.collect(pol, [0], torch.Generator().manual_seed(3), reward_config(g0))
+    finally:
+        groups.close()
+        plain.close()
+    assert col.expert_steps == [4, 4, 4] and ref.expert_steps == [0, 0, 0]
+    assert col.steps == [3, 3, 3]  # the policy's own decisions, after the expert's steps
+    assert all(sp == col.start_poses[0] for sp in col.start_poses) and col.start_poses[0] != ref.start_poses[0]
+    first = col.sequences.examples[0]
+    assert all(torch.equal(col.sequences.examples[3 * k]["input_ids"], first["input_ids"]) for k in range(3))
+    assert not torch.equal(first["input_ids"], ref.sequences.examples[0]["input_ids"])  # a history in the prompt
+    assert (col.per_func[:, 1].abs() <= 1).all()  # progress measured from the handover's distance
+    assert closed_loop_stats(col)["expert_steps"] == 4 and closed_loop_stats(ref)["expert_steps"] == 0
+    with pytest.raises(ValueError, match="handover_m must be >= 0"):
+        ClosedLoopGroups(load_config(overrides=CL + ["grpo.closed_loop.handover_m=-1"]).grpo, 32)
+
+
 def test_closed_loop_resume_equals_uninterrupted_and_draws_curves(init_ckpt, tmp_path):
     from mobilevla.train.grpo import train_grpo
 

@@ -11,6 +11,12 @@ it: ``rgb_frames`` ego frames ``rgb_frame_stride`` steps apart (``history.frame_
 last ``history_steps`` state-action pairs whose ``nav_action`` is the motion each step
 produced (``history.prompt_history``).
 
+With ``handover_m`` > 0 the simulator expert drives each rollout from the start until the goal
+is at most that far along the geodesic (its actions enter the prompt history as the policy's
+would, without a rationale), and the policy takes over there: the N rollouts of a group share
+that state, and every term below counts from it (d_0 is the handover's distance). The group's
+outcome then rests on the few decisions near the goal, where the policy's stops are decided.
+
 A rollout's terms (``episode_terms``, on the env's per-step ``info``):
 
     S    = 1[stopped and d_T < 3 m]                     (the suite's success)
@@ -137,9 +143,26 @@ class _Rollout:
         self.expert.reset()
         c = env.config
         self.lane = PromptLane(rgb_frames, cl.history_steps, c.forward_step_m, c.turn_step_deg, c.control_period_s, frame_stride)
-        self.limit = ep.max_steps if max_steps <= 0 else min(ep.max_steps, max_steps)
+        self.budget = ep.max_steps  # env steps of the episode, the expert's included
+        self.max_decisions = int(max_steps)  # the policy's decisions; 0 = the episode's budget
         self.rows: list[int] = []  # rows of this rollout's decisions in the collected step batches
-        self.done = self.limit <= 0
+        self.steps = 0  # env steps taken
+        self.expert_steps = 0  # of which the expert's, before the handover
+        self.done = self.budget <= 0
+        if cl.handover_m > 0:
+            self._expert_until(cl.handover_m)
+
+    def _expert_until(self, handover_m: float) -> None:
+        """Let the expert drive until the goal is at most ``handover_m`` away (or it would stop);
+        the rollout's terms start at that state."""
+        while not self.done and float(self.info["geodesic_distance_m"]) > handover_m:
+            action, _ = self.expert.act(self.info)
+            if action.behavior == "stop":
+                break
+            self.lane.prepare(self.obs, self.info)  # the frame and pose history, as when the policy acts
+            self.expert_steps += 1
+            self.apply(action)
+        self.infos = [self.info]
 
     def example(self, processor) -> dict[str, Any]:
         """This state's prompt example, with the expert's decision as its action target."""
@@ -151,7 +174,10 @@ class _Rollout:
         self.lane.record(action, self.obs, self.info, reasoning)
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
-        self.done = terminated or truncated or len(self.infos) - 1 >= self.limit
+        self.steps += 1
+        decisions = self.steps - self.expert_steps
+        self.done = bool(terminated or truncated or self.steps >= self.budget
+                         or (self.max_decisions > 0 and decisions >= self.max_decisions))
 
 
 @dataclass
@@ -168,10 +194,11 @@ class ClosedLoopBatch:
     weights: list[float]
     num_generations: int
     episode_ids: list[str]  # (R,)
-    start_poses: list[list[float]]  # (R,) [x, y, yaw] after reset
+    start_poses: list[list[float]]  # (R,) [x, y, yaw] where the policy takes over (after reset, or the handover)
     steps: list[int]  # (R,) decisions per rollout
     timing_s: dict[str, float] = field(default_factory=dict)
     group_std: torch.Tensor | None = None  # (B,) reward std of each group
+    expert_steps: list[int] = field(default_factory=list)  # (R,) the expert's steps before the handover
 
     @property
     def row_advantages(self) -> torch.Tensor:
@@ -191,6 +218,8 @@ class ClosedLoopGroups:
             raise ValueError(f"grpo.closed_loop.shape must be one of {sorted(SHAPES)}, got {cl.shape!r}")
         if cl.episodes < 1:
             raise ValueError(f"grpo.closed_loop.episodes must be >= 1, got {cl.episodes}")
+        if not cl.handover_m >= 0:
+            raise ValueError(f"grpo.closed_loop.handover_m must be >= 0 (0: the policy drives from the start), got {cl.handover_m}")
         self.g, self.cl = g, cl
         self.image_size = int(image_size)
         self.budget = TINY_MAX_STEPS if cl.shape == "tiny" else None
@@ -273,6 +302,7 @@ class ClosedLoopGroups:
             sequences=seqs, rollout_of_row=rollout_of_row, per_func=per_func, rewards=rewards, advantages=adv,
             frac_zero_std=gstats.frac_zero_std, group_std=gstats.std, names=names, weights=weights, num_generations=N,
             episode_ids=[p.ep.episode_id for p in plays], start_poses=start_poses, steps=[len(p.rows) for p in plays],
+            expert_steps=[p.expert_steps for p in plays],
             timing_s={"play": t1 - t0, "score": time.perf_counter() - t1},
         )
 

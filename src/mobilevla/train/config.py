@@ -73,6 +73,10 @@ class ClosedLoopConfig:
     # the step rewards' targets: the simulator expert's decision at each visited state
     expert_visible_stop_m: float = 0.0  # 0 = stop only on arrival (sim.expert.ExpertPolicy visible_stop_m=None)
     expert_face_turn_frac: float = 1.0
+    # the expert drives each rollout until the goal is at most this far (geodesic, m), then the
+    # policy takes over; the N rollouts of a group share that state and their terms (S, P, SPL,
+    # C) and step rewards count from it. 0 = the policy drives from the start
+    handover_m: float = 0.0
 
 
 @dataclass

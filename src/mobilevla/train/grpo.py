@@ -176,6 +176,8 @@ def closed_loop_stats(col) -> dict[str, Any]:
     m = col.sequences.completion_mask
     s.update(completion_len=float(m.float().sum(-1).mean()) if len(m) else 0.0, decisions=len(col.sequences),
              episode_steps=sum(col.steps) / len(col.steps), play_s=col.timing_s["play"])
+    if col.expert_steps:  # the expert's steps before the handover (grpo.closed_loop.handover_m; 0 without it)
+        s["expert_steps"] = sum(col.expert_steps) / len(col.expert_steps)
     return s
 
 

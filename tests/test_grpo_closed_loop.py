@@ -240,6 +240,7 @@ def test_the_expert_drives_to_the_handover_and_the_group_starts_there(init_ckpt)
     assert not torch.equal(first["input_ids"], ref.sequences.examples[0]["input_ids"])  # a history in the prompt
     assert (col.per_func[:, 1].abs() <= 1).all()  # progress measured from the handover's distance
     assert closed_loop_stats(col)["expert_steps"] == 4 and closed_loop_stats(ref)["expert_steps"] == 0
+    assert closed_loop_stats(col)["start_episodes"] == [ep.episode_id]  # logged: a fit check can replay them
     with pytest.raises(ValueError, match="handover_m must be >= 0"):
         ClosedLoopGroups(load_config(overrides=CL + ["grpo.closed_loop.handover_m=-1"]).grpo, 32)
 
@@ -265,6 +266,8 @@ def test_closed_loop_resume_equals_uninterrupted_and_draws_curves(init_ckpt, tmp
                 "reward_fmt", "kl", "clip_frac", "ratio_std", "ratio_max_dev", "frac_zero_std_groups", "decisions", "episode_steps"):
         assert key in la[-1] and not (isinstance(la[-1][key], float) and math.isnan(la[-1][key])), key
     assert la[-1]["ratio_max_dev"] > 0  # the second epoch moved pi_theta off pi_old
+    starts = [r["start_episodes"] for r in la]  # one id per group: the first epoch's 2 + 1 starts cover the pool once
+    assert [len(x) for x in starts] == [2, 1, 2] and len(set(starts[0] + starts[1])) == 3
     png = tmp_path / "a" / "grpo_curves.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / "b" / "grpo_curves.png").exists()
     assert (tmp_path / "a" / "config.grpo.yaml").exists() and (tmp_path / "a" / "final").is_dir()

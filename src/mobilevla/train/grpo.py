@@ -178,6 +178,7 @@ def closed_loop_stats(col) -> dict[str, Any]:
              episode_steps=sum(col.steps) / len(col.steps), play_s=col.timing_s["play"])
     if col.expert_steps:  # the expert's steps before the handover (grpo.closed_loop.handover_m; 0 without it)
         s["expert_steps"] = sum(col.expert_steps) / len(col.expert_steps)
+    s["start_episodes"] = col.episode_ids[:: col.num_generations]  # the update's start states, one per group
     return s
 
 

@@ -195,7 +195,7 @@ def test_the_expert_drives_to_the_handover_and_the_group_starts_there(init_ckpt)
     from mobilevla.model import MobileVLAPolicy
     from mobilevla.sim.expert import ExpertPolicy
     from mobilevla.tasks.suites import after_reset, make_env
-    from mobilevla.train.closed_loop import ClosedLoopGroups, _Rollout
+    from mobilevla.train.closed_loop import ClosedLoopGroups, _Rollout, episode_terms
     from mobilevla.train.grpo import closed_loop_stats, reward_config
 
     g0 = load_config(overrides=CL).grpo
@@ -219,6 +219,12 @@ def test_the_expert_drives_to_the_handover_and_the_group_starts_there(init_ckpt)
         assert p.expert_steps == 4 and p.steps == 4 and not p.done
         assert p.infos == [p.info] and float(p.info["geodesic_distance_m"]) <= handover
         assert len(p.lane.history) == 4 and all("part" not in h for h in p.lane.history)
+        a, _ = p.expert.act(p.info)  # one more step: progress counts from the handover's distance
+        p.apply(a)
+        d1 = float(p.info["geodesic_distance_m"])
+        assert p.steps == 5 and len(p.infos) == 2
+        assert episode_terms(p.infos)["progress"] == pytest.approx((walk[4] - d1) / walk[4])
+        assert (walk[4] - d1) / walk[4] != pytest.approx((walk[0] - d1) / walk[0])
     finally:
         env.close()
 
@@ -238,7 +244,6 @@ def test_the_expert_drives_to_the_handover_and_the_group_starts_there(init_ckpt)
     first = col.sequences.examples[0]
     assert all(torch.equal(col.sequences.examples[3 * k]["input_ids"], first["input_ids"]) for k in range(3))
     assert not torch.equal(first["input_ids"], ref.sequences.examples[0]["input_ids"])  # a history in the prompt
-    assert (col.per_func[:, 1].abs() <= 1).all()  # progress measured from the handover's distance
     assert closed_loop_stats(col)["expert_steps"] == 4 and closed_loop_stats(ref)["expert_steps"] == 0
     assert closed_loop_stats(col)["start_episodes"] == [ep.episode_id]  # logged: a fit check can replay them
     with pytest.raises(ValueError, match="handover_m must be >= 0"):

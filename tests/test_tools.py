@@ -21,6 +21,18 @@ def test_a_tool_without_arguments_prints_its_usage(tool):
     assert f"python tools/{tool}" in r.stderr or "usage:" in r.stderr
 
 
+def test_stop_claims_usage_and_a_folder_that_is_not_an_eval_run(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, str(TOOLS / "stop_claims.py"), *args], capture_output=True, text=True, timeout=120)
+
+    for args, rc in (((), 2), (("--help",), 0), (("-h",), 0), (("--bogus",), 2)):
+        r = run(*args)
+        assert r.returncode == rc and "python tools/stop_claims.py" in r.stderr, (args, r.stderr[-2000:])
+    (tmp_path / "config.json").write_text("{}", encoding="utf-8")
+    r = run(str(tmp_path))
+    assert r.returncode == 2 and f"{tmp_path}: no episodes.jsonl" in r.stderr and not r.stdout
+
+
 def _run_folder(tmp_path: Path, experiment=None) -> Path:
     run = tmp_path / "run"
     logs = run / "eval" / "model-decoder-r2r-f0"

@@ -56,9 +56,12 @@ def count(eval_dir: Path) -> dict[str, collections.Counter]:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or any(a.startswith("-") for a in argv):
+    if argv in (["-h"], ["--help"]):
         print(__doc__.strip(), file=sys.stderr)
-        return 0 if argv else 2
+        return 0
+    if not argv or any(a.startswith("-") for a in argv):  # no folder, or an option it does not have
+        print(__doc__.strip(), file=sys.stderr)
+        return 2
     for d in argv:
         for name in ("config.json", "episodes.jsonl"):
             if not (Path(d) / name).is_file():

@@ -28,7 +28,7 @@ from typing import Any, Sequence
 import torch
 import torch.nn.functional as F
 
-from .grpo_math import decoder_anchor_loss, grpo_loss
+from .grpo_math import decoder_anchor_loss, grpo_loss, selective_log_softmax
 from .rollout import gather_completion, scoring_batch
 
 SCORING = ("shared", "repeated", "sequential")
@@ -109,10 +109,7 @@ def shared_prefix_logprobs(policy, prompts: Sequence[dict[str, Any]], completion
         cpos = pos[src, -1:] + 1 + torch.arange(w, device=dev)  # (m, w)
         hs = body(inputs_embeds=emb_layer(ids), attention_mask=full_am, position_ids=cpos, cache=cache, use_cache=True).last_hidden_state
         h = torch.cat([last[src][:, None], hs[:, :-1]], 1)  # (m, w, d): the state one position before each token
-        logits = head(h[cm]).float()  # (n, V)
-        if temperature != 1.0:
-            logits = logits / temperature
-        logp = logits.log_softmax(-1).gather(-1, ids[cm][:, None])[:, 0]  # (n,)
+        logp = selective_log_softmax(head(h[cm]), ids[cm], temperature)  # (n,)
         piece = torch.zeros(len(rows), T, dtype=logp.dtype, device=dev)
         piece[:, :w] = piece[:, :w].masked_scatter(cm, logp)
         out = out.index_copy(0, rows, piece)
